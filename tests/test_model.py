@@ -199,3 +199,13 @@ def test_params_validation():
     assert np.all((ratio >= 0.7 - 1e-12) & (ratio <= 1.3 + 1e-12))
     assert pert.l1_m == P.l1_m and pert.g_m_s2 == P.g_m_s2
     assert not np.allclose(ratio, 1.0)
+
+
+def test_docs_parameter_table_matches_code():
+    from pathlib import Path
+
+    from dfav_fc.core.params import parameter_table_markdown
+
+    doc = (Path(__file__).parents[1] / "docs" / "model.md").read_text()
+    block = doc.split("<!-- BEGIN PARAMS -->")[1].split("<!-- END PARAMS -->")[0].strip()
+    assert block == parameter_table_markdown()
