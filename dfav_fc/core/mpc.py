@@ -1,0 +1,481 @@
+"""Problem 1 of the paper (Eq. 34) as a nonlinear MPC over a multiple-shooting RK4 horizon.
+
+The prediction model is the nominal physics plus two additive terms that enter as NLP
+*parameters*, so changing them never rebuilds anything:
+
+* ``d`` (6): a constant acceleration on the velocity (NED) and rate rows: MPC-CFC's
+  disturbance estimate, held over the horizon;
+* ``coef`` (n): the learned discrepancy coefficients (adaptive SINDy), through a
+  ``Discrepancy`` that maps (x, u, coef) to a state-derivative correction.
+
+Nominal MPC, MPC-CFC and the proposed controller therefore share one problem and one
+compiled artefact; they differ only in parameter values.
+
+Two solvers answer the same problem:
+
+* ``"sqp"`` (default): Gauss-Newton SQP in real-time-iteration form. Each iteration
+  linearises the horizon with one compiled, stage-mapped CasADi function and solves the QP
+  with HPIPM (Riccati-based interior point that exploits the OCP structure). The Hessian is
+  the constant Gauss-Newton one of the least-squares cost. ``sqp_iter`` iterations per step
+  (1 = RTI); iterated to convergence it solves Problem 1 itself.
+* ``"ipopt"``: the paper's configuration (CasADi + IPOPT, exact Hessian, full convergence)
+  on the exact NLP, as the reference.
+
+Constraints (34f) contraction and (34g) terminal set are softened with exact L1 penalties
+(one non-negative slack per stage, carried as an extra control), as are the state bounds
+(34e); input bounds (34d) and the vane-allocation polytope are hard. Every constraint on
+x_{k+1} is written at stage k through x_{k+1} = F(x_k, u_k), so each stage owns its slacks.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from dfav_fc.core.actuators import input_bounds
+from dfav_fc.core.codegen import compile_function
+from dfav_fc.core.model import NU, NX, model_functions, rk4_step
+from dfav_fc.core.params import ActuatorLimits, VehicleParams
+from dfav_fc.core.trim import trim_hover
+
+NS = 2                      # slacks per stage: state bounds, contraction/terminal
+NUE = NU + NS               # extended control per stage
+DYN_ROWS = (3, 4, 5, 9, 10, 11)
+_BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
+_MODULE_VERSION = "mpc-v4"
+
+
+class Discrepancy(Protocol):
+    """A learned model correction: x_dot += correction(x, u, coef)."""
+
+    key: str
+    n_coef: int
+
+    def xdot_correction(self, x: ca.SX, u: ca.SX, coef: ca.SX) -> ca.SX: ...
+
+
+@dataclass(frozen=True)
+class NoDiscrepancy:
+    key: str = "none"
+    n_coef: int = 0
+
+    def xdot_correction(self, x: ca.SX, u: ca.SX, coef: ca.SX) -> ca.SX:
+        return ca.SX.zeros(NX)
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """Problem 1 settings. Weights are per unit of state/input in SI units."""
+
+    horizon: int = 20
+    dt_s: float = 0.05
+    rk4_substeps: int = 1
+    q_diag: tuple[float, ...] = (40.0, 40.0, 40.0, 4.0, 4.0, 4.0, 2.0, 2.0, 1.0, 0.1, 0.1, 0.1)
+    p_diag: tuple[float, ...] = (0.05, 40.0, 40.0, 40.0)
+    terminal_scale: float = 1.0        # R = scale * DARE solution at hover (see docs)
+    omega_contraction: float = 0.08    # paper's omega (Eq. 35), bound t_p omega/(tau - t_l)
+    vartheta_terminal: float = 0.04    # paper's vartheta: ||e(t_l + t_p)|| <= vartheta
+    use_contraction: bool = True
+    rho_soft: float = 20.0             # L1 penalty on contraction/terminal slack (1/m^2)
+    rho_bounds: float = 2000.0         # L1 penalty on state-bound slack
+    angle_max_rad: float = math.pi / 4
+    rate_max_rad_s: float = 2.0
+    solver: str = "sqp"                # 'sqp' | 'ipopt'
+    sqp_iter: int = 1
+    sqp_tol: float = 1e-6
+    ipopt_max_iter: int = 200
+    ipopt_tol: float = 1e-8
+    compile: bool = True
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.horizon <= 400:
+            raise ValueError(f"horizon must be in [1, 400], got {self.horizon}")
+        if not (math.isfinite(self.dt_s) and 0.001 <= self.dt_s <= 0.5):
+            raise ValueError(f"dt_s must be in [0.001, 0.5] s, got {self.dt_s}")
+        if len(self.q_diag) != NX or len(self.p_diag) != NU:
+            raise ValueError("q_diag needs 12 and p_diag 4 weights")
+        if min(self.q_diag) < 0 or min(self.p_diag) <= 0:
+            raise ValueError("weights: Q >= 0, P > 0")
+        if self.solver not in ("sqp", "ipopt"):
+            raise ValueError(f"solver must be 'sqp' or 'ipopt', got {self.solver!r}")
+        if self.sqp_iter < 1:
+            raise ValueError("sqp_iter must be >= 1")
+
+    @property
+    def horizon_s(self) -> float:
+        return self.horizon * self.dt_s
+
+    def contraction_bounds(self) -> np.ndarray:
+        """Squared bound on ||e(t_l + k t_i)|| for k = 1..N; the last is the terminal set."""
+        k = np.arange(1, self.horizon + 1)
+        c = self.omega_contraction * self.horizon_s / (k * self.dt_s)
+        c[-1] = min(c[-1], self.vartheta_terminal)
+        if not self.use_contraction:
+            c[:-1] = 1e6
+        return c**2
+
+
+@dataclass(frozen=True)
+class MpcResult:
+    success: bool
+    status: str
+    x_plan: np.ndarray        # (N+1, 12)
+    u_plan: np.ndarray        # (N, 4)
+    slack_max: float
+    iterations: int
+    solve_time_s: float
+    cost: float
+
+
+@dataclass
+class _Warm:
+    w: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
+    lam_x: np.ndarray | None = None
+
+
+class ProblemOne:
+    """Builds Problem 1 once; ``solve`` takes new parameters without rebuilding."""
+
+    builds = 0  # process-wide count of solver builds, so tests can prove reuse
+
+    def __init__(self, config: MpcConfig, params: VehicleParams,
+                 limits: ActuatorLimits | None = None,
+                 discrepancy: Discrepancy | None = None) -> None:
+        self.config = config
+        self.params = params
+        self.limits = limits or ActuatorLimits()
+        self.discrepancy = discrepancy or NoDiscrepancy()
+        self.n_coef = self.discrepancy.n_coef
+        self.n = config.horizon
+        self.nw = self.n * (NX + NUE) + NX
+        self._c2 = config.contraction_bounds()
+        self._u_lo, self._u_hi = input_bounds(params, self.limits)
+        self._q = np.diag(config.q_diag)
+        self._p = np.diag(config.p_diag)
+        t0 = time.perf_counter()
+        self._stage = self._stage_function()
+        self.terminal_weight = self._terminal_weight()
+        self.compiled = False
+        self.cache_hit = False
+        if config.solver == "sqp":
+            self._build_sqp()
+        else:
+            self._build_ipopt()
+        self.build_time_s = time.perf_counter() - t0
+        ProblemOne.builds += 1
+        self._warm = _Warm()
+
+    # ------------------------------------------------------------------ model
+    def _stage_function(self) -> ca.Function:
+        """x_{k+1} = F(x_k, u_k; d, coef) with its Jacobians, one RK4 interval."""
+        x = ca.SX.sym("x", NX)
+        u = ca.SX.sym("u", NU)
+        d = ca.SX.sym("d", 6)
+        coef = ca.SX.sym("coef", self.n_coef)
+        pv = ca.DM(self.params.to_vector())
+        f = model_functions().f
+        e = ca.DM.zeros(NX, 6)
+        for j, r in enumerate(DYN_ROWS):
+            e[r, j] = 1.0
+        xdot = f(x, u, ca.DM.zeros(3), pv) + e @ d + self.discrepancy.xdot_correction(x, u, coef)
+        fc = ca.Function("fpred", [x, u, d, coef], [xdot])
+        xn = rk4_step(lambda xx, uu, _w, _p: fc(xx, uu, d, coef), x, u, None, None,
+                      self.config.dt_s, self.config.rk4_substeps)
+        return ca.Function("stage", [x, u, d, coef],
+                           [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+
+    def predict(self, x0: np.ndarray, u_seq: np.ndarray, d: np.ndarray | None = None,
+                coef: np.ndarray | None = None) -> np.ndarray:
+        """Roll the prediction model forward (for tests and diagnostics)."""
+        d = np.zeros(6) if d is None else d
+        coef = np.zeros(self.n_coef) if coef is None else coef
+        xs = [np.asarray(x0, float)]
+        for u in u_seq:
+            xs.append(np.asarray(self._stage(xs[-1], u, d, coef)[0]).ravel())
+        return np.array(xs)
+
+    def _terminal_weight(self) -> np.ndarray:
+        """DARE cost-to-go of the hover linearisation: makes Eq. 27 hold near the origin."""
+        tr = trim_hover(self.params, self.limits)
+        _, a, b = (np.asarray(m) for m in self._stage(tr.x, tr.u, np.zeros(6),
+                                                       np.zeros(self.n_coef)))
+        q = self._q * self.config.dt_s
+        p = self._p * self.config.dt_s
+        pos = [0, 1, 2, 8]  # position and yaw are pure integrators: regularise DARE
+        q_reg = q.copy()
+        q_reg[pos, pos] = np.maximum(q_reg[pos, pos], 1e-6)
+        s = scipy.linalg.solve_discrete_are(a, b, q_reg, p)
+        self.lqr_gain = np.linalg.solve(p + b.T @ s @ b, b.T @ s @ a)
+        return self.config.terminal_scale * s
+
+    # ------------------------------------------------------------------ layout
+    def _ix(self, k: int) -> slice:
+        o = k * (NX + NUE)
+        return slice(o, o + NX)
+
+    def _iu(self, k: int) -> slice:
+        o = k * (NX + NUE) + NX
+        return slice(o, o + NUE)
+
+    def _hessian_gradient(self, xref: ca.SX, uref: ca.SX) -> tuple[ca.DM, ca.SX]:
+        """Constant Gauss-Newton Hessian and the reference-dependent gradient."""
+        dt = self.config.dt_s
+        h = ca.DM.zeros(self.nw, self.nw)
+        g = ca.SX.zeros(self.nw)
+        for k in range(self.n):
+            ix, iu = self._ix(k), self._iu(k)
+            h[ix, ix] = 2 * dt * self._q
+            h[iu.start:iu.start + NU, iu.start:iu.start + NU] = 2 * dt * self._p
+            h[iu.start + NU:iu.stop, iu.start + NU:iu.stop] = 2e-6 * np.eye(NS)
+            g[ix] = -2 * dt * self._q @ xref[:, k]
+            g[iu.start:iu.start + NU] = -2 * dt * self._p @ uref[:, k]
+            g[iu.start + NU] = self.config.rho_bounds
+            g[iu.start + NU + 1] = self.config.rho_soft
+        ixn = self._ix(self.n)
+        h[ixn, ixn] = 2 * self.terminal_weight
+        g[ixn] = -2 * self.terminal_weight @ xref[:, self.n]
+        return ca.sparsify(h), g
+
+    def _alloc_rows(self, u: ca.SX) -> ca.SX:
+        """|a| + |c| <= d_max and |b| + |c| <= d_max as four two-sided linear rows."""
+        a = u[1] / (2 * self.params.l1_m)
+        b = u[2] / (2 * self.params.l1_m)
+        c = u[3] / (4 * self.params.l2_m)
+        return ca.vertcat(a + c, a - c, b + c, b - c)
+
+    def _stage_rows(self, xn: ca.SX, ue: ca.SX, xr_next: ca.SX, k: int,
+                    xbar_next: ca.SX | None) -> tuple[ca.SX, list, list]:
+        """Rows of stage k: allocation on u_k, soft bounds and contraction on x_{k+1}."""
+        dmax = self.limits.delta_max_rad
+        s_b, s_c = ue[NU], ue[NU + 1]
+        sel = ca.vertcat(*[xn[i] for i in _BOUNDED])
+        bnd = np.array([self.config.angle_max_rad] * 2 + [self.config.rate_max_rad_s] * 3)
+        e = xn - xr_next
+        if xbar_next is None:       # exact (IPOPT)
+            contr = ca.sumsqr(e)
+        else:                       # linearised about the previous plan (SQP)
+            ebar = xbar_next - xr_next
+            contr = ca.sumsqr(ebar) + 2 * ca.dot(ebar, xn - xbar_next)
+        rows = ca.vertcat(self._alloc_rows(ue), sel - s_b, sel + s_b, contr - s_c)
+        inf = np.inf
+        lo = [-dmax] * 4 + [-inf] * 5 + list(-bnd) + [-inf]
+        hi = [dmax] * 4 + list(bnd) + [inf] * 5 + [float(self._c2[k])]
+        return rows, lo, hi
+
+    def _var_bounds(self, x0: ca.SX) -> tuple[ca.SX, ca.SX]:
+        lbx = ca.SX.zeros(self.nw) - np.inf
+        ubx = ca.SX.zeros(self.nw) + np.inf
+        lbx[self._ix(0)] = x0
+        ubx[self._ix(0)] = x0
+        for k in range(self.n):
+            iu = self._iu(k)
+            lbx[iu] = np.concatenate([self._u_lo, np.zeros(NS)])
+            ubx[iu] = np.concatenate([self._u_hi, [np.inf] * NS])
+        return lbx, ubx
+
+    # ------------------------------------------------------------------ SQP + HPIPM
+    def _build_sqp(self) -> None:
+        """QP in deviations dw = w - wbar from the linearisation point (well scaled)."""
+        n, nc = self.n, self.n_coef
+        stage_map = self._stage.map(n)
+        # Symbolic QP assembly in SX from the stage linearisations (linear in w).
+        fb = ca.SX.sym("fb", NX, n)
+        am = ca.SX.sym("am", NX, NX * n)
+        bm = ca.SX.sym("bm", NX, NU * n)
+        wbar = ca.SX.sym("wbar", self.nw)
+        x0 = ca.SX.sym("x0", NX)
+        xref = ca.SX.sym("xref", NX, n + 1)
+        uref = ca.SX.sym("uref", NU, n)
+        dw = ca.SX.sym("dw", self.nw)
+        w = wbar + dw
+        rows, lo, hi = [], [], []
+        for k in range(n):
+            xk, uk = w[self._ix(k)], w[self._iu(k)]
+            ak = am[:, k * NX:(k + 1) * NX]
+            bk = bm[:, k * NU:(k + 1) * NU]
+            xn_lin = fb[:, k] + ak @ (xk - wbar[self._ix(k)]) + bk @ (
+                uk[:NU] - wbar[self._iu(k)][:NU])
+            rows.append(xn_lin - w[self._ix(k + 1)])   # gap, linearised at wbar
+            lo += [0.0] * NX
+            hi += [0.0] * NX
+            r, l_, h_ = self._stage_rows(xn_lin, uk, xref[:, k + 1], k,
+                                         wbar[self._ix(k + 1)])
+            rows.append(r)
+            lo += l_
+            hi += h_
+        gfun = ca.vertcat(*rows)
+        a_qp = ca.jacobian(gfun, dw)
+        offset = ca.substitute(gfun, dw, ca.DM.zeros(self.nw))
+        h, grad = self._hessian_gradient(xref, uref)
+        lbx, ubx = self._var_bounds(x0)
+        lo_dm, hi_dm = ca.DM(lo), ca.DM(hi)
+        assemble = ca.Function("qp_assemble", [fb, am, bm, wbar, x0, xref, uref],
+                               [a_qp, lo_dm - offset, hi_dm - offset, h @ wbar + grad,
+                                lbx - wbar, ubx - wbar])
+        # Compose: stage linearisation mapped over the horizon, then the assembly.
+        mx = {k: ca.MX.sym(k, *s) for k, s in (
+            ("wbar", (self.nw, 1)), ("x0", (NX, 1)), ("xref", (NX, n + 1)),
+            ("uref", (NU, n)), ("d", (6, 1)), ("coef", (nc, 1)))}
+        xb = ca.horzcat(*[mx["wbar"][self._ix(k)] for k in range(n)])
+        ub = ca.horzcat(*[mx["wbar"][self._iu(k)][:NU] for k in range(n)])
+        fbm, amm, bmm = stage_map(xb, ub, ca.repmat(mx["d"], 1, n),
+                                  ca.repmat(mx["coef"], 1, n))
+        outs = assemble(fbm, amm, bmm, mx["wbar"], mx["x0"], mx["xref"], mx["uref"])
+        qp_data = ca.Function("dfav_qp_data", [mx[k] for k in
+                                                ("wbar", "x0", "xref", "uref", "d", "coef")],
+                              outs)
+        if self.config.compile:
+            comp = compile_function(qp_data, self._problem_key())
+            self._qp_data, self.compiled, self.cache_hit = (comp.function, comp.compiled,
+                                                             comp.cache_hit)
+        else:
+            self._qp_data = qp_data
+        self._h = h
+        self._qp = ca.conic("dfav_qp", "hpipm", {"h": h.sparsity(), "a": a_qp.sparsity()},
+                            {"inf": 1e4,  # HPIPM boxes every variable; 1e8 stalls its IPM
+                             "hpipm": {"iter_max": 40, "mode": "speed_abs", "res_g_max": 1e-6,
+                                       "res_b_max": 1e-8, "res_d_max": 1e-8, "res_m_max": 1e-8},
+                             "error_on_fail": False, "print_problem": False,
+                             "print_time": False, "verbose": False})
+
+    def _problem_key(self) -> str:
+        c = self.config
+        return "|".join(map(str, (
+            _MODULE_VERSION, c.horizon, c.dt_s, c.rk4_substeps, c.q_diag, c.p_diag,
+            c.terminal_scale, c.omega_contraction, c.vartheta_terminal, c.use_contraction,
+            c.rho_soft, c.rho_bounds, c.angle_max_rad, c.rate_max_rad_s,
+            tuple(self.params.to_vector()), self.limits, self.discrepancy.key, self.n_coef)))
+
+    # ------------------------------------------------------------------ IPOPT reference
+    def _build_ipopt(self) -> None:
+        n, nc = self.n, self.n_coef
+        w = ca.SX.sym("w", self.nw)
+        x0 = ca.SX.sym("x0", NX)
+        xref = ca.SX.sym("xref", NX, n + 1)
+        uref = ca.SX.sym("uref", NU, n)
+        d = ca.SX.sym("d", 6)
+        coef = ca.SX.sym("coef", nc)
+        rows, lo, hi = [], [], []
+        for k in range(n):
+            xk, uk = w[self._ix(k)], w[self._iu(k)]
+            xn = self._stage(xk, uk[:NU], d, coef)[0]
+            rows.append(xn - w[self._ix(k + 1)])
+            lo += [0.0] * NX
+            hi += [0.0] * NX
+            r, l_, h_ = self._stage_rows(w[self._ix(k + 1)], uk, xref[:, k + 1], k, None)
+            rows.append(r)
+            lo += l_
+            hi += h_
+        h, grad = self._hessian_gradient(xref, uref)
+        cost = 0.5 * ca.bilin(h, w, w) + ca.dot(grad, w)
+        p = ca.vertcat(x0, ca.vec(xref), ca.vec(uref), d, coef)
+        nlp = {"x": w, "f": cost, "g": ca.vertcat(*rows), "p": p}
+        opts = {"expand": True, "print_time": False, "error_on_fail": False,
+                "ipopt": {"print_level": 0, "sb": "yes", "tol": self.config.ipopt_tol,
+                          "max_iter": self.config.ipopt_max_iter,
+                          "warm_start_init_point": "yes", "mu_init": 1e-3}}
+        self._nlp = ca.nlpsol("dfav_ipopt", "ipopt", nlp, opts)
+        self._g_lo, self._g_hi = np.array(lo), np.array(hi)
+        lbx, ubx = self._var_bounds(x0)
+        self._bounds = ca.Function("bounds", [x0], [lbx, ubx])
+        self._cost = ca.Function("cost", [w, xref, uref], [cost])
+
+    # ------------------------------------------------------------------ solve
+    def reset_warm_start(self) -> None:
+        self._warm = _Warm()
+
+    def _initial_guess(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray) -> np.ndarray:
+        """Shifted previous solution (primal); the reference when there is none."""
+        w = np.zeros(self.nw)
+        prev = self._warm.w
+        for k in range(self.n + 1):
+            if prev is not None:
+                src = min(k + 1, self.n)
+                w[self._ix(k)] = prev[self._ix(src)]
+            else:
+                w[self._ix(k)] = xref[k]
+        for k in range(self.n):
+            if prev is not None:
+                w[self._iu(k)] = prev[self._iu(min(k + 1, self.n - 1))]
+            else:
+                w[self._iu(k)] = np.concatenate([uref[k], np.zeros(NS)])
+        w[self._ix(0)] = x0
+        return w
+
+    def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        xs = np.array([w[self._ix(k)] for k in range(self.n + 1)])
+        ue = np.array([w[self._iu(k)] for k in range(self.n)])
+        return xs, ue[:, :NU], float(np.max(ue[:, NU:])) if self.n else 0.0
+
+    def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray,
+              d: np.ndarray | None = None, coef: np.ndarray | None = None) -> MpcResult:
+        """Solve for the current state and reference window ((N+1,12), (N,4))."""
+        d = np.zeros(6) if d is None else np.asarray(d, float)
+        coef = np.zeros(self.n_coef) if coef is None else np.asarray(coef, float)
+        if coef.shape != (self.n_coef,):
+            raise ValueError(f"coef must have shape ({self.n_coef},), got {coef.shape}")
+        t0 = time.perf_counter()
+        w = self._initial_guess(x0, xref, uref)
+        if self.config.solver == "sqp":
+            res = self._solve_sqp(w, x0, xref, uref, d, coef)
+        else:
+            res = self._solve_ipopt(w, x0, xref, uref, d, coef)
+        success, status, w, iters, cost = res
+        if success and np.all(np.isfinite(w)):
+            self._warm.w = w
+        else:
+            success = False
+        xs, us, smax = self._unpack(w)
+        return MpcResult(success, status, xs, us, smax, iters, time.perf_counter() - t0, cost)
+
+    def _solve_sqp(self, w, x0, xref, uref, d, coef):
+        xr, ur = xref.T, uref.T
+        status, success, it = "", False, 0
+        cost = float("nan")
+        for it in range(1, self.config.sqp_iter + 1):
+            a, lba, uba, g, lbx, ubx = self._qp_data(w, x0, xr, ur, d, coef)
+            sol = self._qp(h=self._h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+            st = self._qp.stats()
+            success = bool(st.get("success", False))
+            status = str(st.get("return_status", ""))
+            dw = np.asarray(sol["x"]).ravel()
+            cost = float(sol["cost"])
+            if not success or not np.all(np.isfinite(dw)):
+                return False, status or "qp_failed", w, it, cost
+            w = w + dw
+            if np.max(np.abs(dw)) < self.config.sqp_tol:
+                break
+        return success, status, w, it, cost
+
+    def _solve_ipopt(self, w, x0, xref, uref, d, coef):
+        p = np.concatenate([x0, xref.T.ravel(order="F"), uref.T.ravel(order="F"), d, coef])
+        lbx, ubx = (np.asarray(v).ravel() for v in self._bounds(x0))
+        kw = {}
+        if self._warm.lam_g is not None:
+            kw = {"lam_g0": self._warm.lam_g, "lam_x0": self._warm.lam_x}
+        sol = self._nlp(x0=w, p=p, lbg=self._g_lo, ubg=self._g_hi, lbx=lbx, ubx=ubx, **kw)
+        st = self._nlp.stats()
+        success = bool(st.get("success", False))
+        w_new = np.asarray(sol["x"]).ravel()
+        if success:
+            self._warm.lam_g = np.asarray(sol["lam_g"]).ravel()
+            self._warm.lam_x = np.asarray(sol["lam_x"]).ravel()
+        return (success, str(st.get("return_status", "")), w_new,
+                int(st.get("iter_count", 0)), float(sol["f"]))
+
+
+@dataclass
+class ReferenceWindow:
+    """Reference over the horizon: states (N+1, 12) and inputs (N, 4)."""
+
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    t_s: float = 0.0
+    meta: dict = field(default_factory=dict)
