@@ -48,7 +48,7 @@ NS = 2                      # slacks per stage: state bounds, contraction/termin
 NUE = NU + NS               # extended control per stage
 DYN_ROWS = (3, 4, 5, 9, 10, 11)
 _BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
-_MODULE_VERSION = "mpc-v4"
+_MODULE_VERSION = "mpc-v5"
 
 
 class Discrepancy(Protocol):
@@ -174,7 +174,12 @@ class ProblemOne:
 
     # ------------------------------------------------------------------ model
     def _stage_function(self) -> ca.Function:
-        """x_{k+1} = F(x_k, u_k; d, coef) with its Jacobians, one RK4 interval."""
+        """x_{k+1} = F(x_k, u_k; d, coef) and its Jacobians over one RK4 interval.
+
+        The Jacobians follow by the chain rule through the four RK4 stages in MX, calling
+        one SX function of the continuous model and its Jacobian: generated code stays
+        small (the model once, not the RK4 composition expanded) and compiles quickly.
+        """
         x = ca.SX.sym("x", NX)
         u = ca.SX.sym("u", NU)
         d = ca.SX.sym("d", 6)
@@ -185,11 +190,32 @@ class ProblemOne:
         for j, r in enumerate(DYN_ROWS):
             e[r, j] = 1.0
         xdot = f(x, u, ca.DM.zeros(3), pv) + e @ d + self.discrepancy.xdot_correction(x, u, coef)
-        fc = ca.Function("fpred", [x, u, d, coef], [xdot])
-        xn = rk4_step(lambda xx, uu, _w, _p: fc(xx, uu, d, coef), x, u, None, None,
-                      self.config.dt_s, self.config.rk4_substeps)
-        return ca.Function("stage", [x, u, d, coef],
-                           [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+        self.fpred = ca.Function("fpred", [x, u, d, coef], [xdot])
+        jf = ca.Function("fpred_jac", [x, u, d, coef],
+                         [xdot, ca.jacobian(xdot, ca.vertcat(x, u))])
+        self._next_sx = ca.Function(
+            "stage_next", [x, u, d, coef],
+            [rk4_step(lambda xx, uu, _w, _p: self.fpred(xx, uu, d, coef), x, u, None, None,
+                      self.config.dt_s, self.config.rk4_substeps)])
+        xm, um = ca.MX.sym("x", NX), ca.MX.sym("u", NU)
+        dm, cm = ca.MX.sym("d", 6), ca.MX.sym("coef", self.n_coef)
+        nz = NX + NU
+        sel_x = ca.DM.eye(nz)[:NX, :]
+        sel_u = ca.DM.eye(nz)[NX:, :]
+        h = self.config.dt_s / self.config.rk4_substeps
+        xc, dxc = xm, sel_x
+        for _ in range(self.config.rk4_substeps):
+            k1, j1 = jf(xc, um, dm, cm)
+            dk1 = j1 @ ca.vertcat(dxc, sel_u)
+            k2, j2 = jf(xc + h / 2 * k1, um, dm, cm)
+            dk2 = j2 @ ca.vertcat(dxc + h / 2 * dk1, sel_u)
+            k3, j3 = jf(xc + h / 2 * k2, um, dm, cm)
+            dk3 = j3 @ ca.vertcat(dxc + h / 2 * dk2, sel_u)
+            k4, j4 = jf(xc + h * k3, um, dm, cm)
+            dk4 = j4 @ ca.vertcat(dxc + h * dk3, sel_u)
+            xc = xc + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            dxc = dxc + h / 6 * (dk1 + 2 * dk2 + 2 * dk3 + dk4)
+        return ca.Function("stage", [xm, um, dm, cm], [xc, dxc[:, :NX], dxc[:, NX:]])
 
     def predict(self, x0: np.ndarray, u_seq: np.ndarray, d: np.ndarray | None = None,
                 coef: np.ndarray | None = None) -> np.ndarray:
@@ -198,7 +224,7 @@ class ProblemOne:
         coef = np.zeros(self.n_coef) if coef is None else coef
         xs = [np.asarray(x0, float)]
         for u in u_seq:
-            xs.append(np.asarray(self._stage(xs[-1], u, d, coef)[0]).ravel())
+            xs.append(np.asarray(self._next_sx(xs[-1], u, d, coef)).ravel())
         return np.array(xs)
 
     def _terminal_weight(self) -> np.ndarray:
@@ -365,7 +391,7 @@ class ProblemOne:
         rows, lo, hi = [], [], []
         for k in range(n):
             xk, uk = w[self._ix(k)], w[self._iu(k)]
-            xn = self._stage(xk, uk[:NU], d, coef)[0]
+            xn = self._next_sx(xk, uk[:NU], d, coef)
             rows.append(xn - w[self._ix(k + 1)])
             lo += [0.0] * NX
             hi += [0.0] * NX

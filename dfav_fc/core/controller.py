@@ -1,0 +1,215 @@
+"""Algorithm 1 of the paper, and the comparators behind the same interface.
+
+Per control period: if the tracking error is inside the terminal region T_vartheta, apply
+the LQR law u = u_t - K (x - x_t) (Assumption 2); otherwise solve Problem 1 warm-started
+from the shifted previous solution. If the solver fails or misses its deadline, use the
+previous plan shifted by one step, then the LQR law; the output is always finite and
+inside the input bounds, and the mode says which path produced it.
+
+The three controllers of the paper's study differ only in the parameters they give the
+one compiled problem:
+
+* ``nominal``: physics only (d = 0, coef = 0);
+* ``cfc``: MPC-CFC, d = the disturbance observer's estimate, held over the horizon;
+* ``proposed``: physics + the learned discrepancy coefficients (adaptive SINDy).
+
+All three get the same offset-free target: the reference attitude and input are corrected
+so that the prediction model balances the reference acceleration at the first stage (a
+few Newton steps on (phi, theta, T, u_s2)). Without it the input weight would pull every
+controller off a reference the model cannot hold with the flat-output feed-forward (for
+instance level flight, which needs nose-down pitch against drag).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from dfav_fc.core.actuators import input_bounds
+from dfav_fc.core.dob import DisturbanceObserver, DobConfig
+from dfav_fc.core.model import NU, NX
+from dfav_fc.core.mpc import DYN_ROWS, Discrepancy, MpcConfig, ProblemOne, ReferenceWindow
+from dfav_fc.core.params import ActuatorLimits, VehicleParams
+from dfav_fc.core.trim import trim_hover
+
+KINDS = ("nominal", "cfc", "proposed")
+MODES = ("lqr", "mpc", "fallback_plan", "fallback_lqr", "fallback_hover")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    kind: str = "proposed"
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+    terminal_radius: float = 0.04      # vartheta of T_vartheta = {||e|| <= vartheta}
+    use_terminal_lqr: bool = True
+    deadline_s: float | None = None    # wall-clock budget per solve; None = no deadline
+    dob: DobConfig = field(default_factory=DobConfig)
+    offset_free_target: bool = True
+    target_newton_iter: int = 4
+    max_target_tilt_change_rad: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"controller kind must be one of {KINDS}, got {self.kind!r}")
+        if self.deadline_s is not None and not (math.isfinite(self.deadline_s)
+                                                and self.deadline_s > 0):
+            raise ValueError(f"deadline must be > 0 s or None, got {self.deadline_s}")
+        if not self.terminal_radius >= 0:
+            raise ValueError("terminal radius must be >= 0")
+
+
+@dataclass(frozen=True)
+class ControlAction:
+    u: np.ndarray              # (T, u11, u12, u13), finite, inside the input box
+    mode: str
+    reason: str                # why a fallback was used ('' otherwise)
+    solve_time_s: float        # time of the MPC solve (0 when not solved)
+    compute_time_s: float      # time of the whole control action
+    iterations: int
+    cost: float
+    slack_max: float
+    error_norm: float          # ||x - x_target|| at this step
+    x_target: np.ndarray
+    u_target: np.ndarray
+    x_plan: np.ndarray | None = None
+
+
+class Controller:
+    """Algorithm 1 around one ``ProblemOne``; the same object runs in tests and the daemon."""
+
+    def __init__(self, config: ControllerConfig, params: VehicleParams,
+                 limits: ActuatorLimits | None = None,
+                 discrepancy: Discrepancy | None = None,
+                 problem: ProblemOne | None = None) -> None:
+        self.config = config
+        self.params = params
+        self.limits = limits or ActuatorLimits()
+        self.problem = problem or ProblemOne(config.mpc, params, self.limits, discrepancy)
+        self.n_coef = self.problem.n_coef
+        self.coef = np.zeros(self.n_coef)
+        self.model_version = 0
+        self.dob = DisturbanceObserver(params, config.dob) if config.kind == "cfc" else None
+        self._u_lo, self._u_hi = input_bounds(params, self.limits)
+        self._hover = trim_hover(params, self.limits)
+        self.K = self.problem.lqr_gain
+        self._plan_u: np.ndarray | None = None
+        self._plan_index = 0
+        self._u_prev = self._hover.u.copy()
+        self.counters = {m: 0 for m in MODES}
+        self._target_fns = self._build_target_functions()
+
+    # ---------------------------------------------------------------- model updates
+    def set_coefficients(self, coef: np.ndarray, version: int | None = None) -> None:
+        """Take a learned model: only parameter values change, nothing is rebuilt."""
+        coef = np.asarray(coef, dtype=float).ravel()
+        if coef.shape != (self.n_coef,):
+            raise ValueError(f"coefficients must have {self.n_coef} values, got {coef.size}")
+        if not np.all(np.isfinite(coef)):
+            raise ValueError("coefficients contain NaN or Inf")
+        self.coef = coef.copy()
+        self.model_version = self.model_version + 1 if version is None else int(version)
+
+    @property
+    def disturbance_estimate(self) -> np.ndarray:
+        return self.dob.estimate if self.dob is not None else np.zeros(6)
+
+    def observe(self, x: np.ndarray, u_applied_prev: np.ndarray, dt_s: float) -> None:
+        """Feed the state measured now and the input applied over the last period."""
+        if self.dob is not None:
+            self.dob.update(x, u_applied_prev, dt_s)
+
+    # ---------------------------------------------------------------- target
+    def _build_target_functions(self) -> ca.Function:
+        x = ca.SX.sym("x", NX)
+        u = ca.SX.sym("u", NU)
+        d = ca.SX.sym("d", 6)
+        coef = ca.SX.sym("coef", self.n_coef)
+        r = self.problem.fpred(x, u, d, coef)[list(DYN_ROWS)]
+        jac = ca.jacobian(r, ca.vertcat(x, u))
+        cols = [6, 7, NX, NX + 1, NX + 2, NX + 3]  # phi, theta and the four inputs
+        return ca.Function("target", [x, u, d, coef], [r, jac[:, cols]])
+
+    def _target(self, ref: ReferenceWindow, d: np.ndarray, coef: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Offset-free target: correct (phi, theta, u) of the whole window by one offset."""
+        xr, ur = ref.x_ref, ref.u_ref
+        if not self.config.offset_free_target:
+            return xr, ur
+        dt = self.config.mpc.dt_s
+        acc_ref = np.concatenate([(xr[1, 3:6] - xr[0, 3:6]) / dt, np.zeros(3)])
+        x_t, u_t = xr[0].copy(), ur[0].copy()
+        for _ in range(self.config.target_newton_iter):
+            r, j = (np.asarray(v) for v in self._target_fns(x_t, u_t, d, coef))
+            res = r.ravel() - acc_ref
+            if np.max(np.abs(res)) < 1e-9:
+                break
+            step = np.linalg.lstsq(j, -res, rcond=None)[0]
+            if not np.all(np.isfinite(step)):
+                return xr, ur
+            x_t[6:8] += step[:2]
+            u_t += step[2:]
+        dx = x_t[6:8] - xr[0, 6:8]
+        du = u_t - ur[0]
+        if (not np.all(np.isfinite(dx))
+                or np.max(np.abs(dx)) > self.config.max_target_tilt_change_rad):
+            return xr, ur
+        xr2 = xr.copy()
+        xr2[:, 6:8] += dx
+        ur2 = np.clip(ur + du, self._u_lo, self._u_hi)
+        return xr2, ur2
+
+    # ---------------------------------------------------------------- Algorithm 1
+    def step(self, x: np.ndarray, ref: ReferenceWindow) -> ControlAction:
+        t0 = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        if x.shape != (NX,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"state must be 12 finite values, got {x}")
+        n = self.problem.n
+        if ref.x_ref.shape != (n + 1, NX) or ref.u_ref.shape != (n, NU):
+            raise ValueError(f"reference window must be ({n + 1},12)/({n},4), got "
+                             f"{ref.x_ref.shape}/{ref.u_ref.shape}")
+        if not (np.all(np.isfinite(ref.x_ref)) and np.all(np.isfinite(ref.u_ref))):
+            raise ValueError("reference contains NaN or Inf")
+        xr = ref.x_ref.copy()
+        xr[:, 8] += 2 * np.pi * np.round((x[8] - xr[0, 8]) / (2 * np.pi))  # yaw near x
+        d = self.disturbance_estimate if self.config.kind == "cfc" else np.zeros(6)
+        coef = self.coef if self.config.kind == "proposed" else np.zeros(self.n_coef)
+        xr, ur = self._target(ReferenceWindow(xr, ref.u_ref), d, coef)
+        e = x - xr[0]
+        enorm = float(np.linalg.norm(e))
+        lqr_u = ur[0] - self.K @ e
+        mode, reason, u = "", "", None
+        solve_t, iters, cost, slack, plan = 0.0, 0, float("nan"), 0.0, None
+        if self.config.use_terminal_lqr and enorm <= self.config.terminal_radius:
+            mode, u = "lqr", lqr_u
+            self._plan_u = None
+        else:
+            res = self.problem.solve(x, xr, ur, d, coef)
+            solve_t, iters, cost, slack = (res.solve_time_s, res.iterations, res.cost,
+                                           res.slack_max)
+            dl = self.config.deadline_s
+            late = dl is not None and res.solve_time_s > dl
+            if res.success and not late and np.all(np.isfinite(res.u_plan[0])):
+                mode, u, plan = "mpc", res.u_plan[0], res.x_plan
+                self._plan_u, self._plan_index = res.u_plan.copy(), 0
+            else:
+                reason = "deadline" if (res.success and late) else f"solver:{res.status}"
+                if self._plan_u is not None and self._plan_index + 1 < len(self._plan_u):
+                    self._plan_index += 1
+                    mode, u = "fallback_plan", self._plan_u[self._plan_index]
+                else:
+                    mode, u = "fallback_lqr", lqr_u
+                    self._plan_u = None
+        u = np.clip(u, self._u_lo, self._u_hi)
+        if not np.all(np.isfinite(u)):
+            mode, reason, u = "fallback_hover", reason or "non-finite action", self._hover.u
+        self.counters[mode] += 1
+        return ControlAction(u.copy(), mode, reason, solve_t, time.perf_counter() - t0, iters,
+                             cost, slack, enorm, xr[0], ur[0], plan)
+
+    def hover_input(self) -> np.ndarray:
+        return self._hover.u.copy()

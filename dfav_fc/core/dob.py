@@ -1,0 +1,65 @@
+"""Nonlinear disturbance observer of MPC-CFC (the paper's comparator, refs. [16, 17]).
+
+d_hat = z + L x2,  z_dot = -L z - L (L x2 + f(x) + g(x) u), on x2 = (V_ned, omega_B):
+for a constant lumped disturbance d on those rows, d_hat -> d with time constant 1/L. The
+estimate is held constant over the MPC horizon (which is why it cannot follow disturbances
+faster than the observer, the paper's argument).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dfav_fc.core.model import xdot
+from dfav_fc.core.params import VehicleParams
+
+_DYN = [3, 4, 5, 9, 10, 11]
+
+
+@dataclass(frozen=True)
+class DobConfig:
+    gain_1_s: float = 8.0        # L; discrete stability needs L * dt < 2
+    limit: float = 20.0          # |d_hat| clamp (m/s^2, rad/s^2): a bad sample cannot explode
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.gain_1_s) and self.gain_1_s > 0):
+            raise ValueError(f"DOB gain must be finite and > 0, got {self.gain_1_s}")
+
+
+class DisturbanceObserver:
+    def __init__(self, params: VehicleParams, config: DobConfig | None = None) -> None:
+        self.params = params
+        self.config = config or DobConfig()
+        self.z = np.zeros(6)
+        self._initialised = False
+
+    @property
+    def estimate(self) -> np.ndarray:
+        return self._d.copy() if self._initialised else np.zeros(6)
+
+    def update(self, x: np.ndarray, u_prev: np.ndarray, dt_s: float) -> np.ndarray:
+        """Advance over the last period (previous state, input applied since), then estimate.
+
+        z_k = z_{k-1} + dt (-L z_{k-1} - L (L x2_{k-1} + f(x_{k-1}, u_{k-1}))),
+        d_hat_k = z_k + L x2_k.
+        """
+        lg = self.config.gain_1_s
+        if not 0 < lg * dt_s < 2:
+            raise ValueError(f"DOB unstable: L*dt = {lg * dt_s:.3f} (needs < 2)")
+        x = np.asarray(x, float)
+        if not self._initialised:
+            self.z = -lg * x[_DYN]  # d_hat = 0 at start
+            self._initialised = True
+        else:
+            xp = self._x_prev
+            f = xdot(xp, u_prev, self.params)[_DYN]
+            self.z = self.z + dt_s * (-lg * self.z - lg * (lg * xp[_DYN] + f))
+        self._x_prev = x.copy()
+        self._d = np.clip(self.z + lg * x[_DYN], -self.config.limit, self.config.limit)
+        return self._d.copy()
+
+    def reset(self) -> None:
+        self.z = np.zeros(6)
+        self._initialised = False

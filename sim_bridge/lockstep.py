@@ -1,0 +1,111 @@
+"""In-process lockstep closed loop: control loop + true plant + simulated clock, no sockets.
+
+This is the harness of the tests, the benchmarks and the evaluation. Each period the loop
+sees the plant state (optionally with sensor noise), returns actuator commands, and the
+plant integrates them over the period at its own 500 Hz step. A ``step_hook`` sees every
+measurement (the learner's feed) and may apply model updates before the next period.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dfav_fc.core.controller import Controller, ControllerConfig
+from dfav_fc.core.mpc import Discrepancy
+from dfav_fc.core.params import ActuatorLimits, VehicleParams
+from dfav_fc.core.setpoints import ReferenceSource
+from dfav_fc.core.trim import trim_hover
+from dfav_fc.loop import ControlLoop, LoopOutput
+from sim_bridge.plant import ActuatorCommand, Plant, PlantConfig
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the vehicle's sensors report at one control instant (ideal unless noised)."""
+
+    t_s: float
+    x: np.ndarray
+    u_applied: np.ndarray
+    specific_force_frd_m_s2: np.ndarray
+    gyro_frd_rad_s: np.ndarray
+
+
+@dataclass
+class FlightLog:
+    t_s: list = field(default_factory=list)
+    x: list = field(default_factory=list)
+    x_ref: list = field(default_factory=list)
+    u_cmd: list = field(default_factory=list)
+    u_applied: list = field(default_factory=list)
+    mode: list = field(default_factory=list)
+    solve_ms: list = field(default_factory=list)
+    compute_ms: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    wind_frd_m_s: list = field(default_factory=list)
+    model_version: list = field(default_factory=list)
+    events: list = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.__dict__.items() if k != "events"}
+
+    def position_mae_m(self, after_s: float = 0.0) -> np.ndarray:
+        """Eq. 67 per axis (north, east, down) for t >= after_s."""
+        t = np.asarray(self.t_s)
+        m = t >= after_s
+        err = np.asarray(self.x)[m, 0:3] - np.asarray(self.x_ref)[m, 0:3]
+        return np.mean(np.abs(err), axis=0)
+
+
+def make_loop(kind: str, reference: ReferenceSource, nominal: VehicleParams | None = None,
+              limits: ActuatorLimits | None = None, config: ControllerConfig | None = None,
+              discrepancy: Discrepancy | None = None, period_s: float = 0.05) -> ControlLoop:
+    nominal = nominal or VehicleParams()
+    limits = limits or ActuatorLimits()
+    cfg = config or ControllerConfig(kind=kind)
+    if cfg.kind != kind:
+        cfg = ControllerConfig(**{**cfg.__dict__, "kind": kind})
+    ctrl = Controller(cfg, nominal, limits, discrepancy)
+    return ControlLoop(ctrl, reference, nominal, limits, period_s)
+
+
+def run_lockstep(loop: ControlLoop, plant_config: PlantConfig, duration_s: float,
+                 x0: np.ndarray | None = None,
+                 step_hook: Callable[[Measurement, LoopOutput], None] | None = None,
+                 progress: Callable[[float], None] | None = None) -> FlightLog:
+    """Fly ``duration_s`` of simulated time; the vehicle starts on the reference at rest
+    actuators at the nominal hover trim unless ``x0`` is given."""
+    plant = Plant(plant_config)
+    nominal = loop.params
+    hover = trim_hover(nominal, loop.limits)
+    if x0 is None:
+        x0 = loop.reference.window(0.0, 1, loop.period_s).x_ref[0].copy()
+    plant.reset(np.asarray(x0, float), hover.omega_r_rad_s, hover.delta_rad)
+    log = FlightLog()
+    n_steps = int(round(duration_s / loop.period_s))
+    u_applied = plant.inputs()
+    for k in range(n_steps):
+        t = k * loop.period_s
+        x = plant.x.copy()
+        meas = Measurement(t, x, u_applied, plant.specific_force_frd_m_s2(), x[9:12].copy())
+        out = loop.step(t, x)
+        if step_hook is not None:
+            step_hook(meas, out)
+        log.t_s.append(t)
+        log.x.append(x)
+        log.x_ref.append(out.x_ref)
+        log.u_cmd.append(out.action.u)
+        log.u_applied.append(out.u_achieved)
+        log.mode.append(out.action.mode)
+        log.solve_ms.append(out.action.solve_time_s * 1e3)
+        log.compute_ms.append(out.action.compute_time_s * 1e3)
+        log.iterations.append(out.action.iterations)
+        log.wind_frd_m_s.append(plant.wind_frd_m_s)
+        log.model_version.append(loop.controller.model_version)
+        plant.step(ActuatorCommand(out.omega_r_rad_s, tuple(out.delta_rad)), loop.period_s)
+        u_applied = plant.inputs()
+        if progress is not None:
+            progress((k + 1) / n_steps)
+    return log
