@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dfav_fc.core.controller import Controller, ControllerConfig
+from dfav_fc.core.learned import LibraryDiscrepancy
+from dfav_fc.core.library import default_library
 from dfav_fc.core.mpc import Discrepancy
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.setpoints import ReferenceSource
@@ -64,6 +66,9 @@ def make_loop(kind: str, reference: ReferenceSource, nominal: VehicleParams | No
               discrepancy: Discrepancy | None = None, period_s: float = 0.05) -> ControlLoop:
     nominal = nominal or VehicleParams()
     limits = limits or ActuatorLimits()
+    # One problem for all three controllers: the library's coefficients are parameters
+    # (zero for nominal MPC and MPC-CFC), so they share one compiled artefact.
+    discrepancy = discrepancy or LibraryDiscrepancy(default_library(nominal))
     cfg = config or ControllerConfig(kind=kind)
     if cfg.kind != kind:
         cfg = ControllerConfig(**{**cfg.__dict__, "kind": kind})

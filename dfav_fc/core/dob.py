@@ -42,8 +42,9 @@ class DisturbanceObserver:
     def update(self, x: np.ndarray, u_prev: np.ndarray, dt_s: float) -> np.ndarray:
         """Advance over the last period (previous state, input applied since), then estimate.
 
-        z_k = z_{k-1} + dt (-L z_{k-1} - L (L x2_{k-1} + f(x_{k-1}, u_{k-1}))),
-        d_hat_k = z_k + L x2_k.
+        z_k = z_{k-1} + dt (-L z_{k-1} - L (L x2_{k-1} + f_bar)),  d_hat_k = z_k + L x2_k,
+        with f_bar the trapezoidal mean of f(x_{k-1}, u) and f(x_k, u): the forward-Euler
+        f(x_{k-1}) alone biases the estimate by dt/2 * df/dt on a manoeuvring vehicle.
         """
         lg = self.config.gain_1_s
         if not 0 < lg * dt_s < 2:
@@ -54,7 +55,7 @@ class DisturbanceObserver:
             self._initialised = True
         else:
             xp = self._x_prev
-            f = xdot(xp, u_prev, self.params)[_DYN]
+            f = 0.5 * (xdot(xp, u_prev, self.params) + xdot(x, u_prev, self.params))[_DYN]
             self.z = self.z + dt_s * (-lg * self.z - lg * (lg * xp[_DYN] + f))
         self._x_prev = x.copy()
         self._d = np.clip(self.z + lg * x[_DYN], -self.config.limit, self.config.limit)

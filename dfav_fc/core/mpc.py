@@ -29,7 +29,10 @@ x_{k+1} is written at stage k through x_{k+1} = F(x_k, u_k), so each stage owns 
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -49,6 +52,21 @@ NUE = NU + NS               # extended control per stage
 DYN_ROWS = (3, 4, 5, 9, 10, 11)
 _BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
 _MODULE_VERSION = "mpc-v5"
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence C-level writes to fd 1 (solver interfaces that print on set-up)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            os.dup2(saved, 1)
+            os.close(saved)
 
 
 class Discrepancy(Protocol):
@@ -89,6 +107,7 @@ class MpcConfig:
     solver: str = "sqp"                # 'sqp' | 'ipopt'
     sqp_iter: int = 1
     sqp_tol: float = 1e-6
+    qp_iter_max: int = 40
     ipopt_max_iter: int = 200
     ipopt_tol: float = 1e-8
     compile: bool = True
@@ -364,12 +383,15 @@ class ProblemOne:
         else:
             self._qp_data = qp_data
         self._h = h
-        self._qp = ca.conic("dfav_qp", "hpipm", {"h": h.sparsity(), "a": a_qp.sparsity()},
-                            {"inf": 1e4,  # HPIPM boxes every variable; 1e8 stalls its IPM
-                             "hpipm": {"iter_max": 40, "mode": "speed_abs", "res_g_max": 1e-6,
-                                       "res_b_max": 1e-8, "res_d_max": 1e-8, "res_m_max": 1e-8},
-                             "error_on_fail": False, "print_problem": False,
-                             "print_time": False, "verbose": False})
+        with _quiet_stdout():  # the HPIPM interface prints its detected structure
+            self._qp = ca.conic("dfav_qp", "hpipm", {"h": h.sparsity(), "a": a_qp.sparsity()},
+                {"inf": 1e4,  # HPIPM boxes every variable; 1e8 stalls its IPM
+                 "hpipm": {"iter_max": self.config.qp_iter_max, "mode": "speed_abs",
+                           "res_g_max": 1e-6, "res_b_max": 1e-8, "res_d_max": 1e-8,
+                           "res_m_max": 1e-8},
+                 "error_on_fail": False, "print_problem": False, "print_time": False,
+                 "verbose": False})
+            self._qp(h=h, a=ca.DM(a_qp.sparsity(), 0.0))  # first call prints too
 
     def _problem_key(self) -> str:
         c = self.config

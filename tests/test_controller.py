@@ -1,0 +1,183 @@
+"""Controller: Problem 1 + Algorithm 1 + comparators in the in-process lockstep loop."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dfav_fc.core.actuators import allocate, input_bounds
+from dfav_fc.core.controller import ControllerConfig
+from dfav_fc.core.dob import DisturbanceObserver, DobConfig
+from dfav_fc.core.model import rk4_step
+from dfav_fc.core.mpc import MpcConfig, ProblemOne
+from dfav_fc.core.params import ActuatorLimits, VehicleParams
+from dfav_fc.core.reference import make_trajectory
+from dfav_fc.core.setpoints import HoldReference, TrajectoryReference
+from dfav_fc.core.trim import trim_hover
+from sim_bridge.lockstep import make_loop, run_lockstep
+from sim_bridge.plant import PlantConfig
+from sim_bridge.scenario import plant_config
+
+P = VehicleParams()
+LIM = ActuatorLimits()
+HOLD = (0.0, 0.0, -50.0)
+
+
+def hover_flight(kind: str, plant_cfg: PlantConfig, duration_s: float = 6.0,
+                 offset=(0.3, -0.2, 0.2), config: ControllerConfig | None = None):
+    loop = make_loop(kind, HoldReference(HOLD, params=P), P, config=config)
+    x0 = np.zeros(12)
+    x0[0:3] = np.array(HOLD) + np.array(offset)
+    return loop, run_lockstep(loop, plant_cfg, duration_s, x0=x0)
+
+
+def final_error_m(log, last_s: float = 2.0) -> float:
+    a = log.arrays()
+    m = a["t_s"] >= a["t_s"][-1] - last_s
+    return float(np.max(np.linalg.norm(a["x"][m, :3] - a["x_ref"][m, :3], axis=1)))
+
+
+def test_hover_settles_and_holds_within_1_cm_on_the_nominal_plant():
+    _, log = hover_flight("nominal", PlantConfig())
+    assert "mpc" in log.mode  # the initial offset is outside the terminal region
+    assert final_error_m(log) < 0.01
+
+
+@pytest.mark.parametrize("name", ["helix", "takeoff_bank_turn"])
+def test_feasible_trajectories_tracked_within_5_cm(name):
+    traj = make_trajectory(name, "feasible")
+    loop = make_loop("nominal", TrajectoryReference(traj, P, offset_ned_m=(0, 0, -50)), P)
+    log = run_lockstep(loop, PlantConfig(), 10.0)
+    mae = log.position_mae_m(after_s=2.0)
+    print(f"{name}: position MAE after 2 s = {mae} m")
+    assert np.all(mae <= 0.05)
+
+
+def test_case1_cfc_hover_is_offset_free_and_nominal_offset_is_reported():
+    cfg = plant_config(1, seed=0)
+    _, log_cfc = hover_flight("cfc", cfg, 8.0)
+    _, log_nom = hover_flight("nominal", cfg, 8.0)
+    err_cfc, err_nom = final_error_m(log_cfc), final_error_m(log_nom)
+    print(f"case 1 hover offset: MPC-CFC {err_cfc * 100:.2f} cm, nominal MPC "
+          f"{err_nom * 100:.2f} cm")
+    assert err_cfc < 0.02
+    assert err_nom > err_cfc
+
+
+def test_learned_coefficients_change_prediction_without_rebuild():
+    loop = make_loop("proposed", HoldReference(HOLD, params=P), P)
+    ctrl = loop.controller
+    builds = ProblemOne.builds
+    x = trim_hover(P).x.copy()
+    x[3] = 2.0  # moving, so velocity-dependent features are active
+    u = np.tile(trim_hover(P).u, (5, 1))
+    before = ctrl.problem.predict(x, u, coef=ctrl.coef)
+    coef = np.zeros(ctrl.n_coef)
+    coef[0] = -0.8  # constant term of the first output (body-x acceleration)
+    ctrl.set_coefficients(coef, version=7)
+    after = ctrl.problem.predict(x, u, coef=ctrl.coef)
+    assert not np.allclose(before, after)
+    act = ctrl.step(x, loop.reference.window(0.0, ctrl.problem.n, 0.05))
+    assert act.mode in ("mpc", "lqr") and np.all(np.isfinite(act.u))
+    assert ProblemOne.builds == builds and ctrl.model_version == 7
+    with pytest.raises(ValueError):
+        ctrl.set_coefficients(np.full(ctrl.n_coef, np.nan))
+
+
+def _assert_actions_safe(log):
+    lo, hi = input_bounds(P, LIM)
+    u = np.asarray(log.u_cmd)
+    assert np.all(np.isfinite(u))
+    assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
+
+
+def test_forced_solver_failure_falls_back_and_keeps_flying():
+    cfg = ControllerConfig(kind="nominal", mpc=MpcConfig(qp_iter_max=1))
+    _, log = hover_flight("nominal", PlantConfig(), 4.0, config=cfg)
+    assert "fallback_lqr" in log.mode and "mpc" not in log.mode
+    _assert_actions_safe(log)
+    assert final_error_m(log, 1.0) < 0.5  # still flying near the hold point
+
+
+def test_forced_deadline_miss_uses_the_shifted_plan_then_lqr():
+    loop = make_loop("nominal", HoldReference(HOLD, params=P), P)
+    ctrl = loop.controller
+    x = trim_hover(P).x.copy()
+    x[0:3] = np.array(HOLD) + [0.5, 0.0, 0.3]
+    ref = loop.reference.window(0.0, ctrl.problem.n, 0.05)
+    first = ctrl.step(x, ref)
+    assert first.mode == "mpc"
+    plan_u = ctrl._plan_u.copy()
+    ctrl.config = dataclasses.replace(ctrl.config, deadline_s=1e-9)
+    modes = [ctrl.step(x, ref) for _ in range(ctrl.problem.n + 2)]
+    assert modes[0].mode == "fallback_plan" and modes[0].reason == "deadline"
+    lo, hi = input_bounds(P, LIM)
+    assert np.allclose(modes[0].u, np.clip(plan_u[1], lo, hi))  # the plan, shifted by one
+    assert np.allclose(modes[1].u, np.clip(plan_u[2], lo, hi))
+    assert modes[-1].mode == "fallback_lqr"
+    for a in modes:
+        assert np.all(np.isfinite(a.u))
+    _, log = hover_flight("nominal", PlantConfig(), 3.0, config=ControllerConfig(
+        kind="nominal", deadline_s=1e-9))
+    _assert_actions_safe(log)
+    assert set(log.mode) <= {"fallback_lqr", "fallback_plan", "lqr"}
+
+
+_CTRL_CACHE: dict = {}
+
+
+def _shared_loop():
+    if "loop" not in _CTRL_CACHE:
+        _CTRL_CACHE["loop"] = make_loop("proposed", HoldReference(HOLD, params=P), P)
+    return _CTRL_CACHE["loop"]
+
+
+@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(pos=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+       vel=st.lists(st.floats(-4, 4), min_size=3, max_size=3),
+       eul=st.lists(st.floats(-0.7, 0.7), min_size=3, max_size=3),
+       rates=st.lists(st.floats(-2.5, 2.5), min_size=3, max_size=3),
+       t=st.floats(0, 20), use_traj=st.booleans())
+def test_property_action_finite_and_within_bounds(pos, vel, eul, rates, t, use_traj):
+    loop = _shared_loop()
+    ctrl = loop.controller
+    if use_traj:
+        ref_src = TrajectoryReference(make_trajectory("helix", "feasible"), P,
+                                      offset_ned_m=HOLD)
+    else:
+        ref_src = HoldReference(HOLD, params=P)
+    ref = ref_src.window(t, ctrl.problem.n, 0.05)
+    x = np.concatenate([ref.x_ref[0, :3] + pos, vel, eul, rates])
+    act = ctrl.step(x, ref)
+    lo, hi = input_bounds(P, LIM)
+    assert np.all(np.isfinite(act.u))
+    assert np.all(act.u >= lo - 1e-12) and np.all(act.u <= hi + 1e-12)
+    al = allocate(act.u, P, LIM)
+    assert 0 <= al.omega_r_rad_s <= LIM.omega_r_max_rad_s
+    assert np.all(np.abs(al.delta_rad) <= LIM.delta_max_rad + 1e-12)
+
+
+def test_dob_converges_to_a_constant_disturbance():
+    import casadi as ca
+
+    from dfav_fc.core.model import model_functions
+
+    d_true = np.array([0.4, -0.3, 0.8, 0.3, -0.2, 0.1])
+    dt = 0.05
+    obs = DisturbanceObserver(P, DobConfig(gain_1_s=8.0))
+    tr = trim_hover(P)
+    x = tr.x.copy()
+    x[2] = -50
+    f = model_functions().f
+    xs = ca.SX.sym("x", 12)
+    e = np.zeros((12, 6))
+    e[[3, 4, 5, 9, 10, 11], range(6)] = 1.0
+    fd = ca.Function("fd", [xs], [f(xs, tr.u, np.zeros(3), P.to_vector()) + e @ d_true])
+    step = ca.Function("s", [xs], [rk4_step(lambda a, *_: fd(a), xs, None, None, None, dt, 10)])
+    for _ in range(30):  # 1.5 s = 12 observer time constants, open loop
+        obs.update(x, tr.u, dt)
+        x = np.asarray(step(x)).ravel()
+    est = obs.update(x, tr.u, dt)
+    assert np.allclose(est, d_true, rtol=0.02, atol=0.02)
