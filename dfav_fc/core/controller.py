@@ -30,6 +30,7 @@ import casadi as ca
 import numpy as np
 
 from dfav_fc.core.actuators import input_bounds
+from dfav_fc.core.codegen import compile_function
 from dfav_fc.core.dob import DisturbanceObserver, DobConfig
 from dfav_fc.core.model import NU, NX
 from dfav_fc.core.mpc import DYN_ROWS, Discrepancy, MpcConfig, ProblemOne, ReferenceWindow
@@ -101,6 +102,8 @@ class Controller:
         self._u_prev = self._hover.u.copy()
         self.counters = {m: 0 for m in MODES}
         self._target_fns = self._build_target_functions()
+        self._target_dx = np.zeros(2)
+        self._target_du = np.zeros(NU)
 
     # ---------------------------------------------------------------- model updates
     def set_coefficients(self, coef: np.ndarray, version: int | None = None) -> None:
@@ -131,7 +134,10 @@ class Controller:
         r = self.problem.fpred(x, u, d, coef)[list(DYN_ROWS)]
         jac = ca.jacobian(r, ca.vertcat(x, u))
         cols = [6, 7, NX, NX + 1, NX + 2, NX + 3]  # phi, theta and the four inputs
-        return ca.Function("target", [x, u, d, coef], [r, jac[:, cols]])
+        fn = ca.Function("dfav_target", [x, u, d, coef], [r, jac[:, cols]])
+        if not self.config.mpc.compile:
+            return fn
+        return compile_function(fn, "target|" + self.problem.problem_key()).function
 
     def _target(self, ref: ReferenceWindow, d: np.ndarray, coef: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -142,10 +148,13 @@ class Controller:
         dt = self.config.mpc.dt_s
         acc_ref = np.concatenate([(xr[1, 3:6] - xr[0, 3:6]) / dt, np.zeros(3)])
         x_t, u_t = xr[0].copy(), ur[0].copy()
+        # Start from the last offsets: they change slowly, so one Newton step usually does.
+        x_t[6:8] += self._target_dx
+        u_t += self._target_du
         for _ in range(self.config.target_newton_iter):
             r, j = (np.asarray(v) for v in self._target_fns(x_t, u_t, d, coef))
             res = r.ravel() - acc_ref
-            if np.max(np.abs(res)) < 1e-9:
+            if np.max(np.abs(res)) < 1e-7:
                 break
             step = np.linalg.lstsq(j, -res, rcond=None)[0]
             if not np.all(np.isfinite(step)):
@@ -157,6 +166,7 @@ class Controller:
         if (not np.all(np.isfinite(dx))
                 or np.max(np.abs(dx)) > self.config.max_target_tilt_change_rad):
             return xr, ur
+        self._target_dx, self._target_du = dx, du
         xr2 = xr.copy()
         xr2[:, 6:8] += dx
         ur2 = np.clip(ur + du, self._u_lo, self._u_hi)

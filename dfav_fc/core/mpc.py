@@ -22,8 +22,8 @@ Two solvers answer the same problem:
   on the exact NLP, as the reference.
 
 Constraints (34f) contraction and (34g) terminal set are softened with exact L1 penalties
-(one non-negative slack per stage, carried as an extra control), as are the state bounds
-(34e); input bounds (34d) and the vane-allocation polytope are hard. Every constraint on
+(one non-negative slack per stage, carried as an extra control, shared with the state
+bounds (34e)); input bounds (34d) and the vane-allocation polytope are hard. Every constraint on
 x_{k+1} is written at stage k through x_{k+1} = F(x_k, u_k), so each stage owns its slacks.
 """
 
@@ -47,11 +47,11 @@ from dfav_fc.core.model import NU, NX, model_functions, rk4_step
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.trim import trim_hover
 
-NS = 2                      # slacks per stage: state bounds, contraction/terminal
+NS = 1                      # one slack per stage, shared by state bounds and contraction
 NUE = NU + NS               # extended control per stage
 DYN_ROWS = (3, 4, 5, 9, 10, 11)
 _BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
-_MODULE_VERSION = "mpc-v5"
+_MODULE_VERSION = "mpc-v6"
 
 
 @contextlib.contextmanager
@@ -190,6 +190,7 @@ class ProblemOne:
         self.build_time_s = time.perf_counter() - t0
         ProblemOne.builds += 1
         self._warm = _Warm()
+        self.last_timing: dict[str, float] = {}
 
     # ------------------------------------------------------------------ model
     def _stage_function(self) -> ca.Function:
@@ -282,7 +283,6 @@ class ProblemOne:
             g[ix] = -2 * dt * self._q @ xref[:, k]
             g[iu.start:iu.start + NU] = -2 * dt * self._p @ uref[:, k]
             g[iu.start + NU] = self.config.rho_bounds
-            g[iu.start + NU + 1] = self.config.rho_soft
         ixn = self._ix(self.n)
         h[ixn, ixn] = 2 * self.terminal_weight
         g[ixn] = -2 * self.terminal_weight @ xref[:, self.n]
@@ -299,7 +299,10 @@ class ProblemOne:
                     xbar_next: ca.SX | None) -> tuple[ca.SX, list, list]:
         """Rows of stage k: allocation on u_k, soft bounds and contraction on x_{k+1}."""
         dmax = self.limits.delta_max_rad
-        s_b, s_c = ue[NU], ue[NU + 1]
+        # One slack s >= 0 per stage (penalty rho_bounds s) for both kinds of softened rows;
+        # the contraction row uses kappa s, so violating it alone costs rho_soft per m^2.
+        s_b = ue[NU]
+        s_c = self.config.rho_bounds / self.config.rho_soft * s_b
         sel = ca.vertcat(*[xn[i] for i in _BOUNDED])
         bnd = np.array([self.config.angle_max_rad] * 2 + [self.config.rate_max_rad_s] * 3)
         e = xn - xr_next
@@ -377,7 +380,7 @@ class ProblemOne:
                                                 ("wbar", "x0", "xref", "uref", "d", "coef")],
                               outs)
         if self.config.compile:
-            comp = compile_function(qp_data, self._problem_key())
+            comp = compile_function(qp_data, self.problem_key())
             self._qp_data, self.compiled, self.cache_hit = (comp.function, comp.compiled,
                                                              comp.cache_hit)
         else:
@@ -387,13 +390,13 @@ class ProblemOne:
             self._qp = ca.conic("dfav_qp", "hpipm", {"h": h.sparsity(), "a": a_qp.sparsity()},
                 {"inf": 1e4,  # HPIPM boxes every variable; 1e8 stalls its IPM
                  "hpipm": {"iter_max": self.config.qp_iter_max, "mode": "speed_abs",
-                           "res_g_max": 1e-6, "res_b_max": 1e-8, "res_d_max": 1e-8,
-                           "res_m_max": 1e-8},
+                           "res_g_max": 1e-4, "res_b_max": 1e-5, "res_d_max": 1e-5,
+                           "res_m_max": 1e-5},
                  "error_on_fail": False, "print_problem": False, "print_time": False,
                  "verbose": False})
             self._qp(h=h, a=ca.DM(a_qp.sparsity(), 0.0))  # first call prints too
 
-    def _problem_key(self) -> str:
+    def problem_key(self) -> str:
         c = self.config
         return "|".join(map(str, (
             _MODULE_VERSION, c.horizon, c.dt_s, c.rk4_substeps, c.q_diag, c.p_diag,
@@ -487,9 +490,15 @@ class ProblemOne:
         xr, ur = xref.T, uref.T
         status, success, it = "", False, 0
         cost = float("nan")
+        t_data = t_qp = 0.0
         for it in range(1, self.config.sqp_iter + 1):
+            t0 = time.perf_counter()
             a, lba, uba, g, lbx, ubx = self._qp_data(w, x0, xr, ur, d, coef)
+            t1 = time.perf_counter()
             sol = self._qp(h=self._h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+            t_data += t1 - t0
+            t_qp += time.perf_counter() - t1
+            self.last_timing = {"linearise_s": t_data, "qp_s": t_qp}
             st = self._qp.stats()
             success = bool(st.get("success", False))
             status = str(st.get("return_status", ""))

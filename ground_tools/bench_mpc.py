@@ -1,0 +1,124 @@
+"""``dfav-fc bench mpc``: the default solver and the paper's IPOPT configuration, side by side.
+
+Both fly the same fixed scenario (Case 2 wind on the feasible helix, seed 0, MPC-CFC) on the
+identical Problem 1, in one run. Every control action is an MPC solve here (the terminal
+LQR shortcut of Algorithm 1 is off), so the figures are solver figures, not LQR figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from dfav_fc.core.controller import ControllerConfig
+from dfav_fc.core.mpc import MpcConfig
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.reference import make_trajectory
+from dfav_fc.core.setpoints import TrajectoryReference
+from sim_bridge.lockstep import make_loop, run_lockstep
+from sim_bridge.scenario import plant_config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--horizon", type=int, default=20, help="prediction steps N")
+    p.add_argument("--duration", type=float, default=6.0, help="simulated seconds per solver")
+    p.add_argument("--case", type=int, default=2, choices=[0, 1, 2, 3])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sqp-iter", type=int, default=1, help="SQP iterations per step (1 = RTI)")
+    p.add_argument("--no-reference", action="store_true", help="skip the IPOPT reference")
+
+
+def _fly(solver: str, args: argparse.Namespace) -> dict:
+    params = VehicleParams()
+    mpc = MpcConfig(horizon=args.horizon, solver=solver, sqp_iter=args.sqp_iter)
+    cfg = ControllerConfig(kind="cfc", mpc=mpc, use_terminal_lqr=False)
+    ref = TrajectoryReference(make_trajectory("helix", "feasible"), params,
+                              offset_ned_m=(0.0, 0.0, -50.0))
+    t0 = time.perf_counter()
+    loop = make_loop("cfc", ref, params, config=cfg)
+    setup_s = time.perf_counter() - t0
+    prob = loop.controller.problem
+    parts: list[tuple[float, float]] = []
+
+    def hook(_m, _o) -> None:
+        lt = prob.last_timing
+        parts.append((lt.get("linearise_s", 0.0), lt.get("qp_s", 0.0)))
+
+    def progress(frac: float) -> None:
+        if not args.json and sys.stderr.isatty():
+            print(f"\r  {solver}: {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
+
+    log = run_lockstep(loop, plant_config(args.case, seed=args.seed), args.duration,
+                       step_hook=hook if solver == "sqp" else None, progress=progress)
+    if not args.json and sys.stderr.isatty():
+        print(file=sys.stderr)
+    a = log.arrays()
+    act = a["compute_ms"]
+    solve = a["solve_ms"]
+    out = {
+        "solver": "sqp-rti+hpipm" if solver == "sqp" else "ipopt",
+        "horizon": args.horizon,
+        "sqp_iter": args.sqp_iter if solver == "sqp" else None,
+        "actions": int(act.size),
+        "median_ms": float(np.median(act)),
+        "p99_ms": float(np.percentile(act, 99)),
+        "max_ms": float(np.max(act)),
+        "mean_ms": float(np.mean(act)),
+        "solve_median_ms": float(np.median(solve)),
+        "iterations_median": float(np.median(a["iterations"])),
+        "setup_s": setup_s,
+        "compiled": bool(prob.compiled),
+        "cache_hit": bool(prob.cache_hit),
+        "mae_m": float(np.mean(log.position_mae_m(after_s=1.0))),
+        "mae_per_axis_m": [float(v) for v in log.position_mae_m(after_s=1.0)],
+        "modes": {m: int(np.sum(a["mode"] == m)) for m in sorted(set(a["mode"]))},
+    }
+    if parts:
+        pa = np.asarray(parts) * 1e3
+        out["breakdown_median_ms"] = {
+            "linearise": float(np.median(pa[:, 0])), "qp_hpipm": float(np.median(pa[:, 1])),
+            "target_glue_other": float(np.median(act - pa[:, 0] - pa[:, 1]))}
+    return out
+
+
+def run(args: argparse.Namespace) -> dict:
+    result = {"scenario": f"case {args.case}, helix feasible, seed {args.seed}, MPC-CFC, "
+                          f"{args.duration} s, terminal LQR off",
+              "default": _fly("sqp", args)}
+    if not args.no_reference:
+        result["reference"] = _fly("ipopt", args)
+        result["speedup_median"] = result["reference"]["median_ms"] / result["default"][
+            "median_ms"]
+    result["paper_mean_ms"] = 18.62
+    return result
+
+
+def _print_table(r: dict) -> None:
+    print(f"scenario: {r['scenario']}")
+    cols = ["solver", "horizon", "median_ms", "p99_ms", "max_ms", "mean_ms",
+            "iterations_median", "setup_s", "mae_m"]
+    rows = [r["default"]] + ([r["reference"]] if "reference" in r else [])
+    print("  ".join(f"{c:>17s}" for c in cols))
+    for row in rows:
+        print("  ".join(f"{row[c]:>17.4g}" if isinstance(row[c], float) else f"{row[c]!s:>17s}"
+                        for c in cols))
+    if "breakdown_median_ms" in r["default"]:
+        print("default breakdown (median ms):", {k: round(v, 3) for k, v in
+                                                 r["default"]["breakdown_median_ms"].items()})
+    if "speedup_median" in r:
+        print(f"speedup (reference median / default median): {r['speedup_median']:.1f}x; "
+              f"paper's IPOPT mean: {r['paper_mean_ms']} ms")
+
+
+def main(args: argparse.Namespace) -> int:
+    r = run(args)
+    if args.json:
+        print(json.dumps(r, indent=2))
+    else:
+        _print_table(r)
+    return 0
