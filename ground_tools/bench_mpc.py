@@ -58,6 +58,7 @@ def _fly(solver: str, args: argparse.Namespace) -> dict:
     if not args.json and sys.stderr.isatty():
         print(file=sys.stderr)
     a = log.arrays()
+    settle = min(1.0, args.duration / 2)  # MAE after the initial transient
     act = a["compute_ms"]
     solve = a["solve_ms"]
     out = {
@@ -74,8 +75,9 @@ def _fly(solver: str, args: argparse.Namespace) -> dict:
         "setup_s": setup_s,
         "compiled": bool(prob.compiled),
         "cache_hit": bool(prob.cache_hit),
-        "mae_m": float(np.mean(log.position_mae_m(after_s=1.0))),
-        "mae_per_axis_m": [float(v) for v in log.position_mae_m(after_s=1.0)],
+        "mae_m": float(np.mean(log.position_mae_m(after_s=settle))),
+        "mae_per_axis_m": [float(v) for v in log.position_mae_m(after_s=settle)],
+        "mae_after_s": settle,
         "modes": {m: int(np.sum(a["mode"] == m)) for m in sorted(set(a["mode"]))},
     }
     if parts:
