@@ -1,0 +1,253 @@
+"""Update gate and versioned, crash-safe model registry.
+
+``gate`` decides whether a candidate model may replace the current one: every coefficient
+finite and bounded, and a strictly lower prediction error on held-out recent data.
+
+``ModelRegistry`` keeps every accepted model as one JSON file per version plus a ``latest``
+pointer. Each file is written atomically (temporary file in the same directory, flush,
+``os.fsync``, ``os.replace``, fsync of the directory), so a crash at any instant leaves
+either the old or the new complete file, never a torn one. Each record carries a sha256
+of its canonical coefficient payload, verified on load; a file that fails to parse or to
+verify (disk corruption, a hand edit, a non-atomic writer) is renamed to ``*.corrupt`` and
+skipped, and loading falls back to the newest intact version. Version ids are monotonic
+across restarts (quarantined ids are never reused). Times are passed in by the caller
+(``t_us``): the core reads no clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dfav_fc.core.sindy import SparseModel
+
+FORMAT = "dfav-sparse-model/1"
+LATEST = "latest.json"
+_VERSION_RE = re.compile(r"^model_v(\d{6,})\.json")
+
+
+# --------------------------------------------------------------------------- gate
+
+
+def holdout_rmse(model: SparseModel, theta: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Per-output RMSE of the model's prediction on a window."""
+    resid = np.asarray(y, dtype=float) - model.predict(theta)
+    return np.sqrt(np.mean(resid**2, axis=0))
+
+
+def _normalised_rmse(rmse: np.ndarray, scale: np.ndarray) -> float:
+    """One number across outputs in different units: RMS of RMSE_i / noise_i."""
+    return float(np.sqrt(np.mean((rmse / scale) ** 2)))
+
+
+def gate(candidate: SparseModel, current: SparseModel | None, Theta_holdout: np.ndarray,
+         Y_holdout: np.ndarray, max_abs_coef: float) -> tuple[bool, str, dict[str, Any]]:
+    """Accept ``candidate`` only if finite, |coef| <= max_abs_coef and better on holdout.
+
+    "Better" is a strictly lower holdout RMSE, each output normalised by the current
+    model's baseline noise (so m/s^2 and rad/s^2 outputs are comparable). Without a current
+    model (the first baseline) the error test is skipped. Returns (accepted, reason, metrics).
+    """
+    theta = np.asarray(Theta_holdout, dtype=float)
+    y = np.asarray(Y_holdout, dtype=float)
+    metrics: dict[str, Any] = {"n_holdout": int(theta.shape[0]) if theta.ndim == 2 else 0}
+    coef = candidate.coef
+    if not np.all(np.isfinite(coef)):
+        return False, "non-finite coefficients", metrics
+    max_coef = float(np.max(np.abs(coef))) if coef.size else 0.0
+    metrics["max_abs_coef"] = max_coef
+    if max_coef > max_abs_coef:
+        return False, f"coefficient {max_coef:.3g} exceeds bound {max_abs_coef:.3g}", metrics
+    if theta.ndim != 2 or theta.shape[0] == 0 or y.shape != (theta.shape[0], coef.shape[1]):
+        return False, "empty or malformed holdout window", metrics
+    if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(y))):
+        return False, "non-finite holdout data", metrics
+    rmse_new = holdout_rmse(candidate, theta, y)
+    if not np.all(np.isfinite(rmse_new)):
+        return False, "non-finite holdout prediction", metrics
+    ref = current if current is not None else candidate
+    scale = np.where(ref.noise_rms > 0, ref.noise_rms, 1.0)
+    metrics["rmse_candidate"] = rmse_new.tolist()
+    metrics["score_candidate"] = _normalised_rmse(rmse_new, scale)
+    if current is None:
+        return True, "accepted: first model", metrics
+    if current.feature_names != candidate.feature_names:
+        return False, "candidate and current use different libraries", metrics
+    rmse_cur = holdout_rmse(current, theta, y)
+    metrics["rmse_current"] = rmse_cur.tolist()
+    metrics["score_current"] = _normalised_rmse(rmse_cur, scale)
+    if not metrics["score_candidate"] < metrics["score_current"]:
+        return False, (f"holdout error not lower ({metrics['score_candidate']:.4g} >= "
+                       f"{metrics['score_current']:.4g})"), metrics
+    return True, "accepted: lower holdout error", metrics
+
+
+# --------------------------------------------------------------------------- registry
+
+
+def model_checksum(model: SparseModel) -> str:
+    """sha256 of the canonical JSON of the model payload (floats as repr: exact)."""
+    payload = json.dumps(model.to_dict(), sort_keys=True, separators=(",", ":"),
+                         allow_nan=False)
+    return hashlib.sha256(payload.encode("utf-8")).hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class ModelRecord:
+    """One accepted model version as stored."""
+
+    version: int
+    parent_version: int | None
+    created_t_us: int
+    model: SparseModel
+    metrics: dict[str, Any] = field(default_factory=dict)
+    checksum: str = ""
+
+
+class RegistryError(RuntimeError):
+    """A record that cannot be trusted (parse error, wrong format, checksum mismatch)."""
+
+
+def _fsync_dir(path: Path) -> None:
+    if os.name != "posix":
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` so that ``path`` is always either the old or the complete new file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _json_safe(obj: Any) -> Any:
+    """Metrics to plain JSON (numpy scalars/arrays to lists, non-finite floats to None)."""
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _json_safe(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+class ModelRegistry:
+    """Versioned, persisted store of accepted models in one directory."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.quarantined: list[str] = []
+
+    def _file(self, version: int) -> Path:
+        return self.path / f"model_v{version:06d}.json"
+
+    def _ids_on_disk(self, include_quarantined: bool) -> list[int]:
+        ids = []
+        for p in self.path.iterdir():
+            m = _VERSION_RE.match(p.name)
+            if m and (include_quarantined or p.name == m.group(0)):
+                ids.append(int(m.group(1)))
+        return sorted(set(ids))
+
+    def versions(self) -> list[int]:
+        """Ids of the version files present (not yet verified), ascending."""
+        return self._ids_on_disk(include_quarantined=False)
+
+    def next_version(self) -> int:
+        ids = self._ids_on_disk(include_quarantined=True)
+        return (ids[-1] + 1) if ids else 1
+
+    def store(self, model: SparseModel, parent_version: int | None, metrics: dict[str, Any],
+              t_us: int) -> ModelRecord:
+        """Persist ``model`` as the next version and point ``latest`` at it."""
+        if not np.all(np.isfinite(model.coef)):
+            raise ValueError("refusing to store a model with non-finite coefficients")
+        version = self.next_version()
+        checksum = model_checksum(model)
+        record = {"format": FORMAT, "version": version, "parent_version": parent_version,
+                  "created_t_us": int(t_us), "metrics": _json_safe(metrics),
+                  "checksum": checksum, "model": model.to_dict()}
+        atomic_write_text(self._file(version), json.dumps(record, allow_nan=False))
+        atomic_write_text(self.path / LATEST, json.dumps(
+            {"format": FORMAT, "version": version, "file": self._file(version).name,
+             "checksum": checksum}))
+        return ModelRecord(version, parent_version, int(t_us), model, dict(metrics), checksum)
+
+    def load(self, version: int) -> ModelRecord:
+        """Read and verify one version; raises RegistryError if it cannot be trusted."""
+        path = self._file(version)
+        try:
+            raw = json.loads(path.read_text(encoding="utf-8"))
+            if raw.get("format") != FORMAT or int(raw["version"]) != version:
+                raise RegistryError(f"{path.name}: wrong format or version")
+            model = SparseModel.from_dict(raw["model"])
+        except RegistryError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise RegistryError(f"{path.name}: unreadable ({exc})") from exc
+        checksum = model_checksum(model)
+        if checksum != raw.get("checksum"):
+            raise RegistryError(f"{path.name}: checksum mismatch")
+        parent = raw.get("parent_version")
+        return ModelRecord(version, None if parent is None else int(parent),
+                           int(raw["created_t_us"]), model, raw.get("metrics") or {}, checksum)
+
+    def _quarantine(self, version: int) -> None:
+        src = self._file(version)
+        dst = src.with_name(src.name + ".corrupt")
+        with contextlib.suppress(OSError):
+            os.replace(src, dst)
+            _fsync_dir(self.path)
+            self.quarantined.append(dst.name)
+
+    def load_latest(self) -> ModelRecord | None:
+        """The newest intact model: the ``latest`` pointer if it verifies, else a scan.
+
+        Corrupt version files are quarantined; leftover temporary files of an interrupted
+        write are ignored (they never carry a version file's name).
+        """
+        pointed: int | None = None
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            ptr = json.loads((self.path / LATEST).read_text(encoding="utf-8"))
+            pointed = int(ptr["version"])
+        if pointed is not None and self._file(pointed).exists():
+            try:
+                return self.load(pointed)
+            except RegistryError:
+                self._quarantine(pointed)
+        for version in reversed(self.versions()):
+            try:
+                return self.load(version)
+            except RegistryError:
+                self._quarantine(version)
+        return None

@@ -1,0 +1,349 @@
+"""Adaptive-SINDy learner thread: the adapter between the control loop and the pure core.
+
+The control loop calls ``offer(measurement)``, which never blocks: when the bounded queue is
+full the sample is dropped and counted (the loop must never wait for the learner). The
+thread processes samples strictly in arrival order:
+
+1. measurement -> Eq. 12 discrepancy sample (``DiscrepancyEstimator``), library row,
+   ring buffer (non-finite, gapped and stale samples dropped and counted);
+2. no model yet: once ``baseline_samples`` are buffered, fit the baseline (grid search
+   once), gate it on the newest ``holdout_fraction`` of the data, store, publish;
+3. with a model: one-step residual and the model's own instability (largest real
+   eigenvalue of the physics + learned Jacobian) -> ``DivergenceDetector``; on divergence
+   collect ``recovery_samples`` post-onset samples, ``recover`` on the older part, gate on
+   the newest part, store, publish. If the current model still explains the window, the
+   alarm was a transient: it is cancelled and the detector re-armed. A rejected candidate
+   is retried with a longer window (up to ``recovery_max_samples``), then given up; a new
+   alarm after a rejection restarts the window at its own onset.
+
+Published updates go to ``on_update`` callbacks as ``ModelRecord`` (version, parent, model).
+Every exception is caught, counted and reported by ``status()``; after
+``max_consecutive_errors`` in a row the thread stops cleanly instead of spinning. The
+controller never depends on the learner being alive.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dfav_fc.core.discrepancy import (
+    AngularAccelConfig,
+    BufferConfig,
+    DiscrepancyBuffer,
+    DiscrepancyEstimator,
+    Measurement,
+)
+from dfav_fc.core.library import (
+    Library,
+    augmented_dynamics,
+    default_library,
+    flatten_coefficients,
+    largest_real_eigenvalue_1_s,
+)
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.registry import ModelRecord, ModelRegistry, gate
+from dfav_fc.core.sindy import (
+    DEFAULT_LAMBDAS,
+    DivergenceConfig,
+    DivergenceDetector,
+    FitConfig,
+    RecoveryConfig,
+    SparseModel,
+    fit_baseline,
+    recover,
+)
+
+UpdateCallback = Callable[[ModelRecord], None]
+InstabilityFn = Callable[[np.ndarray, np.ndarray, SparseModel], float]
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    queue_size: int = 1024
+    buffer: BufferConfig = field(default_factory=BufferConfig)
+    gyro: AngularAccelConfig = field(default_factory=AngularAccelConfig)
+    baseline_samples: int = 2000
+    lambdas_grid: tuple[float, ...] = DEFAULT_LAMBDAS
+    n_folds: int = 5
+    fit: FitConfig = field(default_factory=FitConfig)
+    holdout_fraction: float = 0.2
+    divergence: DivergenceConfig = field(default_factory=DivergenceConfig)
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    recovery_samples: int = 250
+    recovery_max_samples: int = 2000
+    max_abs_coef: float = 1e4
+    poll_timeout_s: float = 0.05
+    max_consecutive_errors: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.queue_size < 1 or self.baseline_samples < 2 * (self.n_folds + 1):
+            raise ValueError("queue_size >= 1 and baseline_samples >= 2 (n_folds + 1) needed")
+        if not 0.0 < self.holdout_fraction < 1.0:
+            raise ValueError("holdout_fraction must be in (0, 1)")
+        if not 2 <= self.recovery_samples <= self.recovery_max_samples <= self.buffer.capacity:
+            raise ValueError("need 2 <= recovery_samples <= recovery_max_samples <= capacity")
+        if self.baseline_samples > self.buffer.capacity:
+            raise ValueError("baseline_samples must fit in the buffer")
+
+
+def default_instability(library: Library, params: VehicleParams) -> InstabilityFn:
+    """max Re eig of d(f_nom + discrepancy)/dx at the sample: the model's own error growth."""
+    dyn = augmented_dynamics(library)
+    pvec = params.to_vector()
+    cache: dict[int, np.ndarray] = {}
+
+    def fn(x: np.ndarray, u: np.ndarray, model: SparseModel) -> float:
+        key = id(model)
+        if key not in cache:
+            cache.clear()
+            cache[key] = flatten_coefficients(model.coef)
+        return largest_real_eigenvalue_1_s(np.asarray(dyn.jac(x, u, pvec, cache[key])))
+
+    return fn
+
+
+class LearnerThread:
+    """Background adaptive-SINDy learner; see the module docstring."""
+
+    def __init__(self, params: VehicleParams, config: LearnerConfig | None = None,
+                 registry: ModelRegistry | None = None,
+                 on_update: Sequence[UpdateCallback] = (),
+                 library: Library | None = None,
+                 instability: InstabilityFn | None = None,
+                 name: str = "dfav-learner") -> None:
+        self.config = cfg = config or LearnerConfig()
+        self.params = params
+        self.library = library or default_library(params)
+        self.registry = registry
+        self._callbacks: list[UpdateCallback] = list(on_update)
+        self._instability = instability or default_instability(self.library, params)
+        self._queue: queue.Queue[Measurement] = queue.Queue(maxsize=cfg.queue_size)
+        self._estimator = DiscrepancyEstimator(params, cfg.gyro)
+        self._buffer = DiscrepancyBuffer(self.library.n_features, cfg.buffer)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()   # guards the counters and status fields
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._counters = dict.fromkeys(
+            ("offered", "dropped_queue_full", "processed", "errors", "callback_errors",
+             "baseline_fits", "divergences", "false_alarms", "recoveries",
+             "recoveries_accepted", "gate_rejections", "published"), 0)
+        self._last_error: str | None = None
+        self._last_gate: str | None = None
+        self._last_detection_t_us: int | None = None
+        self._stopped_reason: str | None = None
+        self._consecutive_errors = 0
+        self.current: ModelRecord | None = None
+        self._detector: DivergenceDetector | None = None
+        self._recovery_start: int | None = None    # buffer.total_accepted at onset
+        self._recovery_needed = cfg.recovery_samples
+        self._recovery_rejected = False
+        self._next_baseline_at = cfg.baseline_samples
+        if registry is not None:
+            rec = registry.load_latest()
+            if rec is not None and rec.model.feature_names == self.library.names:
+                self._adopt(rec)
+
+    # ------------------------------------------------------------------ control-loop side
+
+    def add_callback(self, fn: UpdateCallback) -> None:
+        with self._lock:
+            self._callbacks.append(fn)
+
+    def offer(self, sample: Measurement) -> bool:
+        """Enqueue without blocking; False (and counted) when the queue is full."""
+        try:
+            self._queue.put_nowait(sample)
+        except queue.Full:
+            with self._lock:
+                self._counters["offered"] += 1
+                self._counters["dropped_queue_full"] += 1
+            return False
+        with self._lock:
+            self._counters["offered"] += 1
+        return True
+
+    def start(self) -> LearnerThread:
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float | None = 5.0) -> None:
+        """Ask the thread to finish the sample in hand and join it."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            cur = self.current
+            return {
+                "alive": self._thread.is_alive(),
+                "stopped_reason": self._stopped_reason,
+                "last_error": self._last_error,
+                "last_gate_reason": self._last_gate,
+                "counters": dict(self._counters),
+                "buffer": self._buffer.counters,
+                "queue_depth": self._queue.qsize(),
+                "current_version": None if cur is None else cur.version,
+                "diverged": bool(self._detector is not None and self._detector.diverged),
+                "last_detection_t_us": self._last_detection_t_us,
+            }
+
+    # ------------------------------------------------------------------ learner side
+
+    def _run(self) -> None:
+        cfg = self.config
+        while not self._stop.is_set():
+            try:
+                sample = self._queue.get(timeout=cfg.poll_timeout_s)
+            except queue.Empty:
+                continue
+            try:
+                self.process(sample)
+                self._consecutive_errors = 0
+            except Exception as exc:  # the learner must survive anything
+                self._consecutive_errors += 1
+                with self._lock:
+                    self._counters["errors"] += 1
+                    self._last_error = "".join(
+                        traceback.format_exception_only(type(exc), exc)).strip()
+                if self._consecutive_errors >= cfg.max_consecutive_errors:
+                    with self._lock:
+                        self._stopped_reason = f"{self._consecutive_errors} consecutive errors"
+                    return
+        with self._lock:
+            self._stopped_reason = self._stopped_reason or "stopped"
+
+    def process(self, m: Measurement) -> None:
+        """One sample, synchronously (the thread's body; also usable without a thread)."""
+        with self._lock:
+            self._counters["processed"] += 1
+        ds = self._estimator.update(m)
+        if ds is None:
+            return
+        features = self.library.evaluate_one(ds.x, ds.u)
+        if not self._buffer.push(ds.t_us, features, ds.target):
+            return
+        if self.current is None:
+            if (self._buffer.total_accepted >= self._next_baseline_at
+                    and not self._fit_baseline(ds.t_us)):
+                # Back off: a rejected baseline is retried after a quarter more data.
+                self._next_baseline_at = (self._buffer.total_accepted
+                                          + max(1, self.config.baseline_samples // 4))
+            return
+        model = self.current.model
+        assert self._detector is not None
+        residual = ds.target - features @ model.coef
+        lam = self._instability(ds.x, ds.u, model)
+        st = self._detector.update(ds.t_us, residual, lam)
+        if st.event == "on" and (self._recovery_start is None or self._recovery_rejected):
+            # A new alarm after a rejected attempt restarts the window at the new onset, so
+            # a false alarm's window cannot grow over a later real change.
+            with self._lock:
+                self._counters["divergences"] += 1
+                self._last_detection_t_us = st.detection_t_us
+            # Samples from the first over-bound one on are post-change data.
+            dc = self.config.divergence
+            recent = self._buffer.window(max(dc.k_on, dc.window) + 1).t_us
+            back = int(np.count_nonzero(recent >= (st.onset_t_us or ds.t_us)))
+            self._recovery_start = self._buffer.total_accepted - max(back, 1)
+            self._recovery_needed = self.config.recovery_samples
+            self._recovery_rejected = False
+        if self._recovery_start is not None:
+            have = self._buffer.total_accepted - self._recovery_start
+            if have >= self._recovery_needed:
+                self._try_recovery(have, ds.t_us)
+
+    def _split(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        w = self._buffer.window(n)
+        n_hold = max(1, int(round(self.config.holdout_fraction * w.t_us.size)))
+        th, y = np.array(w.features), np.array(w.targets)
+        return th[:-n_hold], y[:-n_hold], th[-n_hold:], y[-n_hold:]
+
+    def _fit_baseline(self, t_us: int) -> bool:
+        cfg = self.config
+        th, y, th_h, y_h = self._split(len(self._buffer))
+        with self._lock:
+            self._counters["baseline_fits"] += 1
+        cand = fit_baseline(th, y, cfg.lambdas_grid, cfg.n_folds, self.library.names, cfg.fit)
+        return self._gate_and_publish(cand, th_h, y_h, t_us, {"kind": "baseline"})
+
+    def _try_recovery(self, have: int, t_us: int) -> None:
+        cfg = self.config
+        assert self.current is not None
+        n = min(have, self._buffer.capacity)
+        th, y, th_h, y_h = self._split(n)
+        with self._lock:
+            self._counters["recoveries"] += 1
+        cand, report = recover(self.current.model, th, y, cfg.recovery)
+        if not report.outputs:
+            # The current model explains the post-onset window: the alarm was a transient.
+            # Cancel instead of growing the window (it could swallow a later real change).
+            with self._lock:
+                self._counters["false_alarms"] += 1
+            self._recovery_start = None
+            assert self._detector is not None
+            self._detector.reset()
+            return
+        info = {"kind": "recovery", "steps": list(report.steps),
+                "outputs": list(report.outputs),
+                "added": {k: list(v) for k, v in report.added.items()},
+                "deleted": {k: list(v) for k, v in report.deleted.items()},
+                "onset_t_us": self._detector.onset_t_us if self._detector else None}
+        if self._gate_and_publish(cand, th_h, y_h, t_us, info):
+            with self._lock:
+                self._counters["recoveries_accepted"] += 1
+            self._recovery_start = None
+        elif n >= cfg.recovery_max_samples or n >= self._buffer.capacity:
+            self._recovery_start = None          # give up; re-arm the detector
+            assert self._detector is not None
+            self._detector.reset()
+        else:
+            self._recovery_rejected = True
+            self._recovery_needed = min(2 * self._recovery_needed, cfg.recovery_max_samples)
+
+    def _gate_and_publish(self, cand: SparseModel, th_h: np.ndarray, y_h: np.ndarray,
+                          t_us: int, info: dict[str, Any]) -> bool:
+        current = None if self.current is None else self.current.model
+        ok, reason, metrics = gate(cand, current, th_h, y_h, self.config.max_abs_coef)
+        with self._lock:
+            self._last_gate = reason
+            if not ok:
+                self._counters["gate_rejections"] += 1
+        if not ok:
+            return False
+        metrics = {**metrics, **info, "gate": reason}
+        parent = None if self.current is None else self.current.version
+        if self.registry is not None:
+            rec = self.registry.store(cand, parent, metrics, t_us)
+        else:
+            version = 1 if self.current is None else self.current.version + 1
+            rec = ModelRecord(version, parent, int(t_us), cand, metrics)
+        self._adopt(rec)
+        with self._lock:
+            self._counters["published"] += 1
+            callbacks = list(self._callbacks)
+        for fn in callbacks:
+            try:
+                fn(rec)
+            except Exception as exc:  # a subscriber must not kill the learner
+                with self._lock:
+                    self._counters["callback_errors"] += 1
+                    self._last_error = f"callback: {exc!r}"
+        return True
+
+    def _adopt(self, rec: ModelRecord) -> None:
+        with self._lock:
+            self.current = rec
+        # The sensor noise does not change with the model: keep the baseline noise level.
+        noise = rec.model.noise_rms
+        if self._detector is None:
+            self._detector = DivergenceDetector(noise, self.config.divergence)
+        else:
+            self._detector.reset()

@@ -1,0 +1,196 @@
+"""LearnerThread: end-to-end baseline + recovery in the thread, non-blocking offer, errors."""
+
+import threading
+import time
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from dfav_fc.core.discrepancy import Measurement
+from dfav_fc.core.library import N_OUT, default_library
+from dfav_fc.core.model import aero, state_derivative
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.registry import ModelRegistry
+from dfav_fc.learner import LearnerConfig, LearnerThread
+
+P = VehicleParams()
+LIB = default_library(P)
+N_SAMPLES, N_CHANGE = 2600, 1800
+
+
+def _truth_function() -> ca.Function:
+    """Specific force and angular acceleration of nominal physics + a planted discrepancy."""
+    x, u = ca.SX.sym("x", 12), ca.SX.sym("u", 4)
+    c = ca.SX.sym("c", LIB.n_features, N_OUT)
+    pv = ca.DM(P.to_vector())
+    d = c.T @ LIB.casadi(x, u)
+    sf = aero(x, u, ca.SX.zeros(3), pv).force_frd / P.mass_kg + d[0:3]
+    wd = state_derivative(x, u, ca.SX.zeros(3), pv)[9:12] + d[3:6]
+    return ca.Function("truth", [x, u, c], [sf, wd])
+
+
+def _coef(terms: dict[int, dict[str, float]]) -> np.ndarray:
+    c = np.zeros((LIB.n_features, N_OUT))
+    for i, d in terms.items():
+        for name, v in d.items():
+            c[LIB.names.index(name), i] = v
+    return c
+
+
+C_BEFORE = _coef({0: {"V_af*vb_x": -0.06}, 2: {"T": -0.1, "1": 0.3},
+                  3: {"V_af^2*u11": 0.25, "p": -0.5}, 4: {"V_af^2*u12": 0.25}, 5: {"T": 0.2}})
+C_AFTER = C_BEFORE.copy()
+C_AFTER[LIB.names.index("V_af^2*u11"), 3] = -0.35     # vane damage at sample N_CHANGE
+
+
+def _sines(rng, fmax=1.0, k=5):
+    f, ph, a = rng.uniform(0.05, fmax, k), rng.uniform(0, 2 * np.pi, k), rng.normal(size=k)
+    a /= np.sqrt(np.sum(a**2) / 2)
+    return lambda t: float(np.sum(a * np.sin(2 * np.pi * f * t + ph)))
+
+
+def measurement_stream(n: int, seed: int = 0, dt_s: float = 0.01) -> list[Measurement]:
+    """Smooth flight; body rates integrated (RK4) from physics + planted discrepancy under a
+    rate-damping vane law; accelerometer, gyro and state with sensor noise."""
+    truth = _truth_function()
+    rng = np.random.default_rng(seed)
+    vel = [_sines(rng) for _ in range(3)]
+    att = [_sines(rng) for _ in range(2)]
+    thrust = _sines(rng)
+    excite = [_sines(rng, fmax=2.0) for _ in range(3)]
+
+    def xu(t, w, vanes):
+        x = np.zeros(12)
+        x[3:6] = [a * v(t) for a, v in zip((4.0, 3.0, 1.5), vel, strict=True)]
+        x[6:8] = [0.15 * a(t) for a in att]
+        x[9:12] = w
+        return x, np.array([15.68 + 6.0 * thrust(t), *vanes])
+
+    w = np.zeros(3)
+    out = []
+    for k in range(n):
+        t = k * dt_s
+        c = C_BEFORE if k < N_CHANGE else C_AFTER
+        vanes = -0.02 * w + np.array([0.02 * e(t) for e in excite])
+        x, u = xu(t, w, vanes)
+        sf = np.asarray(truth(x, u, c)[0]).ravel()
+        noise_x = np.concatenate([np.zeros(3), rng.normal(0, 0.03, 3), rng.normal(0, 0.003, 3),
+                                  rng.normal(0, 0.01, 3)])
+        out.append(Measurement(round(t * 1e6), x + noise_x, u, sf + rng.normal(0, 0.05, 3),
+                               w + rng.normal(0, 0.01, 3)))
+
+        def f(tt, ww, c=c, vanes=vanes):
+            xx, uu = xu(tt, ww, vanes)
+            return np.asarray(truth(xx, uu, c)[1]).ravel()
+
+        k1 = f(t, w)
+        k2 = f(t + dt_s / 2, w + dt_s / 2 * k1)
+        k3 = f(t + dt_s / 2, w + dt_s / 2 * k2)
+        k4 = f(t + dt_s, w + dt_s * k3)
+        w = w + dt_s / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return out
+
+
+@pytest.fixture(scope="module")
+def stream() -> list[Measurement]:
+    return measurement_stream(N_SAMPLES)
+
+
+def wait_until(pred, timeout_s: float = 30.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+def test_thread_fits_detects_recovers_and_publishes(stream, tmp_path):
+    records = []
+    reg = ModelRegistry(tmp_path)
+    cfg = LearnerConfig(queue_size=N_SAMPLES, baseline_samples=1500, recovery_samples=250)
+    learner = LearnerThread(P, cfg, registry=reg, on_update=[records.append]).start()
+    try:
+        for m in stream:
+            assert learner.offer(m)
+        assert wait_until(lambda: learner.status()["counters"]["processed"] == N_SAMPLES)
+    finally:
+        learner.stop()
+    st = learner.status()
+    assert not st["alive"] and st["stopped_reason"] == "stopped"
+    assert st["counters"]["errors"] == 0 and st["counters"]["dropped_queue_full"] == 0
+    assert len(records) >= 2
+    base, rec = records[0], records[1]
+    assert base.metrics["kind"] == "baseline" and base.parent_version is None
+    j = LIB.names.index("V_af^2*u11")
+    assert base.model.coef[j, 3] == pytest.approx(0.25, rel=0.1)
+    # The change is detected and recovered from post-change data.
+    assert rec.metrics["kind"] == "recovery" and rec.parent_version == base.version
+    assert rec.metrics["onset_t_us"] >= N_CHANGE * 10_000
+    assert "p_dot_rad_s2" in rec.metrics["outputs"]
+    assert rec.model.coef[j, 3] == pytest.approx(-0.35, rel=0.1)
+    assert st["current_version"] == records[-1].version
+    # Everything published was persisted; a restart resumes the last good model.
+    assert reg.load_latest().version == records[-1].version
+    resumed = LearnerThread(P, cfg, registry=ModelRegistry(tmp_path))
+    assert resumed.status()["current_version"] == records[-1].version
+    np.testing.assert_array_equal(resumed.current.model.coef, records[-1].model.coef)
+
+
+def test_offer_never_blocks_when_the_queue_is_full(stream):
+    learner = LearnerThread(P, LearnerConfig(queue_size=5))   # not started: nobody consumes
+    results = []
+    t = threading.Thread(target=lambda: results.extend(learner.offer(m) for m in stream[:20]))
+    t.start()
+    t.join(timeout=10.0)
+    assert not t.is_alive(), "offer() blocked"
+    assert results == [True] * 5 + [False] * 15
+    c = learner.status()["counters"]
+    assert c["offered"] == 20 and c["dropped_queue_full"] == 15
+    assert learner.status()["queue_depth"] == 5
+
+
+def test_exceptions_are_caught_reported_and_the_thread_survives(stream):
+    def bad_callback(rec):
+        raise RuntimeError("subscriber failed")
+
+    learner = LearnerThread(P, LearnerConfig(baseline_samples=200, queue_size=1000),
+                            on_update=[bad_callback]).start()
+    try:
+        bad = Measurement(0, np.zeros(5), np.zeros(4), np.zeros(3), np.zeros(3))
+        assert learner.offer(bad)
+        assert wait_until(lambda: learner.status()["counters"]["errors"] == 1)
+        st = learner.status()
+        assert st["alive"] and "ValueError" in st["last_error"]
+        for m in stream[:260]:
+            learner.offer(m)
+        assert wait_until(lambda: learner.status()["counters"]["processed"] == 261)
+        st = learner.status()
+        assert st["alive"] and st["current_version"] == 1      # baseline published anyway
+        assert st["counters"]["callback_errors"] == 1 and "subscriber" in st["last_error"]
+    finally:
+        learner.stop()
+    assert not learner.status()["alive"]
+
+
+def test_thread_stops_cleanly_after_repeated_errors():
+    learner = LearnerThread(P, LearnerConfig(max_consecutive_errors=3)).start()
+    bad = Measurement(0, np.zeros(5), np.zeros(4), np.zeros(3), np.zeros(3))
+    for _ in range(5):
+        learner.offer(bad)
+    assert wait_until(lambda: not learner.status()["alive"])
+    st = learner.status()
+    assert st["counters"]["errors"] == 3 and "3 consecutive errors" in st["stopped_reason"]
+    assert learner.offer(bad) in (True, False)         # still non-blocking
+    learner.stop()                                       # idempotent join
+
+
+def test_rejected_baseline_is_retried_with_backoff(stream):
+    learner = LearnerThread(P, LearnerConfig(baseline_samples=200, max_abs_coef=1e-9))
+    for m in stream[:400]:
+        learner.process(m)                    # synchronous: the thread's body
+    st = learner.status()
+    assert st["current_version"] is None and "bound" in st["last_gate_reason"]
+    # 398 buffered samples: fits at 200, 250, 300, 350 (not one per sample).
+    assert st["counters"]["baseline_fits"] == 4 and st["counters"]["gate_rejections"] == 4

@@ -1,0 +1,173 @@
+"""Update gate and crash-safe registry: rejects, versions, torn writes, SIGKILL, checksums."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dfav_fc.core.library import N_OUT
+from dfav_fc.core.registry import ModelRegistry, RegistryError, gate, model_checksum
+from dfav_fc.core.sindy import SparseModel
+
+NAMES = ("1", "a", "b")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def model(coef: np.ndarray, noise: float = 0.1) -> SparseModel:
+    return SparseModel(coef, NAMES, (0.05,) * N_OUT, np.ones(3), np.ones(N_OUT),
+                       np.full(N_OUT, noise), 100)
+
+
+@pytest.fixture()
+def holdout():
+    rng = np.random.default_rng(0)
+    theta = np.column_stack([np.ones(200), rng.normal(size=(200, 2))])
+    truth = np.zeros((3, N_OUT))
+    truth[1, :] = 0.5
+    truth[2, 3] = -1.0
+    y = theta @ truth + rng.normal(0, 0.1, (200, N_OUT))
+    return theta, y, truth
+
+
+def test_gate_rejects_nan_huge_and_worse(holdout):
+    theta, y, truth = holdout
+    current = model(truth * 0.8)
+    better = model(truth)
+    nan = truth.copy()
+    nan[0, 0] = np.nan
+    huge = truth.copy()
+    huge[2, 2] = 1e9
+    ok, reason, _ = gate(model(nan), current, theta, y, 1e3)
+    assert not ok and "non-finite" in reason
+    ok, reason, m = gate(model(huge), current, theta, y, 1e3)
+    assert not ok and "bound" in reason and m["max_abs_coef"] == 1e9
+    ok, reason, m = gate(model(truth * 0.5), current, theta, y, 1e3)
+    assert not ok and "not lower" in reason
+    assert m["score_candidate"] > m["score_current"]
+    ok, reason, _ = gate(current, current, theta, y, 1e3)        # equal is not better
+    assert not ok
+    ok, reason, m = gate(better, current, theta, y, 1e3)
+    assert ok and m["score_candidate"] < m["score_current"]
+    ok, reason, _ = gate(better, None, theta, y, 1e3)
+    assert ok and "first" in reason
+    bad_theta = theta.copy()
+    bad_theta[3, 1] = np.inf
+    assert not gate(better, current, bad_theta, y, 1e3)[0]
+    assert not gate(better, current, theta[:0], y[:0], 1e3)[0]
+
+
+def test_versions_monotonic_with_parents_and_resume(tmp_path, holdout):
+    _, _, truth = holdout
+    reg = ModelRegistry(tmp_path)
+    assert reg.load_latest() is None
+    parent = None
+    for k in range(4):
+        rec = reg.store(model(truth * (1 + k)), parent, {"k": k, "rmse": np.float64(0.1)},
+                        t_us=1_000 * k)
+        assert rec.version == k + 1 and rec.parent_version == parent
+        parent = rec.version
+    again = ModelRegistry(tmp_path)                      # a restart
+    latest = again.load_latest()
+    assert latest.version == 4 and latest.parent_version == 3 and latest.created_t_us == 3000
+    np.testing.assert_array_equal(latest.model.coef, truth * 4)   # exact round trip
+    assert latest.model.feature_names == NAMES
+    assert latest.checksum == model_checksum(latest.model)
+    assert again.store(model(truth), 4, {}, 9_000).version == 5
+    assert [again.load(v).parent_version for v in again.versions()] == [None, 1, 2, 3, 4]
+
+
+def test_torn_or_corrupt_files_leave_previous_model(tmp_path, holdout):
+    _, _, truth = holdout
+    reg = ModelRegistry(tmp_path)
+    reg.store(model(truth), None, {}, 1)
+    good = reg.store(model(truth * 2), 1, {}, 2)
+    text = (tmp_path / "model_v000002.json").read_text()
+    # A crash inside atomic_write_text leaves only a temporary file: ignored.
+    (tmp_path / ".model_v000003.json.x1y2.tmp").write_text(text[: len(text) // 2])
+    assert reg.load_latest().version == 2
+    # A torn version file (as a non-atomic writer would leave) with latest pointing at it.
+    (tmp_path / "model_v000003.json").write_text(text[: len(text) // 3])
+    (tmp_path / "latest.json").write_text(json.dumps(
+        {"format": "dfav-sparse-model/1", "version": 3, "file": "model_v000003.json"}))
+    rec = reg.load_latest()
+    assert rec.version == 2 and rec.checksum == good.checksum
+    np.testing.assert_array_equal(rec.model.coef, truth * 2)
+    assert (tmp_path / "model_v000003.json.corrupt").exists()
+    assert reg.versions() == [1, 2]
+    assert reg.store(model(truth * 3), 2, {}, 3).version == 4    # id 3 is never reused
+    # A truncated latest pointer alone: fall back to the newest intact version.
+    (tmp_path / "latest.json").write_text('{"version": ')
+    assert ModelRegistry(tmp_path).load_latest().version == 4
+
+
+def test_checksum_mismatch_is_rejected(tmp_path, holdout):
+    _, _, truth = holdout
+    reg = ModelRegistry(tmp_path)
+    reg.store(model(truth), None, {}, 1)
+    reg.store(model(truth * 2), 1, {}, 2)
+    path = tmp_path / "model_v000002.json"
+    raw = json.loads(path.read_text())
+    raw["model"]["coef"][1][3] += 1e-9                  # silent bit rot, valid JSON
+    path.write_text(json.dumps(raw))
+    with pytest.raises(RegistryError, match="checksum"):
+        reg.load(2)
+    rec = reg.load_latest()
+    assert rec.version == 1
+    np.testing.assert_array_equal(rec.model.coef, truth)
+
+
+WRITER = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from dfav_fc.core.registry import ModelRegistry
+    from dfav_fc.core.sindy import SparseModel
+    reg = ModelRegistry(sys.argv[1])
+    prev = reg.load_latest()
+    parent = None if prev is None else prev.version
+    i = 0 if prev is None else prev.metrics["i"] + 1
+    while True:
+        coef = np.full((3, 6), float(i)) + np.arange(18).reshape(3, 6) * 1e-3
+        m = SparseModel(coef, ("1", "a", "b"), (0.05,) * 6, np.ones(3), np.ones(6),
+                        np.full(6, 0.1), 100)
+        parent = reg.store(m, parent, {"i": i, "pad": [float(i)] * 2000}, i).version
+        i += 1
+""")
+
+
+def test_sigkill_during_write_loop_leaves_a_loadable_intact_model(tmp_path):
+    rng = np.random.default_rng(0)
+    last_version = 0
+    for _round in range(5):
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            deadline = time.monotonic() + 20.0
+            while len(list(tmp_path.glob("model_v*.json"))) < last_version + 3:
+                assert proc.poll() is None, proc.stderr.read().decode()
+                assert time.monotonic() < deadline, "writer made no progress"
+                time.sleep(0.005)
+            time.sleep(float(rng.uniform(0.0, 0.03)))
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+        reg = ModelRegistry(tmp_path)
+        rec = reg.load_latest()
+        assert rec is not None and rec.version >= last_version + 2
+        i = rec.metrics["i"]
+        expected = np.full((3, 6), float(i)) + np.arange(18).reshape(3, 6) * 1e-3
+        np.testing.assert_array_equal(rec.model.coef, expected)
+        assert rec.checksum == model_checksum(rec.model)
+        # Atomic replace: every file carrying a version name is complete and verifies.
+        for v in reg.versions():
+            assert reg.load(v).version == v
+        assert reg.quarantined == []
+        last_version = rec.version
+    parents = [ModelRegistry(tmp_path).load(v).parent_version for v in reg.versions()]
+    assert all(p is None or p < v for p, v in zip(parents, reg.versions(), strict=True))
