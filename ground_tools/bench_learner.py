@@ -165,12 +165,18 @@ def _table(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     ap.add_argument("--samples", type=int, default=3000)
     ap.add_argument("--repeats", type=int, default=7)
-    args = ap.parse_args(argv)
+
+
+def main(args: argparse.Namespace | Sequence[str] | None = None) -> int:
+    """Entry for ``dfav-fc bench learner`` (a Namespace) or ``python -m`` (an argv list)."""
+    if not isinstance(args, argparse.Namespace):
+        ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+        add_arguments(ap)
+        args = ap.parse_args(args)
     run(args.json, args.samples, args.repeats)
     return 0
 
