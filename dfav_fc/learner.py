@@ -24,6 +24,8 @@ controller never depends on the learner being alive.
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import queue
 import threading
 import traceback
@@ -79,6 +81,16 @@ class LearnerConfig:
     recovery_samples: int = 250
     recovery_max_samples: int = 2000
     max_abs_coef: float = 1e4
+    # Extrapolation guard of the gate: |predicted discrepancy| at perturbed recent states
+    # (m/s^2 x3, rad/s^2 x3); bigger than any fault or uncertainty of the study, far below
+    # what a blown-up fit predicts.
+    probe_limit: tuple[float, ...] = (6.0, 6.0, 6.0, 30.0, 30.0, 30.0)
+    probe_states: int = 12
+    # Library terms the learner may not use (substring match on feature names). Vane inputs
+    # by default: closed-loop data barely excite them, and a wrongly learned control
+    # effectiveness (a sign flip) is the one model error feedback cannot survive.
+    excluded_terms: tuple[str, ...] = ("u11", "u12", "u13")
+    envelope_scaling: bool = True     # floor column scales by their flight-envelope spread
     poll_timeout_s: float = 0.05
     max_consecutive_errors: int = 1000
 
@@ -107,6 +119,29 @@ def default_instability(library: Library, params: VehicleParams) -> InstabilityF
         return largest_real_eigenvalue_1_s(np.asarray(dyn.jac(x, u, pvec, cache[key])))
 
     return fn
+
+
+def envelope_column_scale(library: Library, params: VehicleParams, n: int = 2000,
+                          seed: int = 0) -> np.ndarray:
+    """Spread (std; RMS for the constant) of every library column over the flight envelope.
+
+    States and inputs are drawn uniformly around hover: velocity +-3 m/s, roll/pitch
+    +-0.3 rad, rates +-1 rad/s, thrust 0.7..1.3 m g, vane inputs +-0.05.
+    """
+    rng = np.random.default_rng(seed)
+    x = np.zeros((n, 12))
+    x[:, 3:6] = rng.uniform(-3, 3, (n, 3))
+    x[:, 6:8] = rng.uniform(-0.3, 0.3, (n, 2))
+    x[:, 8] = rng.uniform(-np.pi, np.pi, n)
+    x[:, 9:12] = rng.uniform(-1, 1, (n, 3))
+    u = np.zeros((n, 4))
+    mg = params.mass_kg * params.g_m_s2
+    u[:, 0] = rng.uniform(0.7 * mg, 1.3 * mg, n)
+    u[:, 1:4] = rng.uniform(-0.05, 0.05, (n, 3))
+    th = library.evaluate(x, u)
+    std = np.std(th, axis=0)
+    rms = np.sqrt(np.mean(th**2, axis=0))
+    return np.where(std > 1e-9 * rms, std, rms)
 
 
 class LearnerThread:
@@ -145,6 +180,14 @@ class LearnerThread:
         self._recovery_needed = cfg.recovery_samples
         self._recovery_rejected = False
         self._next_baseline_at = cfg.baseline_samples
+        self._recent_xu: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
+            maxlen=max(1, cfg.buffer.capacity))
+        self._allowed = np.array([not any(t in n for t in cfg.excluded_terms)
+                                  for n in self.library.names], dtype=float)
+        if cfg.envelope_scaling and cfg.fit.column_floor is None:
+            floor = envelope_column_scale(self.library, params)
+            self.config = cfg = dataclasses.replace(
+                cfg, fit=dataclasses.replace(cfg.fit, column_floor=tuple(floor)))
         if registry is not None:
             rec = registry.load_latest()
             if rec is not None and rec.model.feature_names == self.library.names:
@@ -227,9 +270,11 @@ class LearnerThread:
         ds = self._estimator.update(m)
         if ds is None:
             return
-        features = self.library.evaluate_one(ds.x, ds.u)
+        # Excluded columns are zero: the fits treat them as dead and never select them.
+        features = self.library.evaluate_one(ds.x, ds.u) * self._allowed
         if not self._buffer.push(ds.t_us, features, ds.target):
             return
+        self._recent_xu.append((ds.x, ds.u))
         if self.current is None:
             if (self._buffer.total_accepted >= self._next_baseline_at
                     and not self._fit_baseline(ds.t_us)):
@@ -308,10 +353,34 @@ class LearnerThread:
             self._recovery_rejected = True
             self._recovery_needed = min(2 * self._recovery_needed, cfg.recovery_max_samples)
 
+    def _probe_features(self) -> np.ndarray:
+        """Library rows at recent states pushed a little beyond the data (gate's guard)."""
+        if not self._recent_xu:
+            return np.zeros((0, self.library.n_features))
+        idx = np.linspace(0, len(self._recent_xu) - 1, self.config.probe_states).astype(int)
+        xs, us = [], []
+        pert = [(3, 1.5), (4, 1.5), (5, 1.5), (6, 0.15), (7, 0.15), (9, 0.5), (10, 0.5),
+                (11, 0.5)]
+        for i in idx:
+            x, u = self._recent_xu[int(i)]
+            for j, dv in pert:
+                for sgn in (-1.0, 1.0):
+                    xp = x.copy()
+                    xp[j] += sgn * dv
+                    xs.append(xp)
+                    us.append(u)
+            for du in ([0.15 * u[0], 0, 0, 0], [-0.15 * u[0], 0, 0, 0], [0, 0.04, 0, 0],
+                       [0, -0.04, 0, 0], [0, 0, 0.04, 0], [0, 0, -0.04, 0], [0, 0, 0, 0.05],
+                       [0, 0, 0, -0.05]):
+                xs.append(x)
+                us.append(u + np.asarray(du))
+        return self.library.evaluate(np.array(xs), np.array(us)) * self._allowed
+
     def _gate_and_publish(self, cand: SparseModel, th_h: np.ndarray, y_h: np.ndarray,
                           t_us: int, info: dict[str, Any]) -> bool:
         current = None if self.current is None else self.current.model
-        ok, reason, metrics = gate(cand, current, th_h, y_h, self.config.max_abs_coef)
+        ok, reason, metrics = gate(cand, current, th_h, y_h, self.config.max_abs_coef,
+                                   self._probe_features(), np.asarray(self.config.probe_limit))
         with self._lock:
             self._last_gate = reason
             if not ok:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dfav_fc.core.controller import Controller, ControllerConfig
+from dfav_fc.core.discrepancy import Measurement
 from dfav_fc.core.learned import LibraryDiscrepancy
 from dfav_fc.core.library import default_library
 from dfav_fc.core.mpc import Discrepancy
@@ -22,17 +23,6 @@ from dfav_fc.core.setpoints import ReferenceSource
 from dfav_fc.core.trim import trim_hover
 from dfav_fc.loop import ControlLoop, LoopOutput
 from sim_bridge.plant import ActuatorCommand, Plant, PlantConfig
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """What the vehicle's sensors report at one control instant (ideal unless noised)."""
-
-    t_s: float
-    x: np.ndarray
-    u_applied: np.ndarray
-    specific_force_frd_m_s2: np.ndarray
-    gyro_frd_rad_s: np.ndarray
 
 
 @dataclass
@@ -76,25 +66,49 @@ def make_loop(kind: str, reference: ReferenceSource, nominal: VehicleParams | No
     return ControlLoop(ctrl, reference, nominal, limits, period_s)
 
 
+def _measure(plant: Plant, u_commanded: np.ndarray) -> Measurement:
+    """Sensors now, with the input the flight controller knows it commanded.
+
+    The true thrust and moments (``plant.inputs()``, true coefficients) are not observable
+    on a real vehicle; the learner must see the commanded input through the nominal
+    actuator map, so that actuator-coefficient errors show up as discrepancy.
+    """
+    x = plant.x.copy()
+    return Measurement(int(round(plant.t_s * 1e6)), x, np.asarray(u_commanded, float).copy(),
+                       plant.specific_force_frd_m_s2(), x[9:12].copy())
+
+
 def run_lockstep(loop: ControlLoop, plant_config: PlantConfig, duration_s: float,
                  x0: np.ndarray | None = None,
                  step_hook: Callable[[Measurement, LoopOutput], None] | None = None,
-                 progress: Callable[[float], None] | None = None) -> FlightLog:
-    """Fly ``duration_s`` of simulated time; the vehicle starts on the reference at rest
-    actuators at the nominal hover trim unless ``x0`` is given."""
+                 progress: Callable[[float], None] | None = None,
+                 measurement_rate_hz: float | None = None,
+                 on_measurement: Callable[[Measurement], None] | None = None,
+                 before_step: Callable[[float], None] | None = None) -> FlightLog:
+    """Fly ``duration_s`` of simulated time.
+
+    The vehicle starts on the reference (or at ``x0``) with the actuators at the nominal
+    hover trim. ``on_measurement`` sees the sensors at ``measurement_rate_hz`` (the IMU rate;
+    default: once per control period), ``before_step`` runs at the top of each period (where
+    model updates are applied), ``step_hook`` sees each period's measurement and output.
+    """
     plant = Plant(plant_config)
-    nominal = loop.params
-    hover = trim_hover(nominal, loop.limits)
+    hover = trim_hover(loop.params, loop.limits)
     if x0 is None:
         x0 = loop.reference.window(0.0, 1, loop.period_s).x_ref[0].copy()
     plant.reset(np.asarray(x0, float), hover.omega_r_rad_s, hover.delta_rad)
     log = FlightLog()
     n_steps = int(round(duration_s / loop.period_s))
-    u_applied = plant.inputs()
+    rate = measurement_rate_hz or 1.0 / loop.period_s
+    n_sub = max(1, int(round(loop.period_s * rate)))
+    if abs(n_sub / rate - loop.period_s) > 1e-9:
+        raise ValueError(f"measurement rate {rate} Hz must divide the control period")
     for k in range(n_steps):
         t = k * loop.period_s
-        x = plant.x.copy()
-        meas = Measurement(t, x, u_applied, plant.specific_force_frd_m_s2(), x[9:12].copy())
+        if before_step is not None:
+            before_step(t)
+        meas = _measure(plant, loop.u_applied)
+        x = meas.x
         out = loop.step(t, x)
         if step_hook is not None:
             step_hook(meas, out)
@@ -109,8 +123,11 @@ def run_lockstep(loop: ControlLoop, plant_config: PlantConfig, duration_s: float
         log.iterations.append(out.action.iterations)
         log.wind_frd_m_s.append(plant.wind_frd_m_s)
         log.model_version.append(loop.controller.model_version)
-        plant.step(ActuatorCommand(out.omega_r_rad_s, tuple(out.delta_rad)), loop.period_s)
-        u_applied = plant.inputs()
+        cmd = ActuatorCommand(out.omega_r_rad_s, tuple(out.delta_rad))
+        for j in range(n_sub):
+            if on_measurement is not None:
+                on_measurement(meas if j == 0 else _measure(plant, loop.u_applied))
+            plant.step(cmd, loop.period_s / n_sub)
         if progress is not None:
             progress((k + 1) / n_steps)
     return log

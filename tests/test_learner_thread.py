@@ -97,6 +97,10 @@ def stream() -> list[Measurement]:
     return measurement_stream(N_SAMPLES)
 
 
+# Open-loop, well-excited test data: learn every term, scale by the data.
+OPEN_LOOP = {"excluded_terms": (), "envelope_scaling": False}
+
+
 def wait_until(pred, timeout_s: float = 30.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -109,7 +113,9 @@ def wait_until(pred, timeout_s: float = 30.0) -> bool:
 def test_thread_fits_detects_recovers_and_publishes(stream, tmp_path):
     records = []
     reg = ModelRegistry(tmp_path)
-    cfg = LearnerConfig(queue_size=N_SAMPLES, baseline_samples=1500, recovery_samples=250)
+    # The planted change is in a vane term, which the closed-loop defaults exclude.
+    cfg = LearnerConfig(queue_size=N_SAMPLES, baseline_samples=1500, recovery_samples=250,
+                        **OPEN_LOOP)
     learner = LearnerThread(P, cfg, registry=reg, on_update=[records.append]).start()
     try:
         for m in stream:
@@ -155,7 +161,10 @@ def test_exceptions_are_caught_reported_and_the_thread_survives(stream):
     def bad_callback(rec):
         raise RuntimeError("subscriber failed")
 
-    learner = LearnerThread(P, LearnerConfig(baseline_samples=200, queue_size=1000),
+    # About error handling: a 200-sample baseline must be published, so the extrapolation
+    # guard (tested in test_registry.py) is opened wide here.
+    learner = LearnerThread(P, LearnerConfig(baseline_samples=200, queue_size=1000,
+                                             probe_limit=(1e9,) * 6, **OPEN_LOOP),
                             on_update=[bad_callback]).start()
     try:
         bad = Measurement(0, np.zeros(5), np.zeros(4), np.zeros(3), np.zeros(3))

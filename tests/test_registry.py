@@ -63,6 +63,29 @@ def test_gate_rejects_nan_huge_and_worse(holdout):
     assert not gate(better, current, theta[:0], y[:0], 1e3)[0]
 
 
+def test_first_baseline_must_beat_physics_alone(holdout):
+    theta, y, truth = holdout
+    worse_than_nothing = model(-truth)  # predicts the discrepancy with the wrong sign
+    ok, reason, m = gate(worse_than_nothing, None, theta, y, 1e3)
+    assert not ok and "physics alone" in reason
+    assert m["score_candidate"] >= m["score_physics_only"]
+
+
+def test_gate_refuses_models_that_blow_up_next_to_the_data(holdout):
+    theta, y, truth = holdout
+    current = model(truth * 0.8)
+    # Two huge opposite terms: predictions far beyond anything the data show.
+    wild = truth.copy()
+    wild[1, 0], wild[2, 0] = 400.0, -400.0
+    probe = theta[:20].copy()
+    probe[:, 1] += 0.5  # states a little beyond the data
+    limit = np.full(N_OUT, 6.0)
+    ok, reason, m = gate(model(wild), current, theta, y, 1e3, probe, limit)
+    assert not ok and "extrapolates" in reason and m["probe_worst_ratio"] > 1
+    ok, _, m = gate(model(truth), current, theta, y, 1e3, probe, limit)
+    assert ok and m["probe_worst_ratio"] <= 1
+
+
 def test_versions_monotonic_with_parents_and_resume(tmp_path, holdout):
     _, _, truth = holdout
     reg = ModelRegistry(tmp_path)

@@ -51,12 +51,18 @@ def _normalised_rmse(rmse: np.ndarray, scale: np.ndarray) -> float:
 
 
 def gate(candidate: SparseModel, current: SparseModel | None, Theta_holdout: np.ndarray,
-         Y_holdout: np.ndarray, max_abs_coef: float) -> tuple[bool, str, dict[str, Any]]:
-    """Accept ``candidate`` only if finite, |coef| <= max_abs_coef and better on holdout.
+         Y_holdout: np.ndarray, max_abs_coef: float, probe_theta: np.ndarray | None = None,
+         probe_limit: np.ndarray | None = None) -> tuple[bool, str, dict[str, Any]]:
+    """Accept ``candidate`` only if finite, bounded, sane off the data and better on holdout.
 
     "Better" is a strictly lower holdout RMSE, each output normalised by the current
-    model's baseline noise (so m/s^2 and rad/s^2 outputs are comparable). Without a current
-    model (the first baseline) the error test is skipped. Returns (accepted, reason, metrics).
+    model's baseline noise (so m/s^2 and rad/s^2 outputs are comparable). The first baseline
+    must beat the physics-only model (zero discrepancy): a fit of poorly excited data that
+    predicts worse than no correction at all is refused. With ``probe_theta`` (library rows
+    of states near the data, perturbed), every predicted output must stay within
+    ``max(probe_limit, 3 max|Y_holdout|)``: a model whose cancelling terms blow up just
+    outside its data would
+    otherwise be handed to the MPC. Returns (accepted, reason, metrics).
     """
     theta = np.asarray(Theta_holdout, dtype=float)
     y = np.asarray(Y_holdout, dtype=float)
@@ -79,8 +85,24 @@ def gate(candidate: SparseModel, current: SparseModel | None, Theta_holdout: np.
     scale = np.where(ref.noise_rms > 0, ref.noise_rms, 1.0)
     metrics["rmse_candidate"] = rmse_new.tolist()
     metrics["score_candidate"] = _normalised_rmse(rmse_new, scale)
+    if probe_theta is not None and probe_limit is not None and probe_theta.size:
+        pred = np.asarray(probe_theta, dtype=float) @ coef
+        # The limit grows with what the data themselves show (3x their largest value).
+        limit = np.maximum(np.asarray(probe_limit, dtype=float), 3.0 * np.max(np.abs(y), axis=0))
+        worst = np.max(np.abs(pred), axis=0) / limit
+        metrics["probe_worst_ratio"] = float(np.max(worst))
+        if not (np.all(np.isfinite(pred)) and np.max(worst) <= 1.0):
+            j = int(np.argmax(worst))
+            return False, (f"extrapolates: output {j} reaches {worst[j]:.3g} x its limit "
+                           f"near the data"), metrics
     if current is None:
-        return True, "accepted: first model", metrics
+        rmse_zero = np.sqrt(np.mean(y**2, axis=0))
+        metrics["score_physics_only"] = _normalised_rmse(rmse_zero, scale)
+        if not metrics["score_candidate"] < metrics["score_physics_only"]:
+            return False, (f"baseline no better than physics alone "
+                           f"({metrics['score_candidate']:.4g} >= "
+                           f"{metrics['score_physics_only']:.4g})"), metrics
+        return True, "accepted: first model, better than physics alone", metrics
     if current.feature_names != candidate.feature_names:
         return False, "candidate and current use different libraries", metrics
     rmse_cur = holdout_rmse(current, theta, y)

@@ -69,8 +69,13 @@ def _solve_sym(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 
 
 def _stlsq_vec(g: np.ndarray, b: np.ndarray, threshold: float, ridge: float, max_iter: int,
-               candidates: np.ndarray, unbias: bool = True) -> np.ndarray:
-    """pysindy's STLSQ for one output, on (G, b), restricted to ``candidates``."""
+               candidates: np.ndarray, unbias: bool = True,
+               unbias_ridge: float = 0.0) -> np.ndarray:
+    """pysindy's STLSQ for one output, on (G, b), restricted to ``candidates``.
+
+    ``unbias_ridge`` = 0 is pysindy's unregularised final refit; the learner keeps its ridge
+    there too, since on near-collinear closed-loop data the unregularised refit explodes.
+    """
     n = b.shape[0]
     ind = candidates.copy()
     coef = np.zeros(n)
@@ -94,7 +99,8 @@ def _stlsq_vec(g: np.ndarray, b: np.ndarray, threshold: float, ridge: float, max
         coef = np.zeros(n)
         if np.any(sup):
             idx = np.flatnonzero(sup)
-            coef[idx] = _solve_sym(g[np.ix_(idx, idx)], b[idx])
+            coef[idx] = _solve_sym(g[np.ix_(idx, idx)] + unbias_ridge * np.eye(idx.size),
+                                   b[idx])
     return coef
 
 
@@ -141,10 +147,10 @@ def _prune(g: np.ndarray, b: np.ndarray, coef: np.ndarray, sigma2: float,
         keep[idx[j]] = False
     if np.array_equal(keep, coef != 0):
         return coef
-    out = np.zeros_like(coef)         # unregularised refit on the pruned support
+    out = np.zeros_like(coef)         # refit on the pruned support (with the fit's ridge)
     idx = np.flatnonzero(keep)
     if idx.size:
-        out[idx] = _solve_sym(g[np.ix_(idx, idx)], b[idx])
+        out[idx] = _solve_sym(g[np.ix_(idx, idx)] + ridge * np.eye(idx.size), b[idx])
     return out
 
 
@@ -293,6 +299,10 @@ class FitConfig:
     max_iter: int = 20
     prune_kappa: float = 25.0        # keep a term only if it explains > kappa sigma^2 (0: off)
     tie_rtol: float = 0.02           # prefer the sparser lambda within 2 % of the best CV error
+    # Lower bound of each column's scale (its spread over the flight envelope): closed-loop
+    # data barely vary many columns, and a data-only scale then lets the fit buy a tiny
+    # gain with a huge coefficient that blows up off the data. None: data scales only.
+    column_floor: tuple[float, ...] | None = None
 
 
 def _scales(theta: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -322,7 +332,8 @@ def _fit_scaled(gs: GramData, thresholds: np.ndarray, cfg: FitConfig,
     ridge = cfg.ridge_per_sample * gs.n
     out = np.zeros((gs.G.shape[0], gs.b.shape[1]))
     for i in range(gs.b.shape[1]):
-        c = _stlsq_vec(gs.G, gs.b[:, i], thresholds[i], ridge, cfg.max_iter, candidates)
+        c = _stlsq_vec(gs.G, gs.b[:, i], thresholds[i], ridge, cfg.max_iter, candidates,
+                       unbias_ridge=ridge if cfg.column_floor is not None else 0.0)
         k = np.count_nonzero(c)
         sse = max(float(gs.yy[i] - 2 * c @ gs.b[:, i] + c @ gs.G @ c), 0.0)
         out[:, i] = _prune(gs.G, gs.b[:, i], c, sse / max(gs.n - k, 1), cfg.prune_kappa,
@@ -363,6 +374,10 @@ def fit_baseline(Theta: np.ndarray, Y: np.ndarray,
     names = tuple(feature_names) if feature_names is not None else tuple(
         f"theta_{j}" for j in range(n_f))
     s, t = _scales(theta, y)
+    if cfg.column_floor is not None:
+        if len(cfg.column_floor) != n_f:
+            raise ValueError(f"column_floor needs {n_f} values, got {len(cfg.column_floor)}")
+        s = np.maximum(s, np.asarray(cfg.column_floor, dtype=float))
     live = _live_columns(theta)
     edges = np.linspace(0, n, n_folds + 2).astype(int)
     blocks = [GramData.from_data(theta[a:b], y[a:b]).scaled(s, t)
@@ -623,7 +638,7 @@ def recover(model: SparseModel, Theta_new: np.ndarray, Y_new: np.ndarray,
             modified[out] = float(np.max(rel))
             if modified[out] > 1e-3:
                 steps.add("modification")
-        c_del = _stlsq_vec(gs.G, gs.b[:, i], lam, r_mod, cfg.max_iter, act)
+        c_del = _stlsq_vec(gs.G, gs.b[:, i], lam, r_mod, cfg.max_iter, act, unbias_ridge=r_mod)
         final = c_del
         # The residual of the modification fit (all active terms kept) drives the addition:
         # a term the deletion step dropped only because the change is not yet explained
@@ -639,7 +654,8 @@ def recover(model: SparseModel, Theta_new: np.ndarray, Y_new: np.ndarray,
             new = c_add != 0
             if np.any(new):
                 # Deletions are decided again with the added terms present.
-                final = _stlsq_vec(gs.G, gs.b[:, i], lam, r_mod, cfg.max_iter, act | new)
+                final = _stlsq_vec(gs.G, gs.b[:, i], lam, r_mod, cfg.max_iter, act | new,
+                                   unbias_ridge=r_mod)
         final = _prune(gs.G, gs.b[:, i], final, (model.noise_rms[i] / t[i]) ** 2,
                        cfg.prune_kappa, r_mod)
         gone = tuple(names[j] for j in idx if final[j] == 0)
