@@ -131,3 +131,46 @@ def run_lockstep(loop: ControlLoop, plant_config: PlantConfig, duration_s: float
         if progress is not None:
             progress((k + 1) / n_steps)
     return log
+
+
+@dataclass
+class InlineLearner:
+    """The learner wired into the lockstep harness: samples in, models to the controller.
+
+    ``synchronous`` runs the learner inline (deterministic, for tests and the evaluation);
+    otherwise its background thread consumes the samples, as in the daemon. Either way the
+    controller takes a new model only at the top of a control period.
+    """
+
+    learner: object
+    sink: object
+    synchronous: bool = True
+
+    def on_measurement(self, m: Measurement) -> None:
+        if self.synchronous:
+            self.learner.process(m)
+        else:
+            self.learner.offer(m)
+
+    def before_step(self, t_s: float) -> None:
+        self.sink.apply_pending(t_s)
+
+    def step_hook(self, _m: Measurement, out: LoopOutput) -> None:
+        """Feeds the model watchdog with the tracking error."""
+        self.sink.monitor(out.t_s, float(np.linalg.norm(_m.x[0:3] - out.x_ref[0:3])))
+
+
+def attach_learner(loop: ControlLoop, config=None, synchronous: bool = True,
+                   registry=None) -> InlineLearner:
+    """A learner on the loop controller's own library, handing models to its controller."""
+    from dfav_fc.learner import LearnerConfig, LearnerThread
+    from dfav_fc.model_sink import ControllerModelSink
+
+    library = loop.controller.problem.discrepancy.library
+    sink = ControllerModelSink(loop.controller, library.names)
+    learner = LearnerThread(loop.params, config or LearnerConfig(baseline_samples=400,
+                                                                 recovery_samples=60),
+                            registry=registry, on_update=[sink.offer_record], library=library)
+    if not synchronous:
+        learner.start()
+    return InlineLearner(learner, sink, synchronous)

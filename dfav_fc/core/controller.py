@@ -116,6 +116,9 @@ class Controller:
         self.coef = coef.copy()
         self.model_version = self.model_version + 1 if version is None else int(version)
 
+    def set_model_version(self, version: int) -> None:
+        self.model_version = int(version)
+
     @property
     def disturbance_estimate(self) -> np.ndarray:
         return self.dob.estimate if self.dob is not None else np.zeros(6)
