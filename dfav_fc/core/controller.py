@@ -157,7 +157,7 @@ class Controller:
         for _ in range(self.config.target_newton_iter):
             r, j = (np.asarray(v) for v in self._target_fns(x_t, u_t, d, coef))
             res = r.ravel() - acc_ref
-            if np.max(np.abs(res)) < 1e-7:
+            if np.max(np.abs(res)) < 1e-4:  # m/s^2, rad/s^2: far below what the MPC feels
                 break
             step = np.linalg.lstsq(j, -res, rcond=None)[0]
             if not np.all(np.isfinite(step)):
