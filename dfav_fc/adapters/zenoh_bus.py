@@ -1,0 +1,630 @@
+"""Thin adapter over eclipse-zenoh 1.x: typed publish/subscribe of ``dfav_fc.schema`` messages.
+
+Network defaults are loopback only and never multicast:
+
+* multicast scouting is OFF (no UDP 224.0.0.224 traffic leaves the host);
+* a session listens on ``tcp/127.0.0.1:<port>`` and/or connects to explicit endpoints;
+* gossip scouting (on by default) only travels over links that already exist, so peers
+  that connected to the same hub find each other and link directly: the mesh survives
+  the hub going away. Gossip advertises the listen locators, which are loopback here.
+
+Topology on one machine: the daemon is the hub (``BusConfig.hub()``: listen on
+``tcp/127.0.0.1:7447``); ground tools and an external learner are spokes
+(``BusConfig.spoke()``: connect to it, listen on an ephemeral loopback port). Peers retry
+a connect endpoint in the background, so start order does not matter. Across machines:
+run a Zenoh router (``zenohd``) and point every session's ``connect`` at it
+(``--zenoh-connect tcp/<router>:7447``), or let the daemon listen on its vehicle network
+address (``--zenoh-listen tcp/10.0.0.5:7447``).
+
+TLS and access control pass straight through to Zenoh: either a Zenoh JSON5 config file
+(``config_file`` / ``--zenoh-config``; our mode, endpoints and scouting settings are applied
+on top of it), or single keys in ``overrides`` (``--zenoh-set KEY=JSON5``), applied last::
+
+    BusConfig(listen=("tls/0.0.0.0:7447",), overrides=(
+        ("transport/link/tls/listen_certificate", '"/etc/dfav/vehicle.pem"'),
+        ("transport/link/tls/listen_private_key", '"/etc/dfav/vehicle.key"'),
+        ("transport/link/tls/root_ca_certificate", '"/etc/dfav/ca.pem"'),
+        ("transport/link/tls/enable_mtls", "true"),
+        ("access_control", '{"enabled": true, "default_permission": "deny", ...}')))
+
+``ModelUpdateReceiver`` is the controller's side of model updates: it filters what arrives
+on ``dfav/<id>/model`` (stale version, another vehicle, bad checksum, a library or shape the
+controller does not have, non-finite or out-of-bound coefficients), keeps the newest good
+one as *pending*, and the control-loop thread swaps it in between two steps with
+``apply_pending(controller)``, so no solve ever sees half an update.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from dfav_fc.schema import (
+    TYPE_BY_TOPIC,
+    Message,
+    ModelUpdate,
+    SchemaError,
+    decode,
+    encode,
+    key,
+    key_expr,
+    parse_key,
+    validate_vehicle_id,
+)
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 7447
+LIVELINESS_PREFIX = "dfav-live"
+MODES = ("peer", "client", "router")
+_ENDPOINT_RE = re.compile(r"[a-z][a-z0-9+-]*/\S+")
+# Topics whose messages must not be dropped under congestion (rare, important).
+_RELIABLE_TOPICS = frozenset(("model", "learner"))
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Zenoh session settings; the defaults are a loopback-only peer that talks to no one."""
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    gossip_scouting: bool = True
+    connect_retry_max_ms: int = 1000
+    config_file: str | None = None
+    overrides: tuple[tuple[str, str], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+        object.__setattr__(self, "listen", tuple(self.listen))
+        object.__setattr__(self, "connect", tuple(self.connect))
+        object.__setattr__(self, "overrides", tuple(tuple(o) for o in self.overrides))
+        for ep in self.listen + self.connect:
+            if not isinstance(ep, str) or _ENDPOINT_RE.fullmatch(ep) is None:
+                raise ValueError(f"zenoh endpoint must look like 'tcp/127.0.0.1:7447', got {ep!r}")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("a zenoh client needs at least one connect endpoint")
+        if not 10 <= self.connect_retry_max_ms <= 600_000:
+            raise ValueError("connect_retry_max_ms must be in [10, 600000]")
+        for o in self.overrides:
+            if len(o) != 2 or not all(isinstance(s, str) and s for s in o):
+                raise ValueError(f"override must be (json5 key path, json5 value), got {o!r}")
+
+    @staticmethod
+    def hub(port: int = DEFAULT_PORT, host: str = "127.0.0.1") -> BusConfig:
+        """Listen on a known loopback port: the session others connect to (the daemon)."""
+        return BusConfig(listen=(f"tcp/{host}:{int(port)}",))
+
+    @staticmethod
+    def spoke(port: int = DEFAULT_PORT, host: str = "127.0.0.1") -> BusConfig:
+        """Connect to a hub; listen on an ephemeral loopback port for direct gossip links."""
+        return BusConfig(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/{host}:{int(port)}",))
+
+    def to_zenoh(self) -> zenoh.Config:
+        conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        retry = {"period_init_ms": min(100, self.connect_retry_max_ms),
+                 "period_max_ms": self.connect_retry_max_ms, "period_increase_factor": 2}
+        settings = [
+            ("mode", json.dumps(self.mode)),
+            ("scouting/multicast/enabled", json.dumps(self.multicast_scouting)),
+            ("scouting/gossip/enabled", json.dumps(self.gossip_scouting)),
+            ("listen/endpoints", json.dumps(list(self.listen))),
+            ("connect/endpoints", json.dumps(list(self.connect))),
+            ("connect/retry", json.dumps(retry)),
+            *self.overrides,
+        ]
+        for path, value in settings:
+            try:
+                conf.insert_json5(path, value)
+            except zenoh.ZError as exc:
+                raise ValueError(f"zenoh config {path}={value}: {exc}") from exc
+        return conf
+
+
+def add_bus_arguments(p: argparse.ArgumentParser, role: str = "spoke") -> None:
+    """``--zenoh-*`` options; ``role`` 'hub' (listen on the port) or 'spoke' (connect to it)."""
+    g = p.add_argument_group("zenoh bus")
+    g.add_argument("--zenoh-mode", choices=MODES, default="peer")
+    g.add_argument("--zenoh-port", type=int, default=DEFAULT_PORT,
+                   help=f"loopback hub port (default {DEFAULT_PORT}); ignored with explicit "
+                        "--zenoh-listen/--zenoh-connect")
+    g.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="connect endpoint, e.g. tcp/192.168.1.10:7447 (repeatable)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh JSON5 config (TLS, access control), our settings on top")
+    g.add_argument("--zenoh-set", action="append", default=[], metavar="KEY=JSON5",
+                   help="one Zenoh config key, applied last (repeatable)")
+    g.add_argument("--zenoh-multicast", action="store_true",
+                   help="enable multicast scouting (off by default: it leaves the host)")
+    p.set_defaults(_zenoh_role=role)
+
+
+def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
+    role = getattr(args, "_zenoh_role", "spoke")
+    base = BusConfig.hub(args.zenoh_port) if role == "hub" else BusConfig.spoke(args.zenoh_port)
+    listen = tuple(args.zenoh_listen) if args.zenoh_listen else base.listen
+    connect = tuple(args.zenoh_connect) if args.zenoh_connect else base.connect
+    if args.zenoh_listen and not args.zenoh_connect and role == "spoke":
+        connect = ()     # explicit listen only: the user builds the topology
+    overrides = []
+    for item in args.zenoh_set:
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise ValueError(f"--zenoh-set expects KEY=JSON5, got {item!r}")
+        overrides.append((k.strip(), v.strip()))
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        raise ValueError(f"zenoh config file not found: {args.zenoh_config}")
+    return BusConfig(mode=args.zenoh_mode, listen=listen, connect=connect,
+                     multicast_scouting=args.zenoh_multicast, config_file=args.zenoh_config,
+                     overrides=tuple(overrides))
+
+
+# --------------------------------------------------------------------------- bus
+
+
+class BusError(RuntimeError):
+    """The session could not be opened (e.g. the listen port is taken)."""
+
+
+MessageCallback = Callable[[Message], None]
+ErrorCallback = Callable[[str, SchemaError], None]
+
+
+class Subscription:
+    def __init__(self, bus: Bus, sub: Any, key_expression: str) -> None:
+        self._bus, self._sub, self.key_expr = bus, sub, key_expression
+
+    def close(self) -> None:
+        sub, self._sub = self._sub, None
+        if sub is not None:
+            with contextlib.suppress(zenoh.ZError):   # session already closed
+                sub.undeclare()
+            self._bus._forget(self)
+
+
+class Bus:
+    """One Zenoh session speaking ``dfav/1`` for ``vehicle_id`` (default for subscriptions).
+
+    ``publish`` never raises on transport errors (telemetry must not stop the control loop):
+    it returns False and counts. Callbacks run on Zenoh's threads; an exception in one is
+    caught and counted. ``counters()``: published, publish_errors, received, decode_errors,
+    callback_errors.
+    """
+
+    def __init__(self, config: BusConfig | None = None, vehicle_id: str = "dfav1") -> None:
+        self.vehicle_id = validate_vehicle_id(vehicle_id)
+        self.config = config or BusConfig()
+        self._lock = threading.Lock()
+        self._counters = dict.fromkeys(("published", "publish_errors", "received",
+                                        "decode_errors", "callback_errors"), 0)
+        self._publishers: dict[str, Any] = {}
+        self._subs: list[Subscription] = []
+        self._queryables: list[Any] = []
+        self._closed = False
+        try:
+            self._session = zenoh.open(self.config.to_zenoh())
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot open the zenoh session (listen {list(self.config.listen)}"
+                           f", connect {list(self.config.connect)}): {exc}") from exc
+
+    # ---------------------------------------------------------------- life cycle
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            subs, self._subs = list(self._subs), []
+            pubs, self._publishers = list(self._publishers.values()), {}
+            qs, self._queryables = list(self._queryables), []
+        for s in subs:
+            s._sub, sub = None, s._sub
+            if sub is not None:
+                with contextlib.suppress(zenoh.ZError):
+                    sub.undeclare()
+        for obj in pubs + qs:
+            with contextlib.suppress(zenoh.ZError):
+                obj.undeclare()
+        with contextlib.suppress(zenoh.ZError):
+            self._session.close()
+
+    def _forget(self, sub: Subscription) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+
+    def _count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counters[name] += n
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counters)
+
+    def peers(self) -> int:
+        """Number of Zenoh peers and routers this session is linked to now."""
+        info = self._session.info
+        return len(info.peers_zid()) + len(info.routers_zid())
+
+    def wait_for_peers(self, n: int = 1, timeout_s: float = 5.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.peers() >= n:
+                return True
+            time.sleep(0.02)
+        return self.peers() >= n
+
+    # ---------------------------------------------------------------- publish
+    def _publisher(self, k: str, topic: str) -> Any:
+        pub = self._publishers.get(k)
+        if pub is None:
+            cc = (zenoh.CongestionControl.BLOCK if topic in _RELIABLE_TOPICS
+                  else zenoh.CongestionControl.DROP)
+            pub = self._session.declare_publisher(
+                k, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=cc)
+            self._publishers[k] = pub
+        return pub
+
+    def publish(self, topic: str, msg: Message) -> bool:
+        """Publish ``msg`` on ``dfav/<msg.vehicle_id>/<topic>``; False on transport failure.
+
+        A message of the wrong type for the topic is a programming error (SchemaError)."""
+        cls = TYPE_BY_TOPIC.get(topic)
+        if cls is None or not isinstance(msg, cls):
+            raise SchemaError(f"topic {topic!r} carries {cls.__name__ if cls else 'nothing'}, "
+                              f"got {type(msg).__name__}", "type")
+        payload = encode(msg)
+        k = key(msg.vehicle_id, topic)
+        try:
+            with self._lock:
+                if self._closed:
+                    raise RuntimeError("bus closed")
+                pub = self._publisher(k, topic)
+            pub.put(payload)
+        except (zenoh.ZError, RuntimeError) as exc:
+            self._count("publish_errors")
+            log.debug("publish %s failed: %s", k, exc)
+            return False
+        self._count("published")
+        return True
+
+    # ---------------------------------------------------------------- presence
+    def announce(self, role: str, vehicle_id: str | None = None) -> None:
+        """Declare a liveliness token ``dfav-live/<vehicle_id>/<role>`` (until ``close``).
+
+        Call it after subscribing: declarations travel in order, so whoever sees the token
+        also knows the subscriptions (``wait_for_role``), i.e. a publisher that waits for
+        it loses no message to a subscription still in flight."""
+        role = validate_vehicle_id(role)       # same alphabet as vehicle ids
+        k = f"{LIVELINESS_PREFIX}/{validate_vehicle_id(vehicle_id or self.vehicle_id)}/{role}"
+        token = self._session.liveliness().declare_token(k)
+        with self._lock:
+            self._queryables.append(token)
+
+    def roles_alive(self, vehicle_id: str = "*", timeout_s: float = 0.5) -> list[str]:
+        """Liveliness keys currently announced for ``vehicle_id`` ('*' = any)."""
+        ke = f"{LIVELINESS_PREFIX}/{vehicle_id}/*"
+        out = []
+        for reply in self._session.liveliness().get(ke, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append(str(reply.ok.key_expr))
+        return out
+
+    def wait_for_role(self, role: str, vehicle_id: str | None = None,
+                      timeout_s: float = 10.0) -> bool:
+        """Until some session announced ``role`` for ``vehicle_id`` ('*' for any vehicle)."""
+        vid = vehicle_id or self.vehicle_id
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if any(k.endswith(f"/{role}") for k in self.roles_alive(
+                    vid, timeout_s=max(0.05, min(0.5, left)))):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.02)
+
+    def put_raw(self, topic: str, payload: bytes, vehicle_id: str | None = None) -> None:
+        """Publish raw bytes (tests and tools: lets one inject malformed payloads)."""
+        self._session.put(key(vehicle_id or self.vehicle_id, topic), payload)
+
+    # ---------------------------------------------------------------- subscribe
+    def _decoder(self, topic: str, callback: MessageCallback,
+                 on_error: ErrorCallback | None) -> Callable[[Any], None]:
+        cls = TYPE_BY_TOPIC[topic]
+
+        def handle(sample: Any) -> None:
+            k = str(sample.key_expr)
+            self._count("received")
+            try:
+                vid, _ = parse_key(k)
+                msg = decode(sample.payload.to_bytes(), cls)
+                if msg.vehicle_id != vid:
+                    raise SchemaError(f"message for vehicle {msg.vehicle_id!r} published on "
+                                      f"{k!r}", "vehicle")
+            except SchemaError as exc:
+                self._count("decode_errors")
+                log.debug("dropping %s: %s", k, exc)
+                if on_error is not None:
+                    try:
+                        on_error(k, exc)
+                    except Exception:  # noqa: BLE001 - a broken handler must not kill zenoh
+                        self._count("callback_errors")
+                return
+            try:
+                callback(msg)
+            except Exception:  # noqa: BLE001
+                self._count("callback_errors")
+                log.exception("callback for %s failed", k)
+
+        return handle
+
+    def subscribe(self, topic: str, callback: MessageCallback, vehicle_id: str | None = None,
+                  on_error: ErrorCallback | None = None) -> Subscription:
+        """Decoded messages of ``topic`` for this bus's vehicle, ``vehicle_id``, or '*' (all).
+
+        Malformed payloads are dropped, counted (decode_errors) and passed to ``on_error``.
+        """
+        if topic not in TYPE_BY_TOPIC:
+            raise SchemaError(f"unknown topic {topic!r}", "type")
+        ke = key_expr(self.vehicle_id if vehicle_id is None else vehicle_id, topic)
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("bus closed")
+        sub = self._session.declare_subscriber(ke, self._decoder(topic, callback, on_error))
+        s = Subscription(self, sub, ke)
+        with self._lock:
+            self._subs.append(s)
+        return s
+
+    # ---------------------------------------------------------------- latest-value queries
+    def serve_latest(self, topic: str, latest: Callable[[], Message | None],
+                     vehicle_id: str | None = None) -> None:
+        """Answer Zenoh queries on ``dfav/<id>/<topic>`` with ``latest()`` (if not None), so a
+        late joiner (a restarted controller) can fetch, e.g., the current model."""
+        k = key(vehicle_id or self.vehicle_id, topic)
+
+        def on_query(query: Any) -> None:
+            try:
+                msg = latest()
+                if msg is not None:
+                    query.reply(k, encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON)
+            except Exception:  # noqa: BLE001
+                self._count("callback_errors")
+                log.exception("query handler for %s failed", k)
+
+        q = self._session.declare_queryable(k, on_query)
+        with self._lock:
+            self._queryables.append(q)
+
+    def query_latest(self, topic: str, vehicle_id: str | None = None,
+                     timeout_s: float = 1.0) -> list[Message]:
+        """Ask every ``serve_latest`` responder for ``topic``; decoded, valid replies only."""
+        cls = TYPE_BY_TOPIC[topic]
+        k = key(vehicle_id or self.vehicle_id, topic)
+        out: list[Message] = []
+        for reply in self._session.get(k, timeout=timeout_s):
+            sample = reply.ok
+            if sample is None:
+                continue
+            try:
+                msg = decode(sample.payload.to_bytes(), cls)
+            except SchemaError:
+                self._count("decode_errors")
+                continue
+            out.append(msg)
+        return out
+
+
+# --------------------------------------------------------------------------- model updates
+
+
+@dataclass(frozen=True)
+class _Pending:
+    msg: ModelUpdate
+    coef_flat: np.ndarray
+
+
+RECEIVER_COUNTERS = ("received", "accepted", "applied", "stale", "foreign_vehicle",
+                     "bad_checksum", "wrong_features", "wrong_shape", "non_finite",
+                     "out_of_bounds", "decode_errors", "superseded", "apply_errors",
+                     "sink_refused")
+
+
+class ModelUpdateReceiver:
+    """Filters model updates for one controller and hands the newest good one over.
+
+    Thread model: ``offer`` runs on Zenoh's thread (or the learner's, in process), does all
+    validation and the column-major flattening, and stores the result as *pending* under a
+    lock; ``apply_pending`` runs on the control-loop thread between two steps and is just
+    ``controller.set_coefficients(flat, version)``: a parameter change, no rebuild.
+
+    Everything the receiver needs from the controller (coefficient count, expected library
+    names, current version) is read once in the constructor, on the caller's thread.
+
+    With ``sink`` (a ``dfav_fc.model_sink.ControllerModelSink``: the watchdog that rolls a
+    badly flying model back), accepted updates are handed to ``sink.offer`` instead of
+    being kept here, and the control loop calls ``sink.apply_pending(t_s)`` and
+    ``sink.monitor(...)`` as for the in-process learner; updates the sink refuses are
+    counted as ``sink_refused``.
+    """
+
+    def __init__(self, bus: Bus | None, controller: Any = None, *,
+                 vehicle_id: str | None = None, feature_names: Sequence[str] | None = None,
+                 output_names: Sequence[str] | None = None, n_coef: int | None = None,
+                 current_version: int | None = None, max_abs_coef: float = 1e4,
+                 fetch_latest_s: float | None = None, sink: Any = None) -> None:
+        from dfav_fc.core.library import OUTPUT_NAMES
+
+        if vehicle_id is None:
+            vehicle_id = bus.vehicle_id if bus is not None else None
+        if vehicle_id is None:
+            raise ValueError("vehicle_id needed without a bus")
+        self.vehicle_id = validate_vehicle_id(vehicle_id)
+        if feature_names is None and controller is not None:
+            lib = getattr(getattr(controller.problem, "discrepancy", None), "library", None)
+            feature_names = None if lib is None else lib.names
+        if feature_names is None:
+            raise ValueError("feature names unknown: pass feature_names or a controller whose "
+                             "problem has a LibraryDiscrepancy")
+        self.feature_names = tuple(feature_names)
+        self.output_names = tuple(output_names or OUTPUT_NAMES)
+        self.n_coef = int(n_coef if n_coef is not None else
+                          controller.n_coef if controller is not None else
+                          len(self.feature_names) * len(self.output_names))
+        if self.n_coef != len(self.feature_names) * len(self.output_names):
+            raise ValueError(f"controller takes {self.n_coef} coefficients, the library has "
+                             f"{len(self.feature_names)} x {len(self.output_names)}")
+        self.max_abs_coef = float(max_abs_coef)
+        self.sink = sink
+        if current_version is None:
+            current_version = int(getattr(controller, "model_version", 0) or 0)
+        self._version = int(current_version)        # newest version accepted or applied
+        self._lock = threading.Lock()
+        self._pending: _Pending | None = None
+        self._counters = dict.fromkeys(RECEIVER_COUNTERS, 0)
+        self.last_applied: ModelUpdate | None = None
+        self.last_reject: str | None = None
+        self._sub = None
+        if bus is not None:
+            self._sub = bus.subscribe("model", self.offer, self.vehicle_id,
+                                      on_error=self._on_error)
+            if fetch_latest_s:
+                for msg in bus.query_latest("model", self.vehicle_id, fetch_latest_s):
+                    self.offer(msg)   # type: ignore[arg-type]
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.close()
+            self._sub = None
+
+    def _count(self, name: str, reason: str | None = None) -> None:
+        self._counters[name] += 1
+        if reason is not None:
+            self.last_reject = reason
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counters)
+
+    @property
+    def version(self) -> int:
+        with self._lock:
+            return self._version
+
+    def has_pending(self) -> bool:
+        with self._lock:
+            return self._pending is not None
+
+    def _on_error(self, k: str, exc: SchemaError) -> None:
+        name = {"checksum": "bad_checksum", "vehicle": "foreign_vehicle",
+                "nonfinite": "non_finite"}.get(exc.kind, "decode_errors")
+        with self._lock:
+            self._counters["received"] += 1
+            self._count(name, f"{k}: {exc}")
+
+    def offer(self, msg: Message) -> str:
+        """Validate one update; returns 'pending' or the counter name it was rejected under."""
+        with self._lock:
+            self._counters["received"] += 1
+            verdict = self._check(msg)
+            if verdict != "pending":
+                self._count(verdict, f"v{getattr(msg, 'version', '?')}: {verdict}")
+                return verdict
+            assert isinstance(msg, ModelUpdate)
+            from dfav_fc.core.library import flatten_coefficients
+
+            if self.sink is not None:
+                if not self.sink.offer(msg.version, msg.feature_names, msg.coef):
+                    self._count("sink_refused", f"v{msg.version}: "
+                                f"{getattr(self.sink, 'last_refusal', 'refused by sink')}")
+                    return "sink_refused"
+                self._version = msg.version
+                self._counters["accepted"] += 1
+                return "pending"
+            try:
+                flat = flatten_coefficients(msg.coef)
+            except ValueError as exc:
+                self._count("wrong_shape", f"v{msg.version}: {exc}")
+                return "wrong_shape"
+            if self._pending is not None:
+                self._counters["superseded"] += 1
+            self._pending = _Pending(msg, flat)
+            self._version = msg.version
+            self._counters["accepted"] += 1
+            return "pending"
+
+    def _check(self, msg: Message) -> str:
+        if not isinstance(msg, ModelUpdate):
+            return "decode_errors"
+        if msg.vehicle_id != self.vehicle_id:
+            return "foreign_vehicle"
+        if msg.version <= self._version:
+            return "stale"
+        if not msg.verify_checksum():
+            return "bad_checksum"
+        if msg.feature_names != self.feature_names:
+            return "wrong_features"
+        if msg.output_names != self.output_names:
+            return "wrong_shape"
+        coef = msg.coef
+        if coef.size != self.n_coef:
+            return "wrong_shape"
+        if not np.all(np.isfinite(coef)):
+            return "non_finite"
+        if coef.size and float(np.max(np.abs(coef))) > self.max_abs_coef:
+            return "out_of_bounds"
+        return "pending"
+
+    def apply_pending(self, controller: Any) -> ModelUpdate | None:
+        """On the control-loop thread, between steps: swap in the pending update, if any."""
+        with self._lock:
+            pending, self._pending = self._pending, None
+        if pending is None:
+            return None
+        if pending.msg.version <= int(getattr(controller, "model_version", 0) or 0):
+            with self._lock:
+                self._count("stale", f"v{pending.msg.version}: controller already newer")
+            return None
+        try:
+            controller.set_coefficients(pending.coef_flat, pending.msg.version)
+        except (ValueError, TypeError) as exc:
+            with self._lock:
+                self._count("apply_errors", f"v{pending.msg.version}: {exc}")
+            return None
+        with self._lock:
+            self._counters["applied"] += 1
+            self.last_applied = pending.msg
+        return pending.msg
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            return {"version": self._version, "pending": self._pending is not None,
+                    "last_applied": None if self.last_applied is None
+                    else self.last_applied.version,
+                    "last_reject": self.last_reject, "counters": dict(self._counters)}

@@ -1,0 +1,50 @@
+"""``dfav-gcs``: the ground tools a user types.
+
+Like ``dfav-fc``, every subcommand lives in its own module (``add_arguments(parser)`` and
+``main(args) -> int``) and is imported only when used; adding one is one ``COMMANDS`` entry.
+Planned: status, arm, disarm, takeoff, goto, fly, land, eval, demo.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, help)
+COMMANDS = {
+    "view": ("ground_tools.viewer", "live Rerun view of the Zenoh bus, or record it to .rrd"),
+}
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="dfav-gcs", description="DFAV ground tools")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    wanted = argv[0] if argv else None
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_)
+        p.set_defaults(_module=module)
+        if wanted not in (name, None, "-h", "--help"):
+            continue
+        try:
+            mod = importlib.import_module(module)
+        except ImportError:
+            continue  # not available in this build; running it reports the error
+        if hasattr(mod, "add_arguments"):
+            mod.add_arguments(p)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
+    try:
+        mod = importlib.import_module(args._module)
+    except ImportError as exc:
+        print(f"dfav-gcs: {args.cmd} is unavailable: {exc}", file=sys.stderr)
+        return 2
+    return int(mod.main(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,364 @@
+"""Zenoh bus on loopback: typed pub/sub, model updates into the controller without a rebuild,
+the receiver's filters, and ``dfav-fc learner`` in its own process closing the loop."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dfav_fc import schema
+from dfav_fc.adapters.zenoh_bus import Bus, BusConfig, BusError, ModelUpdateReceiver
+from dfav_fc.core.library import OUTPUT_NAMES, default_library, flatten_coefficients
+from dfav_fc.core.mpc import ProblemOne
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.reference import make_trajectory
+from dfav_fc.core.setpoints import HoldReference, TrajectoryReference
+from dfav_fc.schema import LearnerEvent, ModelUpdate, StateMsg
+from dfav_fc.telemetry import LearnerPublisher, TelemetryPublisher
+from sim_bridge.lockstep import make_loop, run_lockstep
+from sim_bridge.scenario import plant_config
+
+ROOT = Path(__file__).resolve().parents[1]
+VID = "t1"
+NAMES = default_library(VehicleParams()).names
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(pred, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return bool(pred())
+
+
+@pytest.fixture()
+def buses():
+    """A hub (controller side) and a spoke (learner / ground side) linked on loopback."""
+    port = free_port()
+    hub = Bus(BusConfig.hub(port), VID)
+    spoke = Bus(BusConfig.spoke(port), VID)
+    try:
+        assert hub.wait_for_peers(1, 10.0) and spoke.wait_for_peers(1, 10.0)
+        yield hub, spoke
+    finally:
+        spoke.close()
+        hub.close()
+
+
+@pytest.fixture(scope="module")
+def loop():
+    return make_loop("proposed", HoldReference((0.0, 0.0, -50.0)), VehicleParams())
+
+
+def update(version: int, parent: int | None = None, *, vid: str = VID, names=NAMES,
+           outputs=OUTPUT_NAMES, coef=None, scale: float = 1e-3) -> ModelUpdate:
+    if coef is None:
+        coef = np.zeros((len(names), len(outputs)))
+        coef[0, 2] = -0.05 * version          # constant az offset
+        coef[names.index("p") if "p" in names else 1, 3] = -scale * version
+    return ModelUpdate.create(1000 * version, vid, version, parent, names, outputs, coef,
+                              {"score": 0.5})
+
+
+# --------------------------------------------------------------------------- config
+
+
+def test_config_is_loopback_without_multicast():
+    c = BusConfig()
+    assert c.mode == "peer" and not c.multicast_scouting and c.connect == ()
+    assert all("127.0.0.1" in e for e in c.listen)
+    z = json.loads(c.to_zenoh().get_json("scouting/multicast/enabled"))
+    assert z is False
+    assert json.loads(BusConfig.spoke(7447).to_zenoh().get_json("connect/endpoints")) == [
+        "tcp/127.0.0.1:7447"]
+    tls = BusConfig(overrides=(("transport/link/tls/enable_mtls", "true"),)).to_zenoh()
+    assert json.loads(tls.get_json("transport/link/tls/enable_mtls")) is True
+    for bad in ({"mode": "boss"}, {"listen": ("127.0.0.1:7447",)}, {"mode": "client"},
+                {"overrides": (("a",),)}):
+        with pytest.raises(ValueError):
+            BusConfig(**bad)
+    with pytest.raises(ValueError):
+        BusConfig(overrides=(("no/such/key", "1"),)).to_zenoh()
+
+
+def test_taken_hub_port_is_a_clear_error():
+    port = free_port()
+    with Bus(BusConfig.hub(port), VID), pytest.raises(BusError, match="cannot open"):
+        Bus(BusConfig.hub(port), VID)
+
+
+# --------------------------------------------------------------------------- pub/sub
+
+
+def test_typed_round_trip_and_counters(buses):
+    hub, spoke = buses
+    got, got_all, errors = [], [], []
+    spoke.subscribe("state", got.append, on_error=lambda k, e: errors.append((k, e.kind)))
+    spoke.subscribe("diagnostics", got.append)
+    spoke.subscribe("state", got_all.append, vehicle_id="*")
+    spoke.announce("tester")
+    assert hub.wait_for_role("tester")                    # so the subscriptions arrived too
+    s = StateMsg.from_x(123, VID, np.arange(12.0))
+    d = schema.DiagnosticsMsg(123, VID, "mpc", "", 1.0, 2.0, 1, 3.0, 0.1, 0)
+    other = StateMsg.from_x(5, "t2", np.zeros(12))
+    assert hub.publish("state", s) and hub.publish("diagnostics", d)
+    assert hub.publish("state", other)                    # dfav/t2/state
+    hub.put_raw("state", b"garbage")
+    hub.put_raw("state", schema.encode(other))            # t2's body on t1's key
+    assert wait_until(lambda: len(got) >= 2 and len(got_all) >= 2 and len(errors) >= 2), (
+        [type(m).__name__ for m in got], [m.vehicle_id for m in got_all], errors)
+    time.sleep(0.1)
+    assert sorted(got, key=lambda m: m.TYPE) == [d, s]    # own vehicle only, typed
+    assert sorted(m.vehicle_id for m in got_all) == ["t1", "t2"]
+    assert sorted(k for _, k in errors) == ["parse", "vehicle"]
+    c = spoke.counters()
+    assert c["decode_errors"] == 4 and c["received"] == 2 + 2 + 4   # two subs see the bad ones
+    assert hub.counters()["published"] == 3
+    with pytest.raises(schema.SchemaError):
+        hub.publish("model", s)                           # wrong type for the topic
+
+
+# --------------------------------------------------------------------------- model updates
+
+
+def test_model_update_applied_without_rebuild(buses, loop):
+    hub, spoke = buses
+    ctrl = loop.controller
+    builds = ProblemOne.builds
+    rx = ModelUpdateReceiver(hub, ctrl)
+    hub.announce("controller")
+    assert rx.n_coef == ctrl.n_coef == len(NAMES) * 6
+    v = ctrl.model_version + 1
+    assert spoke.wait_for_role("controller")
+    msg = update(v, None)
+    assert spoke.publish("model", msg)                    # learner side -> controller side
+    assert wait_until(rx.has_pending)
+    assert ctrl.model_version == v - 1                    # nothing applied behind our back
+    applied = rx.apply_pending(ctrl)                      # the control thread, between steps
+    assert applied == msg
+    assert ctrl.model_version == v
+    np.testing.assert_array_equal(ctrl.coef, flatten_coefficients(msg.coef))
+    out = loop.step(0.0, loop.reference.window(0.0, 1, 0.05).x_ref[0])
+    assert np.all(np.isfinite(out.action.u))
+    assert ProblemOne.builds == builds                    # a parameter change, no rebuild
+    assert rx.apply_pending(ctrl) is None                 # nothing left
+    c = rx.counters()
+    assert c["accepted"] == 1 and c["applied"] == 1 and sum(
+        c[k] for k in ("stale", "foreign_vehicle", "bad_checksum", "wrong_features")) == 0
+    rx.close()
+
+
+def test_receiver_ignores_and_counts_bad_updates(buses, loop):
+    hub, spoke = buses
+    ctrl = loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), max(ctrl.model_version, 3))
+    v0 = ctrl.model_version
+    rx = ModelUpdateReceiver(hub, ctrl)
+    hub.announce("controller")
+    assert spoke.wait_for_role("controller")
+    other = Bus(BusConfig.spoke(int(hub.config.listen[0].rsplit(":", 1)[1])), "t2")
+    try:
+        assert other.wait_for_role("controller", VID)
+        sent = [
+            ("stale", update(v0)),                                      # == current
+            ("stale", update(v0 - 1)),
+            ("wrong_features", update(v0 + 5, names=tuple(reversed(NAMES)))),
+            ("wrong_shape", update(v0 + 6, outputs=OUTPUT_NAMES[:5],
+                                   coef=np.zeros((len(NAMES), 5)))),
+            ("wrong_features", update(v0 + 7, names=NAMES[:10], coef=np.zeros((10, 6)))),
+            ("out_of_bounds", update(v0 + 8, coef=np.full((len(NAMES), 6), 1e6))),
+        ]
+        for item in sent:
+            assert spoke.publish("model", item[1])
+        # Another vehicle's learner publishes on dfav/t2/model: never reaches t1's receiver.
+        assert other.publish("model", update(v0 + 9, vid="t2"))
+        # t2's update pushed onto t1's key, a corrupted checksum, a NaN payload.
+        spoke.put_raw("model", schema.encode(update(v0 + 10, vid="t2")))
+        doc = json.loads(schema.encode(update(v0 + 11)))
+        doc["data"]["coefficients"][0][2] = 42.0
+        spoke.put_raw("model", json.dumps(doc).encode())
+        doc["data"]["coefficients"][0][2] = float("nan")
+        spoke.put_raw("model", json.dumps(doc).encode())
+        n = len(sent) + 3
+        assert wait_until(lambda: rx.counters()["received"] >= n)
+        time.sleep(0.1)
+        c = rx.counters()
+        expect = {}
+        for item in sent:
+            expect[item[0]] = expect.get(item[0], 0) + 1
+        for k, count in expect.items():
+            assert c[k] == count, (k, c)
+        assert c["foreign_vehicle"] == 1 and c["bad_checksum"] == 1 and c["non_finite"] == 1
+        assert c["received"] == n and c["accepted"] == 0
+        assert not rx.has_pending() and rx.apply_pending(ctrl) is None
+        assert ctrl.model_version == v0
+        # A newer good update supersedes an unapplied one; only the newest is applied.
+        assert spoke.publish("model", update(v0 + 20, v0 or None))
+        assert spoke.publish("model", update(v0 + 21, v0 + 20))
+        assert wait_until(lambda: rx.counters()["accepted"] == 2)
+        assert rx.apply_pending(ctrl).version == v0 + 21
+        assert ctrl.model_version == v0 + 21 and rx.counters()["superseded"] == 1
+    finally:
+        other.close()
+        rx.close()
+
+
+def test_offer_and_apply_across_threads_never_half_applied(loop):
+    """The learner thread offers while the control thread steps: every step sees exactly
+    one complete published coefficient vector."""
+    ctrl = loop.controller
+    rx = ModelUpdateReceiver(None, ctrl, vehicle_id=VID)
+    v0 = ctrl.model_version
+    msgs = {v0 + i: update(v0 + i, scale=1e-3 * i) for i in range(1, 40)}
+    flats = {v: flatten_coefficients(m.coef) for v, m in msgs.items()}
+    done = threading.Event()
+
+    def learner():
+        for m in msgs.values():
+            rx.offer(m)
+            time.sleep(0.0005)
+        done.set()
+
+    th = threading.Thread(target=learner)
+    th.start()
+    seen = set()
+    while not (done.is_set() and not rx.has_pending()):
+        rx.apply_pending(ctrl)
+        if ctrl.model_version in flats:
+            np.testing.assert_array_equal(ctrl.coef, flats[ctrl.model_version])
+            seen.add(ctrl.model_version)
+    th.join()
+    assert ctrl.model_version == v0 + 39 and len(seen) >= 2
+
+
+def test_late_joiner_fetches_the_current_model(buses, loop):
+    hub, spoke = buses
+
+    class FakeLearner:
+        current = None
+        callbacks = []
+
+        def add_callback(self, fn):
+            self.callbacks.append(fn)
+
+    lp = LearnerPublisher(spoke, VID, FakeLearner())
+    spoke.announce("learner")
+    assert hub.wait_for_role("learner")
+    v = loop.controller.model_version + 100
+    msg = update(v)
+    lp.latest = msg                                   # as after an accepted update
+    rx = ModelUpdateReceiver(hub, loop.controller, fetch_latest_s=3.0)
+    try:
+        assert rx.has_pending() and rx.apply_pending(loop.controller) == msg
+    finally:
+        rx.close()
+
+
+# --------------------------------------------------------------------------- learner process
+
+
+def test_learner_process_closes_the_loop(loop, tmp_path):
+    """``dfav-fc learner`` in its own process learns from the telemetry of a Case 1 lockstep
+    flight (30 % parametric uncertainty: a real discrepancy) and its update is applied.
+
+    The learner's default baseline needs 2000 samples (100 s at 20 Hz); the flags lower it
+    to 150 (7.5 s) so the flight stays at 12 s."""
+    port = free_port()
+    hub = Bus(BusConfig.hub(port), VID)
+    events: list[LearnerEvent] = []
+    models: list[ModelUpdate] = []
+    hub.subscribe("learner", events.append)
+    hub.subscribe("model", models.append)
+    ctrl = loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)      # a fresh vehicle: physics only
+    rx = ModelUpdateReceiver(hub, ctrl)
+    v_before = ctrl.model_version
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dfav_fc.cli", "learner", "--vehicle-id", VID,
+         "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--baseline-samples", "150",
+         "--recovery-samples", "50", "--recovery-max-samples", "200", "--duration", "90",
+         "--registry", str(tmp_path / "registry")],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: any(e.kind == "learner_up" for e in events), 60.0), \
+            proc.stderr.read() if proc.poll() is not None else "no learner_up"
+        assert hub.wait_for_role("learner")
+        tele = TelemetryPublisher(hub, VID)
+        builds = ProblemOne.builds
+        applied = []
+
+        def hook(meas, out):
+            tele.publish_step(out.t_s, meas.x, out, meas, model_version=ctrl.model_version)
+            got = rx.apply_pending(ctrl)                  # between two steps, as the daemon
+            if got is not None:
+                applied.append((out.t_s, got.version))
+            time.sleep(0.001)                             # the learner keeps up easily
+
+        # A feasible helix excites the data enough for the learner's gate (a hover does
+        # not: its fit extrapolates badly and is refused); same controller, no rebuild.
+        loop.set_reference(TrajectoryReference(make_trajectory("helix", "feasible", 30.0),
+                                               VehicleParams(), offset_ned_m=(0.0, 0.0, -50.0)))
+        log = run_lockstep(loop, plant_config(1, seed=0), 12.0, step_hook=hook)
+        assert np.all(np.isfinite(np.asarray(log.x)))
+        assert wait_until(lambda: models and (applied or rx.has_pending()), 30.0), \
+            (events, rx.counters())
+        if not applied:
+            got = rx.apply_pending(ctrl)
+            applied.append((None, got.version))
+        assert ctrl.model_version == applied[-1][1] == models[-1].version > v_before
+        np.testing.assert_array_equal(ctrl.coef, flatten_coefficients(models[-1].coef))
+        assert ProblemOne.builds == builds
+        accepted = [e for e in events if e.kind == "update_accepted"]
+        assert accepted and accepted[0].version == models[0].version
+        assert models[0].feature_names == NAMES and models[0].verify_checksum()
+        assert tele.counters["measurements"] == 240 and tele.counters["build_errors"] == 0
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            out, err = proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, err = proc.communicate()
+        hub.close()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["input"]["measurements"] >= 200
+    assert summary["learner"]["current_version"] >= 1
+    assert (tmp_path / "registry" / "latest.json").exists()   # persisted for a restart
+
+
+def test_receiver_hands_over_to_the_watchdog_sink(buses, loop):
+    """With the daemon's ControllerModelSink, bus updates go through its watchdog path."""
+    from dfav_fc.model_sink import ControllerModelSink
+
+    hub, spoke = buses
+    ctrl = loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    sink = ControllerModelSink(ctrl, NAMES)
+    rx = ModelUpdateReceiver(hub, ctrl, sink=sink)
+    hub.announce("controller")
+    assert spoke.wait_for_role("controller")
+    builds = ProblemOne.builds
+    assert spoke.publish("model", update(1))
+    assert wait_until(lambda: rx.counters()["accepted"] == 1)
+    assert not rx.has_pending()                       # held by the sink, not the receiver
+    assert sink.apply_pending(0.0) == 1 and ctrl.model_version == 1
+    np.testing.assert_array_equal(ctrl.coef, flatten_coefficients(update(1).coef))
+    assert ProblemOne.builds == builds
+    rx.close()
