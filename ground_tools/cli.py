@@ -2,7 +2,6 @@
 
 Like ``dfav-fc``, every subcommand lives in its own module (``add_arguments(parser)`` and
 ``main(args) -> int``) and is imported only when used; adding one is one ``COMMANDS`` entry.
-Planned: status, arm, disarm, takeoff, goto, fly, land, eval, demo.
 """
 
 from __future__ import annotations
@@ -12,7 +11,15 @@ import importlib
 import sys
 
 # name -> (module, help)
+_GCS = "ground_tools.gcs_commands"
 COMMANDS = {
+    "status": (_GCS, "show the vehicle's state"),
+    "arm": (_GCS, "arm the vehicle"),
+    "disarm": (_GCS, "disarm the vehicle"),
+    "takeoff": (_GCS, "take off (to --alt above home)"),
+    "goto": (_GCS, "fly to a local NED position and hold there"),
+    "fly": (_GCS, "fly a named trajectory with the MPC's full preview"),
+    "land": (_GCS, "land"),
     "view": ("ground_tools.viewer", "live Rerun view of the Zenoh bus, or record it to .rrd"),
 }
 
@@ -30,8 +37,9 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
             mod = importlib.import_module(module)
         except ImportError:
             continue  # not available in this build; running it reports the error
-        if hasattr(mod, "add_arguments"):
-            mod.add_arguments(p)
+        add = getattr(mod, f"add_arguments_{name}", None) or getattr(mod, "add_arguments", None)
+        if add is not None:
+            add(p)
     return ap
 
 

@@ -1,0 +1,283 @@
+"""``dfav-gcs status|arm|disarm|takeoff|goto|fly|land``: ground-station scripts over MAVLink.
+
+Each command connects to the daemon's ground link (default ``udpout:127.0.0.1:14580``),
+waits for its HEARTBEAT, does one job and exits: 0 on success, 3 when no vehicle answers,
+4 when the vehicle refuses (the COMMAND_ACK result and the daemon's STATUSTEXT reason are
+printed), 5 when a flight goal is not reached in time. Long operations show progress.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+from dfav_fc.ground import MAV_CMD_DFAV_FLY_TRAJECTORY, TRAJECTORY_FORMS, TRAJECTORY_IDS  # noqa: E402
+
+EXIT_OK, EXIT_UNREACHABLE, EXIT_REFUSED, EXIT_TIMEOUT = 0, 3, 4, 5
+PX4_OFFBOARD = 6 << 16
+PX4_HOLD = (4 << 16) | (3 << 24)
+RESULTS = {v: k[len("MAV_RESULT_"):] for k, v in vars(mav).items()
+           if k.startswith("MAV_RESULT_") and isinstance(v, int)}
+
+
+class GcsError(Exception):
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", default="udpout:127.0.0.1:14580",
+                   help="MAVLink address of the daemon's ground link")
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")
+    p.add_argument("--target-system", type=int, default=1)
+    p.add_argument("--signing-key-file", default=None,
+                   help="sign our messages (64 hex digits or a passphrase, as the daemon)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+class Link:
+    """One MAVLink connection to the daemon, as a ground station (sysid 255, compid 190)."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.conn = mavutil.mavlink_connection(args.connect, source_system=255,
+                                               source_component=190, dialect="common")
+        if args.signing_key_file:
+            from dfav_fc.adapters.mavlink_link import load_signing_key
+            self.conn.setup_signing(load_signing_key(args.signing_key_file), sign_outgoing=True)
+        self.texts: list[str] = []
+        self.last: dict[str, object] = {}
+
+    def heartbeat(self) -> None:
+        self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def recv(self, timeout: float):
+        msg = self.conn.recv_match(blocking=True, timeout=timeout)
+        if msg is None:
+            return None
+        t = msg.get_type()
+        self.last[t] = msg
+        if t == "STATUSTEXT":
+            self.texts.append(msg.text)
+        return msg
+
+    def wait_for(self, kind: str, timeout: float, cond=lambda m: True):
+        end = time.monotonic() + timeout
+        next_hb = 0.0
+        while time.monotonic() < end:
+            if time.monotonic() >= next_hb:
+                self.heartbeat()
+                next_hb = time.monotonic() + 1.0
+            m = self.recv(min(0.2, max(0.01, end - time.monotonic())))
+            if m is not None and m.get_type() == kind and cond(m):
+                return m
+        return None
+
+    def connect(self) -> None:
+        hb = self.wait_for("HEARTBEAT", self.args.timeout,
+                           lambda m: m.get_srcSystem() == self.args.target_system
+                           and m.type != mav.MAV_TYPE_GCS)
+        if hb is None:
+            raise GcsError(EXIT_UNREACHABLE, f"no vehicle at {self.args.connect} (no HEARTBEAT "
+                                             f"from system {self.args.target_system} within "
+                                             f"{self.args.timeout:g} s)")
+
+    def command(self, cmd: int, *params: float, frame: int | None = None) -> None:
+        """COMMAND_LONG (or COMMAND_INT with a frame), then wait for its COMMAND_ACK."""
+        p = list(params) + [math.nan] * (7 - len(params))
+        n_texts = len(self.texts)
+        for attempt in range(3):
+            if frame is None:
+                self.conn.mav.command_long_send(self.args.target_system, 1, cmd, attempt, *p)
+            else:
+                self.conn.mav.command_int_send(self.args.target_system, 1, frame, cmd, 0, 0,
+                                               *p[:4], int(p[4]), int(p[5]), p[6])
+            ack = self.wait_for("COMMAND_ACK", self.args.timeout / 3, lambda m: m.command == cmd)
+            if ack is not None:
+                break
+        else:
+            raise GcsError(EXIT_UNREACHABLE, f"no COMMAND_ACK for command {cmd}")
+        if ack.result != mav.MAV_RESULT_ACCEPTED:
+            self.wait_for("STATUSTEXT", 0.3)
+            why = "; ".join(self.texts[n_texts:]) or "no reason given"
+            raise GcsError(EXIT_REFUSED, f"refused ({RESULTS.get(ack.result, ack.result)}): "
+                                         f"{why}")
+
+    def position(self, timeout: float = 2.0):
+        return self.wait_for("LOCAL_POSITION_NED", timeout)
+
+
+def _progress(text: str, json_out: bool) -> None:
+    if not json_out:
+        print(f"\r{text:<72s}", end="", file=sys.stderr, flush=True)
+
+
+def cmd_status(link: Link, args: argparse.Namespace) -> dict:
+    hb = link.last["HEARTBEAT"]
+    pos = link.position()
+    st = link.wait_for("SYS_STATUS", 2.0)
+    out = {"system": hb.get_srcSystem(), "armed": bool(hb.base_mode
+                                                       & mav.MAV_MODE_FLAG_SAFETY_ARMED),
+           "custom_mode": int(hb.custom_mode), "system_status": int(hb.system_status)}
+    if pos is not None:
+        out["pos_ned_m"] = [pos.x, pos.y, pos.z]
+        out["vel_ned_m_s"] = [pos.vx, pos.vy, pos.vz]
+    if st is not None:
+        out["sensors_healthy"] = int(st.onboard_control_sensors_health)
+    return out
+
+
+def cmd_arm(link: Link, args: argparse.Namespace, arm: bool = True) -> dict:
+    link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
+    return {"armed": arm}
+
+
+def cmd_takeoff(link: Link, args: argparse.Namespace) -> dict:
+    alt = math.nan if args.alt is None else args.alt
+    link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, alt,
+                 frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+    return {"takeoff": True, "alt_m": None if math.isnan(alt) else alt}
+
+
+def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
+    """Offboard position setpoints at 10 Hz until within --tolerance, then HOLD there."""
+    target = (args.north, args.east, args.down)
+    mask = 0b0000_1111_1111_1000  # position only (and yaw)
+    yaw = math.radians(args.yaw_deg) if args.yaw_deg is not None else 0.0
+    if args.yaw_deg is None:
+        mask |= 1 << 10
+
+    def send() -> None:
+        link.conn.mav.set_position_target_local_ned_send(
+            0, args.target_system, 1, mav.MAV_FRAME_LOCAL_NED, mask, *target, 0, 0, 0,
+            0, 0, 0, yaw, 0)
+
+    for _ in range(5):  # offboard needs a live stream before the switch
+        send()
+        time.sleep(0.1)
+    link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    end = time.monotonic() + args.wait
+    dist = math.inf
+    while time.monotonic() < end:
+        send()
+        pos = link.wait_for("LOCAL_POSITION_NED", 0.1)
+        if pos is not None:
+            dist = math.dist((pos.x, pos.y, pos.z), target)
+            _progress(f"goto {target}: {dist:6.2f} m to go", args.json)
+            if dist <= args.tolerance:
+                break
+    if not args.json:
+        print(file=sys.stderr)
+    link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3)
+    if dist > args.tolerance:
+        raise GcsError(EXIT_TIMEOUT, f"did not reach {target} within {args.wait:g} s "
+                                     f"({dist:.2f} m away)")
+    return {"reached": list(target), "distance_m": dist}
+
+
+def cmd_fly(link: Link, args: argparse.Namespace) -> dict:
+    ids = {v: k for k, v in TRAJECTORY_IDS.items()}
+    forms = {v: k for k, v in TRAJECTORY_FORMS.items()}
+    link.command(MAV_CMD_DFAV_FLY_TRAJECTORY, ids[args.trajectory], forms[args.form],
+                 args.duration)
+    start = time.monotonic()
+    n_texts = len(link.texts)
+    while time.monotonic() - start < args.duration + args.timeout + 5:
+        link.recv(0.2)
+        done = [t for t in link.texts[n_texts:] if "finished" in t.lower()]
+        _progress(f"flying {args.trajectory} ({args.form}): "
+                  f"{min(time.monotonic() - start, args.duration):5.1f} / {args.duration:g} s",
+                  args.json)
+        if done:
+            if not args.json:
+                print(file=sys.stderr)
+            return {"trajectory": args.trajectory, "form": args.form, "status": done[-1]}
+    raise GcsError(EXIT_TIMEOUT, f"{args.trajectory} did not report 'finished' in time")
+
+
+def cmd_land(link: Link, args: argparse.Namespace) -> dict:
+    link.command(mav.MAV_CMD_NAV_LAND)
+    if args.wait <= 0:
+        return {"landing": True}
+    end = time.monotonic() + args.wait
+    while time.monotonic() < end:
+        ext = link.wait_for("EXTENDED_SYS_STATE", 0.5)
+        if ext is not None and ext.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
+            return {"landed": True}
+        pos = link.last.get("LOCAL_POSITION_NED")
+        if pos is not None:
+            _progress(f"landing: z = {pos.z:6.2f} m", args.json)
+    raise GcsError(EXIT_TIMEOUT, f"not on the ground after {args.wait:g} s")
+
+
+def add_arguments_status(p):
+    add_common(p)
+
+
+def add_arguments_arm(p):
+    add_common(p)
+
+
+add_arguments_disarm = add_arguments_arm
+
+
+def add_arguments_takeoff(p):
+    add_common(p)
+    p.add_argument("--alt", type=float, default=None, help="altitude above home, m")
+
+
+def add_arguments_goto(p):
+    add_common(p)
+    for axis in ("north", "east", "down"):
+        p.add_argument(axis, type=float, help=f"{axis} position (local NED), m")
+    p.add_argument("--yaw-deg", type=float, default=None)
+    p.add_argument("--tolerance", type=float, default=0.2, help="arrival radius, m")
+    p.add_argument("--wait", type=float, default=30.0, help="give up after, s")
+
+
+def add_arguments_fly(p):
+    add_common(p)
+    p.add_argument("trajectory", choices=sorted(TRAJECTORY_IDS.values()))
+    p.add_argument("--form", choices=sorted(TRAJECTORY_FORMS.values()), default="feasible")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds")
+
+
+def add_arguments_land(p):
+    add_common(p)
+    p.add_argument("--wait", type=float, default=0.0, help="wait until landed, s (0: no)")
+
+
+HANDLERS = {"status": cmd_status, "arm": cmd_arm,
+            "disarm": lambda link, a: cmd_arm(link, a, arm=False), "takeoff": cmd_takeoff,
+            "goto": cmd_goto, "fly": cmd_fly, "land": cmd_land}
+
+
+def main(args: argparse.Namespace) -> int:
+    link = None
+    try:
+        link = Link(args)
+        link.connect()
+        result = HANDLERS[args.cmd](link, args)
+    except GcsError as exc:
+        print(f"dfav-gcs {args.cmd}: {exc}", file=sys.stderr)
+        return exc.code
+    except OSError as exc:
+        print(f"dfav-gcs {args.cmd}: cannot open {args.connect}: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    finally:
+        if link is not None:
+            link.conn.close()
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(" ".join(f"{k}={v}" for k, v in result.items()))
+    return EXIT_OK
