@@ -1,0 +1,286 @@
+"""The pure commander and the setpoint checks: arming, modes, failsafes with explicit times."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dfav_fc.core.modes import (
+    ACCEPTED,
+    CONTROL,
+    DENIED,
+    FAILSAFE_TRIM,
+    GROUND_IDLE,
+    HOLD_LAST,
+    OFF,
+    Commander,
+    CommanderConfig,
+    Mode,
+    RampReference,
+    SetpointReference,
+    VehicleState,
+    trapezoid,
+)
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.reference import make_trajectory
+from dfav_fc.core.safety import (
+    Envelope,
+    OffboardSetpoint,
+    check_position,
+    check_setpoint,
+    check_trajectory,
+)
+
+
+def state(pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), yaw=0.0, valid=True) -> VehicleState:
+    return VehicleState(valid, np.array(pos, float), np.array(vel, float), yaw)
+
+
+def feed(c: Commander, t: float, st: VehicleState) -> None:
+    c.update_state(t, st)
+    c.tick(t)
+
+
+def airborne(alt: float = 5.0) -> tuple[Commander, float]:
+    c = Commander()
+    feed(c, 0.0, state())
+    assert c.arm(0.0).accepted
+    air = state((0.0, 0.0, -alt))
+    feed(c, 0.1, air)
+    assert c.goto(0.1, (0.0, 0.0, -alt)).accepted
+    feed(c, 0.2, air)
+    return c, 0.2
+
+
+# ------------------------------------------------------------------ arming
+def test_arming_needs_state_and_disarm_in_air_needs_force():
+    c = Commander()
+    d = c.arm(0.0)
+    assert d.result == DENIED and "no vehicle state" in d.reason
+    feed(c, 0.0, state(valid=False))
+    assert not c.arm(0.0).accepted
+    feed(c, 0.1, state())
+    assert c.arm(0.1).accepted and c.armed
+    assert c.arm(0.2).accepted and c.armed            # idempotent
+    assert c.guidance(0.2).action == GROUND_IDLE       # armed on the ground, HOLD
+    feed(c, 0.3, state((0, 0, -3.0)))
+    d = c.disarm(0.3)
+    assert d.result == DENIED and "in the air" in d.reason and c.armed
+    assert c.disarm(0.3, force=True).accepted and not c.armed
+    assert c.disarm(0.4).accepted                     # already disarmed: idempotent
+    assert c.guidance(0.4).action == OFF
+    assert [e.text for e in c.drain_events()][:1] == ["armed"]
+
+
+def test_idle_on_the_ground_auto_disarms():
+    c = Commander(CommanderConfig(idle_disarm_s=10.0))
+    feed(c, 0.0, state())
+    c.arm(0.0)
+    feed(c, 9.9, state())
+    assert c.armed
+    feed(c, 10.05, state())
+    assert not c.armed and "auto-disarm" in c.drain_events()[-1].text
+
+
+# ------------------------------------------------------------------ takeoff / land
+def test_takeoff_ramps_up_then_holds_and_land_disarms():
+    c = Commander()
+    feed(c, 0.0, state())
+    assert c.takeoff(0.0, 3.0).result == DENIED        # not armed
+    c.arm(0.0)
+    assert c.takeoff(0.0, 3.0).accepted and c.mode == Mode.TAKEOFF
+    assert c.takeoff(0.0, 3.0).reason == "already taking off"
+    g = c.guidance(0.0)
+    assert g.action == CONTROL and isinstance(g.reference, RampReference)
+    w = g.reference.window(0.0, 20, 0.05)
+    assert np.allclose(w.x_ref[0, 0:3], 0) and w.x_ref[-1, 2] < 0 and np.all(w.u_ref[:, 0] > 0)
+    end = g.reference.duration_s
+    feed(c, end + 0.1, state((0, 0, -2.95)))
+    assert c.mode == Mode.HOLD and c.landed_state == "in_air"
+    assert any("takeoff complete" in e.text for e in c.drain_events())
+    assert c.land(end + 0.2).accepted and c.mode == Mode.LAND
+    assert c.landed_state == "landing"
+    feed(c, 20.0, state((0, 0, 0.0)))
+    assert c.armed
+    feed(c, 21.01, state((0, 0, 0.0)))
+    assert not c.armed and c.mode == Mode.HOLD
+
+
+def test_takeoff_default_altitude_and_geofence():
+    c = Commander(CommanderConfig(takeoff_alt_m=2.5, envelope=Envelope(max_altitude_m=10.0)))
+    feed(c, 0.0, state())
+    c.arm(0.0)
+    assert c.takeoff(0.0, 50.0).result == DENIED
+    assert "ceiling" in c.takeoff(0.0, 50.0).reason
+    assert c.takeoff(0.0, None).accepted
+    assert c._takeoff[0][2] == pytest.approx(-2.5)
+
+
+def test_trapezoid_profile():
+    tau = np.linspace(0, 10, 1001)
+    s, v, a, total = trapezoid(4.0, 1.0, 1.0, tau)
+    assert total == pytest.approx(5.0) and s[-1] == pytest.approx(4.0)
+    assert np.max(v) == pytest.approx(1.0) and np.all(np.diff(s) >= -1e-12)
+    s, v, _, total = trapezoid(0.5, 1.0, 1.0, tau)   # triangle
+    assert s[-1] == pytest.approx(0.5) and np.max(v) < 1.0
+
+
+# ------------------------------------------------------------------ offboard
+def test_offboard_needs_a_live_stream_and_loss_holds_then_lands():
+    cfg = CommanderConfig(offboard_timeout_s=1.0, offboard_loss_land_s=5.0)
+    c = Commander(cfg)
+    c, t = airborne()
+    c.replace_config(cfg)
+    d = c.set_mode(t, Mode.OFFBOARD)
+    assert d.result == DENIED and "setpoint" in d.reason
+    sp = OffboardSetpoint(pos_ned_m=(1.0, 2.0, -4.0), yaw_rad=0.5)
+    assert c.offboard_setpoint(t, sp).accepted
+    assert c.set_mode(t, Mode.OFFBOARD).accepted and c.mode == Mode.OFFBOARD
+    assert c.set_mode(t, Mode.OFFBOARD).accepted      # idempotent
+    g = c.guidance(t)
+    assert isinstance(g.reference, SetpointReference)
+    # approached along a ramp from where the vehicle is (a step would upset the MPC)
+    w = g.reference.window(t, 5, 0.05)
+    assert np.allclose(w.x_ref[0, 0:3], [0.0, 0.0, -5.0]) and np.allclose(w.x_ref[:, 8], 0.5)
+    w = g.reference.window(t + 10.0, 5, 0.05)
+    assert np.allclose(w.x_ref[:, 0:3], [1.0, 2.0, -4.0]) and np.allclose(w.x_ref[:, 3:6], 0)
+    # the stream lives: no failsafe
+    for k in range(1, 20):
+        c.offboard_setpoint(t + 0.1 * k, sp)
+        feed(c, t + 0.1 * k, state((0, 0, -5)))
+    assert c.mode == Mode.OFFBOARD
+    t_last = t + 1.9
+    feed(c, t_last + 0.99, state((1, 2, -4)))
+    assert c.mode == Mode.OFFBOARD
+    feed(c, t_last + 1.01, state((1, 2, -4)))            # offboard loss -> hold
+    assert c.mode == Mode.HOLD and c.armed
+    assert "offboard setpoints lost" in c.drain_events()[-1].text
+    feed(c, t_last + 1.01 + 4.9, state((1, 2, -4)))
+    assert c.mode == Mode.HOLD
+    feed(c, t_last + 1.01 + 5.01, state((1, 2, -4)))     # ... then land
+    assert c.mode == Mode.LAND
+
+
+def test_operator_mode_change_cancels_the_offboard_loss_landing():
+    c, t = airborne()
+    c.offboard_setpoint(t, OffboardSetpoint(pos_ned_m=(0.0, 0.0, -5.0)))
+    c.set_mode(t, Mode.OFFBOARD)
+    feed(c, t + 1.5, state((0, 0, -5)))
+    assert c.mode == Mode.HOLD
+    assert c.set_mode(t + 1.6, Mode.HOLD).accepted
+    feed(c, t + 20.0, state((0, 0, -5)))
+    assert c.mode == Mode.HOLD
+
+
+def test_velocity_setpoint_integrates_and_stops_at_the_fence():
+    env = Envelope(max_horizontal_m=10.0)
+    ref = SetpointReference(OffboardSetpoint(vel_ned_m_s=(2.0, 0.0, 0.0)), 0.0, (0.0, 0.0, -5.0),
+                            0.0, env, VehicleParams(), 1.0)
+    w = ref.window(0.5, 10, 0.1)
+    assert w.x_ref[0, 0] == pytest.approx(1.0) and w.x_ref[5, 0] == pytest.approx(2.0)
+    assert np.allclose(w.x_ref[:, 3], 2.0)
+    far = SetpointReference(OffboardSetpoint(vel_ned_m_s=(2.0, 0.0, 0.0)), 0.0, (9.5, 0.0, -5.0),
+                            0.0, env, VehicleParams(), 1.0)
+    w = far.window(1.0, 10, 0.1)
+    assert np.max(w.x_ref[:, 0]) <= 10.0 and w.x_ref[-1, 3] == 0.0
+
+
+def test_pos_vel_acc_setpoint_extrapolates_with_a_cap():
+    sp = OffboardSetpoint((0.0, 0.0, -5.0), (1.0, 0.0, 0.0), (1.0, 0.0, 0.0), None, 0.2)
+    ref = SetpointReference(sp, 0.0, (0.0, 0.0, -5.0), 0.0, Envelope(), VehicleParams(), 1.0)
+    w = ref.window(0.0, 30, 0.1)
+    assert w.x_ref[10, 0] == pytest.approx(1.5)                 # p + v t + a t^2 / 2 at 1 s
+    assert w.x_ref[30, 0] == pytest.approx(1.5)                 # capped
+    assert w.x_ref[5, 8] == pytest.approx(0.1) and w.x_ref[5, 11] == pytest.approx(0.2)
+    assert w.u_ref[0, 0] > VehicleParams().mass_kg * VehicleParams().g_m_s2
+
+
+# ------------------------------------------------------------------ state loss
+def test_state_loss_holds_last_then_trim_then_cut():
+    cfg = CommanderConfig(state_loss_timeout_s=0.5, failsafe_trim_s=2.0)
+    c, t = airborne()
+    c.replace_config(cfg)
+    lost = state(valid=False)
+    feed(c, t + 0.3, lost)
+    assert c.guidance(t + 0.3).action == HOLD_LAST and c.mode == Mode.HOLD
+    feed(c, t + 0.49, lost)
+    assert c.mode == Mode.HOLD
+    feed(c, t + 0.51, lost)
+    assert c.mode == Mode.FAILSAFE and c.guidance(t + 0.51).action == FAILSAFE_TRIM
+    assert c.drain_events()[-1].severity == "critical"
+    assert not c.set_mode(t + 0.6, Mode.LAND).accepted and not c.takeoff(t + 0.6, 9).accepted
+    feed(c, t + 2.5, lost)
+    assert c.armed
+    feed(c, t + 2.52, lost)
+    assert not c.armed and c.guidance(t + 2.6).action == OFF
+    assert "motors cut" in c.drain_events()[-1].text
+
+
+def test_state_back_during_failsafe_holds_where_it_is():
+    c, t = airborne()
+    feed(c, t + 0.6, state(valid=False))
+    assert c.mode == Mode.FAILSAFE
+    feed(c, t + 1.0, state((3.0, 0.0, -4.0)))
+    assert c.mode == Mode.HOLD and c.armed
+    w = c.guidance(t + 1.0).reference.window(t + 1.0, 2, 0.05)
+    assert np.allclose(w.x_ref[0, 0:3], [3.0, 0.0, -4.0])
+
+
+def test_state_loss_on_the_ground_disarms_at_once():
+    c = Commander()
+    feed(c, 0.0, state())
+    c.arm(0.0)
+    feed(c, 0.1, state())
+    feed(c, 0.7, state(valid=False))
+    assert not c.armed
+
+
+# ------------------------------------------------------------------ trajectories
+def test_named_trajectory_is_shifted_checked_and_reports_progress():
+    c, t = airborne(5.0)
+    traj = make_trajectory("helix", "feasible", 8.0)
+    assert c.fly_trajectory(t, traj, 8.0).accepted and c.mode == Mode.TRAJECTORY
+    assert c.fly_trajectory(t, traj, 8.0).reason == "already flying it"
+    x0 = c.guidance(t).reference.window(t, 1, 0.05).x_ref[0]
+    assert np.allclose(x0[0:3], [0.0, 0.0, -5.0], atol=1e-9)
+    for k in range(1, 90):
+        feed(c, t + 0.1 * k, state((0, 0, -5)))
+    texts = [e.text for e in c.drain_events()]
+    assert any("25 %" in s for s in texts) and any("finished" in s for s in texts)
+    assert c.mode == Mode.HOLD
+    printed = make_trajectory("helix", "printed", 20.0)   # climbs 50 m/s: refused
+    d = c.fly_trajectory(t + 10, printed, 20.0)
+    assert d.result == DENIED and ("speed" in d.reason or "geofence" in d.reason)
+
+
+# ------------------------------------------------------------------ safety
+@pytest.mark.parametrize("sp, fragment", [
+    (OffboardSetpoint(pos_ned_m=(600.0, 0.0, -5.0)), "geofence"),
+    (OffboardSetpoint(pos_ned_m=(0.0, 0.0, -130.0)), "ceiling"),
+    (OffboardSetpoint(pos_ned_m=(0.0, 0.0, 2.0)), "below the floor"),
+    (OffboardSetpoint(pos_ned_m=(math.nan, 0.0, -5.0)), "not finite"),
+    (OffboardSetpoint(vel_ned_m_s=(20.0, 0.0, 0.0)), "velocity"),
+    (OffboardSetpoint(vel_ned_m_s=(math.inf, 0.0, 0.0)), "not finite"),
+    (OffboardSetpoint((0.0, 0.0, -5.0), (1.0, 0, 0), (30.0, 0.0, 0.0)), "acceleration"),
+    (OffboardSetpoint(pos_ned_m=(0.0, 0.0, -5.0), yaw_rate_rad_s=9.0), "yaw rate"),
+    (OffboardSetpoint(), "neither"),
+])
+def test_setpoints_outside_the_envelope_are_refused(sp, fragment):
+    assert fragment in check_setpoint(sp, Envelope())
+
+
+def test_envelope_accepts_inside_and_checks_trajectories():
+    env = Envelope()
+    assert check_position((499.0, -499.0, -119.0), env) == ""
+    assert check_setpoint(OffboardSetpoint((1.0, 2.0, -3.0), (1.0, 0.0, 0.0)), env) == ""
+    traj = make_trajectory("straight_level", "feasible", 60.0)   # 10 m/s for 60 s
+    start = np.asarray(traj.sample(0.0).pos_ned_m)
+    assert "geofence" in check_trajectory(traj, -start + [0, 0, -5], 60.0, env)
+    assert check_trajectory(traj, -start + [0, 0, -5], 20.0, env) == ""
+    c = Commander(CommanderConfig(envelope=env))
+    feed(c, 0.0, state())
+    c.arm(0.0)
+    assert c.offboard_setpoint(0.0, OffboardSetpoint(pos_ned_m=(600.0, 0, -5))).result == DENIED
+    assert c.offboard_setpoint(0.0, OffboardSetpoint(pos_ned_m=(6.0, 0, -5))).result == ACCEPTED

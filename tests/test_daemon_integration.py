@@ -1,0 +1,470 @@
+"""The daemon as a real process: ``dfav-sim run --clock lockstep`` + ``dfav-fc run`` on loopback,
+a passive UDP tap between them (every actuator value checked), pymavlink on the ground link.
+
+No timing thresholds: what is asserted is behaviour (arrival within 0.2 m, every lockstep step
+answered, failsafes firing within their timeouts in vehicle time, nothing out of bounds).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import re
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as m2  # noqa: E402
+from pymavlink.generator.mavcrc import x25crc  # noqa: E402
+
+from dfav_fc.ground import (  # noqa: E402
+    MAV_CMD_DFAV_FLY_TRAJECTORY,
+    PX4_AUTO_LAND,
+    PX4_AUTO_LOITER,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    px4_custom_mode,
+)
+from ground_tools.bench_link import (  # noqa: E402
+    HOME_ALT_AMSL_M,
+    REPO,
+    GroundClient,
+    Stack,
+    arm_and_take_off,
+)
+
+pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
+
+POS_ONLY_MASK = 0x09F8        # what MAVSDK's set_position_ned sends (yaw used, rest ignored)
+HOME_LAT, HOME_LON = 47.397742, 8.545594
+
+
+def assert_clean_lockstep(stack: Stack, daemon: dict, vehicle: dict, min_steps: int) -> None:
+    """Every step answered, nothing refused by the vehicle, nothing out of bounds."""
+    logs = stack.logs()
+    assert vehicle["lockstep_steps"] >= min_steps, logs
+    assert vehicle["actuators_rejected"] == 0, vehicle["rejected_by_reason"]
+    assert vehicle["stale"] == 0 and vehicle["duplicate"] == 0, vehicle
+    assert vehicle["stalls"] == 0, logs
+    assert vehicle["no_lockstep_flag"] == 0
+    assert 0 <= vehicle["actuators_accepted"] - vehicle["lockstep_steps"] <= 1
+    assert daemon["actuator_bounds_violations"] == 0
+    assert stack.tap is not None and stack.tap.actuator_violations == []
+    assert stack.daemon_returncode == 0, logs
+
+
+def stream_setpoint(gcs: GroundClient, x: float, y: float, z: float, seconds: float,
+                    until=None) -> bool:
+    """Send a position setpoint at 20 Hz (wall) for up to ``seconds``; stop early on until()."""
+    t_end = time.monotonic() + seconds
+    next_send = 0.0
+    while time.monotonic() < t_end:
+        if time.monotonic() >= next_send:
+            gcs.send(gcs.mav.set_position_target_local_ned_encode(
+                0, 1, 1, m2.MAV_FRAME_LOCAL_NED, POS_ONLY_MASK, x, y, z, 0, 0, 0, 0, 0, 0, 0.0, 0))
+            next_send = time.monotonic() + 0.05
+        for m in gcs.poll(0.02):
+            if until is not None and until(m):
+                return True
+    return False
+
+
+def heartbeat_mode(gcs: GroundClient, timeout_s: float = 3.0) -> m2.MAVLink_message:
+    hb = gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1,
+                      timeout_s)
+    assert hb is not None
+    return hb
+
+
+# ---------------------------------------------------------------------- flight
+def test_pymavlink_flight_takeoff_goto_offboard_trajectory_land():
+    # 3 s offboard timeout: lockstep runs ~5x real time, so a client stalled 0.2 s by a busy
+    # machine would already be a genuine 1 s loss (the failsafe test checks the default)
+    stack = Stack(daemon_args=("--log-level", "info", "--offboard-timeout", "3")).start()
+    gcs = GroundClient(stack.ground_addr)
+    try:
+        gcs.heartbeat()
+        hb = heartbeat_mode(gcs, 10)
+        assert hb.autopilot == m2.MAV_AUTOPILOT_GENERIC
+        assert hb.custom_mode == px4_custom_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+        arm_and_take_off(gcs, 2.5)
+        ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.2, 20, settle_s=0.3)
+        assert ok, (last, stack.logs())
+
+        # goto: MAV_CMD_DO_REPOSITION as COMMAND_INT (what MAVSDK's goto_location sends)
+        lat = HOME_LAT + math.degrees(3.0 / 6378137.0)
+        lon = HOME_LON + math.degrees(-2.0 / (6378137.0 * math.cos(math.radians(HOME_LAT))))
+        gcs.send(gcs.mav.command_int_encode(1, 1, m2.MAV_FRAME_GLOBAL_INT,
+                                            m2.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, math.nan,
+                                            int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                            HOME_ALT_AMSL_M + 4.0))
+        ack = gcs.wait_for(lambda m: m.get_type() == "COMMAND_ACK"
+                           and m.command == m2.MAV_CMD_DO_REPOSITION, 3)
+        assert ack is not None and ack.result == m2.MAV_RESULT_ACCEPTED
+        ok, last = gcs.wait_position((3.0, -2.0, -4.0), 0.2, 30, settle_s=0.5)
+        assert ok, (last, gcs.statustexts)
+
+        # offboard position setpoints: a stream first, then the mode
+        stream_setpoint(gcs, -1.0, 1.0, -3.0, 0.3)
+        gcs.send(gcs.command_encode(m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_OFFBOARD))
+        acked = stream_setpoint(gcs, -1.0, 1.0, -3.0, 3.0,
+                                lambda m: m.get_type() == "COMMAND_ACK" and m.command == 176)
+        assert acked and gcs.last["COMMAND_ACK"].result == m2.MAV_RESULT_ACCEPTED
+        assert stream_setpoint(gcs, -1.0, 1.0, -3.0, 30.0,
+                               lambda m: m.get_type() == "LOCAL_POSITION_NED"
+                               and math.dist((m.x, m.y, m.z), (-1.0, 1.0, -3.0)) < 0.2), (
+            str(gcs.last.get("LOCAL_POSITION_NED")), gcs.statustexts, str(heartbeat_mode(gcs)),
+            stack.logs())
+        inside = []
+        stream_setpoint(gcs, -1.0, 1.0, -3.0, 1.0, lambda m: m.get_type() == "LOCAL_POSITION_NED"
+                        and inside.append(math.dist((m.x, m.y, m.z), (-1.0, 1.0, -3.0))) and False)
+        assert inside and max(inside) < 0.2, inside      # it stays there
+        # (keep streaming while waiting: 1 s of wall time is ~5 s of lockstep vehicle time)
+        assert stream_setpoint(gcs, -1.0, 1.0, -3.0, 3.0, lambda m: m.get_type() == "HEARTBEAT"
+                               and m.get_srcComponent() == 1)
+        assert gcs.last["HEARTBEAT"].custom_mode == px4_custom_mode(PX4_MAIN_OFFBOARD)
+
+        # a named trajectory with the full preview, then land
+        assert gcs.command(m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_AUTO, PX4_AUTO_LOITER) == 0
+        mark = gcs.mark()
+        assert gcs.command(MAV_CMD_DFAV_FLY_TRAJECTORY, 2, 1, 6.0) == m2.MAV_RESULT_ACCEPTED
+        assert gcs.wait_text("helix finished", 30, since=mark) is not None, gcs.statustexts
+        assert any("helix: 50 %" in t for t in gcs.statustexts)
+        mark = gcs.mark()
+        assert gcs.command(m2.MAV_CMD_NAV_LAND) == m2.MAV_RESULT_ACCEPTED
+        assert gcs.wait_text("landed: disarmed", 40, since=mark) is not None, gcs.statustexts
+        es = gcs.wait_for(lambda m: m.get_type() == "EXTENDED_SYS_STATE", 3)
+        assert es.landed_state == m2.MAV_LANDED_STATE_ON_GROUND
+        last_t_ms = gcs.last["LOCAL_POSITION_NED"].time_boot_ms
+    finally:
+        gcs.close()
+        daemon, vehicle = stack.stop()
+    assert last_t_ms >= 20_000          # at least a 20 s lockstep flight (vehicle time)
+    assert_clean_lockstep(stack, daemon, vehicle, 400)
+    assert daemon["actuator_messages_armed"] >= 300
+    assert vehicle["sim_time_s"] == pytest.approx(vehicle["lockstep_steps"] * 0.05)
+
+
+# ---------------------------------------------------------------------- failsafes
+def heartbeat_after_text(gcs: GroundClient, fragment: str, timeout_s: float = 3.0
+                         ) -> m2.MAVLink_message:
+    """The first autopilot HEARTBEAT received after the STATUSTEXT chunk holding fragment's
+    start (from the log, so a poll batch that held both cannot hide it)."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        idx = [i for i, m in enumerate(gcs.log) if m.get_type() == "STATUSTEXT"
+               and fragment[:20] in m.text]
+        if idx:
+            for m in gcs.log[idx[-1]:]:
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    return m
+        assert time.monotonic() < t_end, f"no heartbeat after {fragment!r}"
+        gcs.poll(0.05)
+
+
+def _age_in(text: str) -> float:
+    return float(re.search(r"for ([0-9.]+) s", text).group(1))
+
+
+def test_offboard_loss_and_state_loss_failsafes_fire_within_their_timeouts():
+    stack = Stack(daemon_args=("--offboard-timeout", "1.0", "--offboard-land-after", "2.0",
+                               "--state-loss-timeout", "0.5", "--failsafe-trim-time", "1.0"))
+    stack.start()
+    gcs = GroundClient(stack.ground_addr)
+    try:
+        gcs.heartbeat()
+        # 20 Hz heartbeats: the HOLD phase is 2 s of vehicle time, well under 1 s of wall time
+        assert gcs.command(m2.MAV_CMD_SET_MESSAGE_INTERVAL, m2.MAVLINK_MSG_ID_HEARTBEAT,
+                           50_000) == m2.MAV_RESULT_ACCEPTED
+        arm_and_take_off(gcs, 3.0)
+        stream_setpoint(gcs, 0.0, 0.0, -3.0, 0.3)
+        assert gcs.command(m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_OFFBOARD) == 0
+        stream_setpoint(gcs, 0.0, 0.0, -3.0, 1.0)
+        # stop streaming: hold after 1 s, land after 2 s more (vehicle time)
+        mark = gcs.mark()
+        lost = gcs.wait_text("offboard setpoints lost", 20, since=mark)
+        assert lost is not None
+        assert 1.0 < _age_in(lost) <= 1.0 + 0.05 + 1e-6       # within one control period
+        hb = heartbeat_after_text(gcs, "offboard setpoints lost")
+        if not any("offboard loss: landing" in t for t in gcs.statustexts[mark:]):
+            assert hb.custom_mode == px4_custom_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+        landing = gcs.wait_text("offboard loss: landing", 20, since=mark)
+        assert landing is not None
+        assert gcs.wait_text("landed: disarmed", 40, since=mark) is not None
+        modes = [m.custom_mode for m in gcs.log if m.get_type() == "HEARTBEAT"]
+        loiter, land = (px4_custom_mode(PX4_MAIN_AUTO, s) for s in (PX4_AUTO_LOITER,
+                                                                    PX4_AUTO_LAND))
+        i_off = max(i for i, c in enumerate(modes) if c == px4_custom_mode(PX4_MAIN_OFFBOARD))
+        after = modes[i_off:]
+        assert loiter in after and land in after and after.index(loiter) < after.index(land)
+
+        # state loss: the tap stops forwarding LOCAL_POSITION_NED in the air
+        arm_and_take_off(gcs, 3.0)
+        assert stack.tap is not None
+        mark = gcs.mark()
+        stack.tap.drop_to_daemon = lambda mid: mid == m2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        fs = gcs.wait_text("vehicle state lost", 20, since=mark)
+        assert fs is not None and "failsafe" in fs, fs
+        # invalid once the newest position is > 0.1 s old; failsafe 0.5 s after that
+        assert 0.5 < _age_in(fs) <= 0.5 + 0.05 + 1e-6
+        hb = heartbeat_after_text(gcs, "vehicle state lost")
+        assert hb.system_status == m2.MAV_STATE_EMERGENCY and hb.base_mode & 128
+        assert gcs.wait_text("motors cut", 20, since=mark) is not None
+        hb = gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & 128, 3)
+        assert hb is not None
+        assert gcs.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1) == m2.MAV_RESULT_DENIED
+        stack.tap.drop_to_daemon = None
+        stack.tap.dropped = 0
+    finally:
+        gcs.close()
+        daemon, vehicle = stack.stop()
+    assert daemon["commander"]["offboard_losses"] == 1
+    assert daemon["commander"]["state_loss_failsafes"] == 1
+    assert daemon["guidance_actions"]["failsafe_trim"] >= 19      # ~1 s at 20 Hz
+    assert_clean_lockstep(stack, daemon, vehicle, 100)
+
+
+# ---------------------------------------------------------------------- signing
+def test_signing_unsigned_refused_signed_accepted_replay_refused(tmp_path):
+    key_file = tmp_path / "signing.key"
+    key_file.write_text("dfav test passphrase\n")
+    key = __import__("hashlib").sha256(b"dfav test passphrase").digest()
+    stack = Stack(daemon_args=("--signing-key-file", str(key_file))).start()
+    signed = GroundClient(stack.ground_addr, signing_key=key)
+    plain = GroundClient(stack.ground_addr, sysid=254)
+    try:
+        signed.heartbeat()
+        assert signed.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 20) is not None
+        hb = heartbeat_mode(signed)
+        assert hb.get_msgbuf()[2] & 1                      # the daemon signs its messages
+        plain.heartbeat()
+        assert plain.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=1.0) is None
+        assert plain.log == []                            # unsigned: not even a peer
+        raw_arm = signed.send(signed.command_encode(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+        ack = signed.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 3)
+        assert ack is not None and ack.result == m2.MAV_RESULT_ACCEPTED
+        assert signed.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 0) == m2.MAV_RESULT_ACCEPTED
+        signed.send_raw(raw_arm)                           # replayed signed packet
+        assert signed.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 1.0) is None
+        hb = heartbeat_mode(signed)
+        assert not hb.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED
+        bad = GroundClient(stack.ground_addr, sysid=253, signing_key=bytes(32))
+        bad.heartbeat()
+        assert bad.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=1.0) is None
+        bad.close()
+    finally:
+        signed.close()
+        plain.close()
+        daemon, vehicle = stack.stop()
+    rej = daemon["ground_link"]["rejected"]
+    assert rej["unsigned"] >= 2 and rej["replay"] >= 1 and rej["bad_signature"] >= 2
+    assert daemon["ground"]["command_results"] == {"accepted": 2}
+
+
+# ---------------------------------------------------------------------- fuzz
+IDS = sorted(m2.mavlink_map)
+SPECIAL = [struct.pack("<f", v) for v in (math.nan, math.inf, -math.inf, 3.0e38, -0.0)]
+COMMANDS = [400, 176, 22, 21, 192, 512, 511, 510, 520, 410, MAV_CMD_DFAV_FLY_TRAJECTORY, 0, 16]
+FLOATS = [math.nan, math.inf, -math.inf, 0.0, 1.0, -1.0, 1e38, 21196.0, 4.0, 6.0, 3.0, 1e-9]
+
+
+def _frame(rng: random.Random, msgid: int | None = None, payload: bytes | None = None,
+           sysid: int | None = None) -> bytes:
+    """A well-formed MAVLink 2 frame (correct CRC) with random field values."""
+    msgid = rng.choice(IDS) if msgid is None else msgid
+    cls = m2.mavlink_map[msgid]
+    if payload is None:
+        p = bytearray(rng.randbytes(cls.unpacker.size))
+        if rng.random() < 0.5:
+            for _ in range(rng.randint(1, 4)):
+                off = rng.randrange(0, max(1, len(p) - 3)) & ~3
+                p[off:off + 4] = rng.choice(SPECIAL)
+        payload = bytes(p)
+    hdr = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, rng.randrange(256),
+                      rng.randrange(256) if sysid is None else sysid, rng.randrange(256),
+                      msgid & 0xFFFF, msgid >> 16)
+    crc = x25crc(hdr[1:] + payload)
+    crc.accumulate(bytes([cls.crc_extra]))
+    return hdr + payload + struct.pack("<H", crc.crc)
+
+
+def _targeted(rng: random.Random, mav: m2.MAVLink) -> bytes:
+    """A frame aimed at the handlers the daemon has, with random (often nasty) values."""
+    f = lambda: rng.choice(FLOATS) if rng.random() < 0.6 else rng.uniform(-1e3, 1e3)  # noqa
+    kind = rng.randrange(6)
+    if kind == 0:
+        msg = mav.command_long_encode(1, rng.choice([0, 1]), rng.choice(COMMANDS), rng.randrange(3),
+                                      *(f() for _ in range(7)))
+    elif kind == 1:
+        msg = mav.command_int_encode(1, 1, rng.randrange(12), rng.choice(COMMANDS), 0, 0,
+                                     *(f() for _ in range(4)), rng.randrange(-2**31, 2**31),
+                                     rng.randrange(-2**31, 2**31), f())
+    elif kind == 2:
+        msg = mav.set_position_target_local_ned_encode(
+            0, 1, 1, rng.choice([1, 8, 0, 7]), rng.choice([0x9F8, 0x9C7, 0x800, 0x9C0,
+                                                           rng.randrange(65536)]),
+            *(f() for _ in range(11)))
+    elif kind == 3:
+        msg = mav.param_set_encode(1, 1, rng.choice([b"COM_OF_LOSS_T", b"DFAV_TERM_RAD",
+                                                     b"MIS_TAKEOFF_ALT", b"DFAV_HORIZON",
+                                                     rng.randbytes(16)]), f(), rng.randrange(12))
+    elif kind == 4:
+        msg = mav.set_mode_encode(1, rng.randrange(256), rng.randrange(2**32))
+    else:
+        msg = mav.highres_imu_encode(rng.randrange(2**64), *(f() for _ in range(13)),
+                                     rng.randrange(65536))
+    return msg.pack(mav)
+
+
+def fuzz_frames(rng: random.Random, n: int, targeted: bool) -> list[bytes]:
+    mav = m2.MAVLink(None, srcSystem=201, srcComponent=1)
+    out = []
+    for _ in range(n):
+        r = rng.random()
+        if r < 0.25:
+            out.append(_targeted(rng, mav) if targeted and rng.random() < 0.6 else _frame(rng))
+            continue
+        base = _frame(rng)
+        if r < 0.45:
+            out.append(base[:rng.randrange(len(base))])                  # truncated
+        elif r < 0.65:
+            b = bytearray(base)
+            for _ in range(rng.randint(1, 3)):
+                b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)       # bit flips
+            out.append(bytes(b))
+        elif r < 0.8:
+            out.append(base[:-2] + bytes([base[-2] ^ 0x5A, base[-1]]))  # bad CRC
+        else:
+            out.append(rng.randbytes(rng.randrange(0, 300)))           # random bytes
+    return out
+
+
+def _ping_sync(sock: socket.socket, addr: tuple[str, int], seq: int,
+               timeout_s: float = 2.0) -> bool:
+    mav = m2.MAVLink(None, srcSystem=201, srcComponent=1)
+    sock.sendto(mav.ping_encode(seq, seq, 0, 0).pack(mav), addr)
+    parser = m2.MAVLink(None)
+    parser.robust_parsing = True
+    sock.settimeout(0.05)
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        try:
+            data, _ = sock.recvfrom(65535)
+        except TimeoutError:
+            continue
+        parser.buf, parser.buf_index = bytearray(), 0
+        for m in parser.parse_buffer(data) or []:
+            if m.get_type() == "PING" and m.seq == seq and m.target_system == 201:
+                return True
+    return False
+
+
+def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
+    n_per_port = 100_000
+    stack = Stack(daemon_args=("--log-level", "warning")).start()
+    gcs = GroundClient(stack.ground_addr)
+    attackers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
+    sent = {"ground": 0, "vehicle_foreign": 0, "vehicle_trusted": 0}
+    try:
+        gcs.heartbeat()
+        arm_and_take_off(gcs, 3.0)
+        assert stack.tap is not None
+        answered_before = len(stack.tap.answer_ns)
+        rng = random.Random(20240613)
+        vehicle_addr = ("127.0.0.1", stack.daemon_vehicle_port)
+        t0 = time.monotonic()
+        chunk = 200
+        for ping_seq, _ in enumerate(range(0, n_per_port, chunk), start=1):
+            g = fuzz_frames(rng, chunk, targeted=True)
+            v = fuzz_frames(rng, chunk, targeted=False)
+            for i, data in enumerate(g):
+                attackers[i % 2].sendto(data, stack.ground_addr)
+            sent["ground"] += len(g)
+            for i, data in enumerate(v):
+                if i % 2:
+                    attackers[2].sendto(data, vehicle_addr)          # a foreign source
+                    sent["vehicle_foreign"] += 1
+                else:
+                    stack.tap.inject_to_daemon(data)                 # from the vehicle address
+                    sent["vehicle_trusted"] += 1
+            gcs.poll(0.0)
+            # Pace by feedback: the PING answer proves the daemon drained the ground queue up
+            # to it (and the vehicle queue, read first, at least as far): no kernel drops.
+            _ping_sync(attackers[0], stack.ground_addr, ping_seq)
+            assert stack.daemon.poll() is None, stack.logs()
+        fuzz_wall_s = time.monotonic() - t0
+        # the loop keeps going after the flood
+        n_mid = len(stack.tap.answer_ns)
+        gcs.wait_for(lambda m: False, 2.0)
+        n_after = len(stack.tap.answer_ns)
+        assert stack.daemon.poll() is None, stack.logs()
+        hb = heartbeat_mode(gcs)
+    finally:
+        for s in attackers:
+            s.close()
+        gcs.close()
+        daemon, vehicle = stack.stop()
+    assert sent["ground"] == n_per_port
+    assert sent["vehicle_foreign"] + sent["vehicle_trusted"] == n_per_port
+    assert n_mid > answered_before + 20, "the loop stalled during the fuzz"
+    assert n_after > n_mid + 10, "the loop stalled after the fuzz"
+    assert hb is not None
+    assert daemon["actuator_bounds_violations"] == 0
+    assert stack.tap.actuator_violations == []
+    assert vehicle["actuators_rejected"] == 0 and vehicle["stale"] == 0
+    assert daemon["counters"].get("control_errors", 0) == 0
+    g, v = daemon["ground_link"], daemon["vehicle_link"]
+    # most datagrams reached the daemon and were classified (the kernel may drop a few)
+    assert g["rx_datagrams"] >= 0.9 * n_per_port, g
+    assert v["rx_datagrams"] >= 0.9 * n_per_port, v
+    for kind in ("bad_crc", "truncated", "bad_prefix", "unknown_id"):
+        assert g["rejected"].get(kind, 0) > 0 and v["rejected"].get(kind, 0) > 0, kind
+    assert daemon["counters"]["vehicle_foreign_source"] > 0
+    assert daemon["estimator"]["rejected_total"] > 0
+    assert daemon["ground"]["counters"].get("handler_errors", 0) == 0
+    assert daemon["counters"].get("vehicle_handler_errors", 0) == 0
+    print(f"fuzz: {sum(sent.values())} frames in {fuzz_wall_s:.1f} s; ground rejected "
+          f"{g['rejected_total']}, vehicle rejected {v['rejected_total']}")
+
+
+# ---------------------------------------------------------------------- realtime
+def test_realtime_clock_takeoff_and_hold():
+    stack = Stack(daemon_args=("--clock", "realtime"),
+                  sim_args=("--clock", "realtime"), with_tap=False)
+    stack.sim_cmd = [a for a in stack.sim_cmd]
+    i = stack.sim_cmd.index("--clock")
+    stack.sim_cmd[i + 1] = "realtime"
+    stack.start()
+    gcs = GroundClient(stack.ground_addr)
+    try:
+        gcs.heartbeat()
+        arm_and_take_off(gcs, 2.0, timeout_s=30)
+        ok, last = gcs.wait_position((0.0, 0.0, -2.0), 0.2, 10, settle_s=1.0)
+        assert ok, last
+    finally:
+        gcs.close()
+        daemon, vehicle = stack.stop()
+    assert daemon["actuator_bounds_violations"] == 0
+    assert vehicle["actuators_rejected"] == 0 and vehicle["clock"] == "realtime"
+    assert daemon["actuator_messages_armed"] > 0
+
+
+# ---------------------------------------------------------------------- bench
+def test_bench_link_json_has_the_documented_keys():
+    out = subprocess.run([sys.executable, "-m", "dfav_fc.cli", "bench", "link", "--json",
+                          "--duration", "2"], cwd=REPO, capture_output=True, text=True,
+                         timeout=240)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    for key in ("latency_median_ms", "latency_p99_ms", "lockstep_realtime_factor"):
+        assert isinstance(res[key], float) and math.isfinite(res[key]) and res[key] > 0
+    assert res["latency_p99_ms"] >= res["latency_median_ms"]
+    assert res["steps_measured"] > 0 and res["actuator_violations_at_tap"] == 0
+    assert res["vehicle_actuators_rejected"] == 0

@@ -1,0 +1,117 @@
+"""The state estimator: sources, complementary filter, input hygiene (pure, no I/O)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dfav_fc.core.estimator import Estimator
+from dfav_fc.core.frames import quat_from_euler_zyx, rotation_from_euler_zyx
+from sim_bridge.sensors import SensorConfig, SensorModel
+
+G = 9.8
+
+
+def imu_for(est: Estimator, sm: SensorModel, t_us: int, x: np.ndarray) -> bool:
+    sf = rotation_from_euler_zyx(*x[6:9]).T @ np.array([0.0, 0.0, -G])
+    s = sm.highres_imu(t_us, x, sf)
+    return est.on_highres_imu(t_us, (s.xacc, s.yacc, s.zacc), (s.xgyro, s.ygyro, s.zgyro),
+                              (s.xmag, s.ymag, s.zmag))
+
+
+def test_quaternion_and_position_give_the_state_predicted_to_the_query_time():
+    est = Estimator()
+    q = quat_from_euler_zyx(0.1, -0.2, 0.3)
+    assert est.on_local_position_ned(1_000_000, (1.0, 2.0, -3.0), (1.0, 0.0, -0.5))
+    assert est.on_attitude_quaternion(1_000_000, tuple(q), (0.01, 0.02, 0.03))
+    e = est.estimate(1_010_000)
+    assert e.valid and e.attitude_source == "quaternion"
+    assert np.allclose(e.x[0:3], [1.01, 2.0, -3.005]) and np.allclose(e.x[3:6], [1, 0, -0.5])
+    assert np.allclose(e.x[6:9], [0.1, -0.2, 0.3]) and np.allclose(e.x[9:12], [.01, .02, .03])
+    late = est.estimate(1_200_000)
+    assert not late.valid and "position" in late.reason
+
+
+def test_without_quaternions_the_filter_converges_to_tilt_and_heading():
+    est = Estimator()
+    sm = SensorModel(SensorConfig(seed=3))
+    x = np.zeros(12)
+    x[6:9] = [0.15, -0.1, 1.2]
+    # seed the filter with a wrong attitude, then only IMU + position
+    est.on_attitude_quaternion(0, tuple(quat_from_euler_zyx(-0.1, 0.2, -0.4)), (0, 0, 0))
+    for k in range(1, 2001):
+        t = k * 10_000
+        imu_for(est, sm, t, x)
+        if k % 2 == 0:
+            est.on_local_position_ned(t, (0.0, 0.0, -5.0), (0.0, 0.0, 0.0))
+    e = est.estimate(2001 * 10_000 - 10_000)
+    assert e.valid and e.attitude_source == "filter"
+    assert np.allclose(e.x[6:8], [0.15, -0.1], atol=0.01)
+    assert abs(e.x[8] - 1.2) < 0.03
+
+
+def test_initial_attitude_from_the_imu_alone():
+    est = Estimator()
+    sm = SensorModel(SensorConfig.noiseless())
+    x = np.zeros(12)
+    x[6:9] = [0.2, 0.1, -2.0]
+    imu_for(est, sm, 0, x)
+    est.on_local_position_ned(0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    e = est.estimate(0)
+    assert e.valid and np.allclose(e.x[6:9], [0.2, 0.1, -2.0], atol=1e-6)
+
+
+def test_rejects_non_finite_implausible_duplicate_reordered_and_jumps():
+    est = Estimator()
+    good = ((0.0, 0.0, -G), (0.0, 0.0, 0.0), (0.2, 0.0, 0.4))
+    assert est.on_highres_imu(100_000, *good)
+    assert not est.on_highres_imu(110_000, (math.nan, 0, 0), (0, 0, 0))
+    assert not est.on_highres_imu(110_000, (0, 0, -G), (0, math.inf, 0))
+    assert not est.on_highres_imu(110_000, (0, 0, -G), (0, 100.0, 0))
+    assert not est.on_highres_imu(100_000, *good)                       # duplicate
+    assert not est.on_highres_imu(90_000, *good)                        # reordered
+    assert not est.on_highres_imu(100_000 + 11_000_000, *good)          # 11 s jump
+    assert est.on_highres_imu(110_000, *good)
+    assert not est.on_local_position_ned(0, (math.nan, 0, 0), (0, 0, 0))
+    assert not est.on_local_position_ned(0, (1e9, 0, 0), (0, 0, 0))
+    assert not est.on_attitude_quaternion(0, (0.0, 0.0, 0.0, 0.1), (0, 0, 0))
+    assert not est.on_attitude_quaternion(0, (1.0, math.nan, 0.0, 0.0), (0, 0, 0))
+    r = est.stats()["rejected"]
+    assert r == {"imu_non_finite": 2, "imu_implausible": 1, "imu_duplicate": 1,
+                 "imu_reordered": 1, "imu_jump": 1, "position_non_finite": 1,
+                 "position_implausible": 1, "attitude_implausible": 1,
+                 "attitude_non_finite": 1}
+
+
+def test_a_restarted_vehicle_timeline_is_followed_after_consistent_samples():
+    est = Estimator()
+    good = ((0.0, 0.0, -G), (0.0, 0.0, 0.0), None)
+    for k in range(10):
+        est.on_highres_imu(50_000_000 + k * 10_000, *good)
+    for k in range(19):
+        assert not est.on_highres_imu(k * 10_000, *good)
+    est.on_highres_imu(19 * 10_000, *good)          # the 20th consistent one resets
+    assert est.timeline_resets == 1
+    assert est.on_highres_imu(20 * 10_000, *good)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_random_garbage_never_makes_a_non_finite_estimate(seed):
+    rng = np.random.default_rng(seed)
+    est = Estimator()
+    vals = [0.0, -0.0, 1.0, math.nan, math.inf, -math.inf, 1e30, -1e-30, 3.4e38]
+    for _ in range(3000):
+        kind = rng.integers(3)
+        t = int(rng.integers(0, 2**40))
+        pick = [float(rng.choice(vals)) if rng.random() < 0.3 else float(rng.normal(0, 50))
+                for _ in range(10)]
+        if kind == 0:
+            est.on_highres_imu(t, tuple(pick[0:3]), tuple(pick[3:6]), tuple(pick[6:9]))
+        elif kind == 1:
+            est.on_local_position_ned(t, tuple(pick[0:3]), tuple(pick[3:6]))
+        else:
+            est.on_attitude_quaternion(t, tuple(pick[0:4]), tuple(pick[4:7]))
+        e = est.estimate(t)
+        assert np.all(np.isfinite(e.x))

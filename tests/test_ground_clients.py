@@ -1,0 +1,173 @@
+"""Real ground stations against the real daemon (lockstep vehicle behind it):
+
+* MAVSDK-Python 4.x (``mavsdk``: a ctypes binding of the C++ library, no mavsdk_server), once
+  listening (``udpin://``, the daemon pushes to it with ``--ground-out``) and once connecting
+  (``udpout://`` to the daemon's ground port);
+* MAVProxy headless, driven through its stdin.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import queue
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from ground_tools.bench_link import Stack, free_udp_port
+
+
+# ---------------------------------------------------------------------- MAVSDK
+async def _first(agen, pred=lambda v: True, timeout_s: float = 20.0):
+    async def inner():
+        async for v in agen:
+            if pred(v):
+                return v
+    return await asyncio.wait_for(inner(), timeout_s)
+
+
+async def _mavsdk_flight(udpin_port: int, ground_port: int) -> dict:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+    out: dict = {}
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as sdk:
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{udpin_port}")
+        system = await sdk.first_autopilot(timeout_s=20)
+        assert system is not None, "MAVSDK saw no autopilot on udpin"
+        tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+        pv = await _first(tel.subscribe_position_velocity_ned())
+        out["start_down_m"] = pv.position.down_m
+        out["mode0"] = await _first(tel.subscribe_flight_mode())
+        await act.arm()
+        out["armed"] = await _first(tel.subscribe_armed(), lambda a: a)
+        await off.set_position_ned(PositionNedYaw(1.0, -1.0, -3.0, 0.0))
+        await off.start()
+        out["offboard"] = await _first(tel.subscribe_flight_mode(),
+                                       lambda m: m == FlightMode.OFFBOARD)
+        target = (1.0, -1.0, -3.0)
+        pv = await _first(tel.subscribe_position_velocity_ned(),
+                          lambda p: math.dist((p.position.north_m, p.position.east_m,
+                                               p.position.down_m), target) < 0.2, 60)
+        out["reached"] = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
+        await off.stop()
+        out["after_stop"] = await _first(tel.subscribe_flight_mode(),
+                                         lambda m: m == FlightMode.HOLD)
+        await act.land()
+        out["disarmed_after_landing"] = await _first(tel.subscribe_armed(), lambda a: not a, 60)
+        await act.disarm()          # already disarmed: idempotent, ACCEPTED
+        out["in_air"] = await _first(tel.subscribe_in_air())
+
+    # a second client connecting to the daemon's port (udpout) sees the same autopilot
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+                      ) as sdk:
+        await sdk.add_any_connection(f"udpout://127.0.0.1:{ground_port}")
+        system = await sdk.first_autopilot(timeout_s=20)
+        assert system is not None, "MAVSDK saw no autopilot on udpout"
+        pv = await _first(TelemetryAsync(system).subscribe_position_velocity_ned())
+        out["udpout_position"] = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
+    return out
+
+
+def test_mavsdk_connects_arms_flies_offboard_and_disarms():
+    pytest.importorskip("mavsdk", minversion="4.0")
+    from mavsdk.asyncio.plugins.telemetry import FlightMode
+
+    udpin = free_udp_port()
+    # 3 s offboard timeout: see test_daemon_integration (lockstep vs a stalled client)
+    stack = Stack(daemon_args=("--ground-out", f"127.0.0.1:{udpin}",
+                               "--offboard-timeout", "3")).start()
+    try:
+        res = asyncio.run(asyncio.wait_for(_mavsdk_flight(udpin, stack.ground_port), 150))
+    finally:
+        daemon, vehicle = stack.stop()
+    assert res["mode0"] == FlightMode.HOLD and res["armed"] is True
+    assert res["offboard"] == FlightMode.OFFBOARD and res["after_stop"] == FlightMode.HOLD
+    assert math.dist(res["reached"], (1.0, -1.0, -3.0)) < 0.2
+    assert res["disarmed_after_landing"] is False and res["in_air"] is False
+    assert abs(res["udpout_position"][2]) < 0.3
+    assert daemon["ground"]["counters"]["setpoints_accepted"] > 0
+    assert daemon["actuator_bounds_violations"] == 0 and vehicle["actuators_rejected"] == 0
+    assert stack.tap is not None and stack.tap.actuator_violations == []
+
+
+# ---------------------------------------------------------------------- MAVProxy
+def _mavproxy() -> str | None:
+    local = Path(sys.executable).with_name("mavproxy.py")
+    return str(local) if local.exists() else shutil.which("mavproxy.py")
+
+
+class _Lines:
+    def __init__(self, stream) -> None:
+        self.q: queue.Queue[str] = queue.Queue()
+        self.all: list[str] = []
+        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
+
+    def _pump(self, stream) -> None:
+        for line in stream:
+            self.q.put(line.rstrip())
+
+    def wait(self, fragment: str, timeout_s: float) -> str | None:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            try:
+                line = self.q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.all.append(line)
+            if fragment in line:
+                return line
+        return None
+
+
+def test_mavproxy_headless_sees_heartbeat_params_and_arms_disarms(tmp_path):
+    exe = _mavproxy()
+    if exe is None:
+        pytest.skip("MAVProxy (mavproxy.py) not installed")
+    stack = Stack().start()
+    proc = subprocess.Popen([sys.executable, exe, f"--master=udpout:127.0.0.1:{stack.ground_port}",
+                             f"--state-basedir={tmp_path}", "--default-modules=param,arm,wp,link"],
+                            cwd=tmp_path, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, bufsize=1)
+    lines = _Lines(proc.stdout)
+
+    def say(cmd: str) -> None:
+        assert proc.stdin is not None
+        proc.stdin.write(cmd + "\n")
+        proc.stdin.flush()
+
+    try:
+        assert lines.wait("online system 1", 60), lines.all
+        assert lines.wait("Received 23 parameters", 30), lines.all
+        say("param set COM_DISARM_PRFLT 60")      # so only our disarm ends the ground idle
+        time.sleep(0.5)
+        say("arm throttle")
+        assert lines.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), lines.all
+        assert lines.wait("ARMED", 20), lines.all
+        say("disarm")
+        assert lines.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), lines.all
+        assert lines.wait("DISARMED", 20), lines.all
+    finally:
+        if proc.poll() is None:       # MAVProxy's "exit" can hang on its threads
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        daemon, vehicle = stack.stop()
+    g = daemon["ground"]
+    assert g["counters"]["param_set_accepted"] == 1
+    assert g["command_results"].get("accepted", 0) >= 2
+    assert daemon["ground_link"]["rx_by_type"]["PARAM_REQUEST_LIST"] >= 1
+    assert "state_loss_failsafes" not in daemon["commander"]
+    assert vehicle["actuators_rejected"] == 0 and daemon["actuator_bounds_violations"] == 0
