@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint venv clean
+.PHONY: test lint venv clean demo demo-quick bench
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -22,6 +22,19 @@ lint: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# The whole system on loopback: virtual vehicle (Case 3, wing fault), daemon + learner,
+# Rerun viewer (window with a display, results/demo/demo.rrd without); flies the helix.
+demo: $(STAMP)
+	$(BIN)/dfav-gcs demo
+
+demo-quick: $(STAMP)
+	$(BIN)/dfav-gcs demo --quick
+
+bench: $(STAMP)
+	$(BIN)/dfav-fc bench mpc
+	$(BIN)/dfav-fc bench learner
+	$(BIN)/dfav-fc bench link
 
 clean:
 	rm -rf $(VENV) build *.egg-info

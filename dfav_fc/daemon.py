@@ -161,6 +161,7 @@ class Daemon:
         self.limits = ActuatorLimits()
         self.trim = trim_hover(cfg.commander.params, self.limits)
         self.loop = None
+        self.bus_link = None   # dfav_fc.bus_link.BusLink when the Zenoh bus is on
         self.counters: Counter[str] = Counter()
         self.modes: Counter[str] = Counter()
         self.actions: Counter[str] = Counter()
@@ -310,6 +311,8 @@ class Daemon:
                 if ok:
                     self._vehicle_seen(wall)
                     self._latest_imu_us, self._latest_imu_wall = t_us, wall
+                    if self.bus_link is not None and self._last_cmd is not None:
+                        self._learner_sample(t_us, msg)
                 if self.lockstep and t_us % self.config.period_us == 0:
                     self._on_trigger(t_us, wall)
             elif name == "LOCAL_POSITION_NED":
@@ -329,6 +332,17 @@ class Daemon:
             self.counters["vehicle_handler_errors"] += 1
             self.rlog("vehicle_handler", f"error handling {name}: {type(exc).__name__}: {exc}",
                       logging.ERROR)
+
+    def _learner_sample(self, t_us: int, msg: mavlink2.MAVLink_message) -> None:
+        """The discrepancy data of Eq. 12 at the IMU rate, with the commanded input."""
+        est = self.estimator.estimate(t_us)
+        if not est.valid or self.loop is None:
+            return
+        from dfav_fc.core.discrepancy import Measurement
+        self.bus_link.on_sample(Measurement(
+            t_us, est.x, np.asarray(self.loop.u_applied, dtype=float),
+            np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float),
+            np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=float)))
 
     def _vehicle_seen(self, wall: float) -> None:
         self._vehicle_seen_wall = wall
@@ -413,7 +427,11 @@ class Daemon:
                     self._ref_version = g.reference_version
                 else:
                     self.loop.reference = g.reference
+                if self.bus_link is not None:
+                    self.bus_link.before_step(now)
                 out = self.loop.step(now, est.x)
+                if self.bus_link is not None:
+                    self.bus_link.after_step(now, est.x, out)
                 self.modes[out.action.mode] += 1
                 cmd = (float(out.omega_r_rad_s), np.asarray(out.delta_rad, dtype=float))
                 if math.isfinite(cmd[0]) and np.all(np.isfinite(cmd[1])):
@@ -671,6 +689,18 @@ def build_config(opts: dict[str, Any]) -> DaemonConfig:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from dfav_fc.adapters.zenoh_bus import add_bus_arguments
+    from dfav_fc.bus_link import LEARNER_MODES
+
+    p.add_argument("--vehicle-id", default="dfav1",
+                   help="Zenoh namespace dfav/<id>/... of this vehicle (default: dfav1)")
+    p.add_argument("--no-bus", action="store_true",
+                   help="no Zenoh bus (no telemetry, no model updates, no learner)")
+    p.add_argument("--learner", choices=LEARNER_MODES, default="builtin",
+                   help="builtin thread (default), external (dfav-fc learner), or off")
+    p.add_argument("--registry", default=None, metavar="DIR",
+                   help="persist accepted models here; a restart resumes the last good one")
+    add_bus_arguments(p, role="hub")
     p.add_argument("--config", metavar="TOML", default=None,
                    help="config file; its keys mirror these flags (the command line wins)")
     for k, (kind, default, text) in RUN_OPTIONS.items():
@@ -714,6 +744,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         t0 = time.monotonic()
         daemon.build_controller()
+        if not getattr(args, "no_bus", False):
+            _attach_bus(daemon, args)
         print(f"dfav-fc run: ready in {time.monotonic() - t0:.1f} s; {daemon.summary()}",
               flush=True)
         code = daemon.run()
@@ -722,8 +754,30 @@ def main(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if daemon.bus_link is not None:
+            print(f"dfav-fc bus: {json.dumps(daemon.bus_link.status(), default=str)}",
+                  flush=True)
+            daemon.bus_link.close()
         daemon.close()
     return code
+
+
+def _attach_bus(daemon: Daemon, args: argparse.Namespace) -> None:
+    """Zenoh telemetry + model updates (+ the built-in learner); the daemon flies without."""
+    from dfav_fc import schema
+    from dfav_fc.adapters.zenoh_bus import Bus, bus_config_from_args
+    from dfav_fc.bus_link import BusLink
+
+    try:
+        schema.validate_vehicle_id(args.vehicle_id)
+        bus = Bus(bus_config_from_args(args), args.vehicle_id)
+    except Exception as exc:   # noqa: BLE001 - fly without the bus, loudly
+        log.warning("Zenoh bus unavailable (%s: %s): flying without telemetry and learning",
+                    type(exc).__name__, exc)
+        return
+    daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.loop.controller,
+                              daemon.config.commander.params, learner=args.learner,
+                              registry_dir=args.registry)
 
 
 if __name__ == "__main__":   # python -m dfav_fc.daemon [flags]

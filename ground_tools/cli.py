@@ -21,6 +21,7 @@ COMMANDS = {
     "fly": (_GCS, "fly a named trajectory with the MPC's full preview"),
     "land": (_GCS, "land"),
     "view": ("ground_tools.viewer", "live Rerun view of the Zenoh bus, or record it to .rrd"),
+    "demo": ("ground_tools.demo", "the whole system on loopback: fly, summarise, record"),
 }
 
 

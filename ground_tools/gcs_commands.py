@@ -137,6 +137,9 @@ def cmd_status(link: Link, args: argparse.Namespace) -> dict:
 
 
 def cmd_arm(link: Link, args: argparse.Namespace, arm: bool = True) -> dict:
+    if arm and link.position(args.timeout) is None:
+        # The daemon reports a position only once it has a vehicle state to arm with.
+        raise GcsError(EXIT_REFUSED, "the vehicle reports no position yet (no vehicle state)")
     link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
     return {"armed": arm}
 
@@ -145,7 +148,19 @@ def cmd_takeoff(link: Link, args: argparse.Namespace) -> dict:
     alt = math.nan if args.alt is None else args.alt
     link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, alt,
                  frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
-    return {"takeoff": True, "alt_m": None if math.isnan(alt) else alt}
+    out = {"takeoff": True, "alt_m": None if math.isnan(alt) else alt}
+    if args.wait > 0 and not math.isnan(alt):
+        end = time.monotonic() + args.wait
+        while time.monotonic() < end:
+            pos = link.wait_for("LOCAL_POSITION_NED", 0.5)
+            if pos is not None:
+                _progress(f"takeoff: altitude {-pos.z:5.2f} / {alt:g} m", args.json)
+                if abs(-pos.z - alt) <= args.tolerance and abs(pos.vz) < 0.2:
+                    if not args.json:
+                        print(file=sys.stderr)
+                    return {**out, "reached_alt_m": -pos.z}
+        raise GcsError(EXIT_TIMEOUT, f"altitude {alt:g} m not reached within {args.wait:g} s")
+    return out
 
 
 def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
@@ -233,6 +248,8 @@ add_arguments_disarm = add_arguments_arm
 def add_arguments_takeoff(p):
     add_common(p)
     p.add_argument("--alt", type=float, default=None, help="altitude above home, m")
+    p.add_argument("--wait", type=float, default=0.0, help="wait until at --alt, s (0: no)")
+    p.add_argument("--tolerance", type=float, default=0.3, help="altitude tolerance, m")
 
 
 def add_arguments_goto(p):

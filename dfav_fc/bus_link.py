@@ -1,0 +1,100 @@
+"""The daemon's Zenoh side: telemetry out, model updates in, and the built-in learner.
+
+Model updates reach the controller only through the bus (``ModelUpdateReceiver`` into a
+``ControllerModelSink`` with its watchdog), whether the learner is the thread in this
+process or ``dfav-fc learner`` elsewhere: one path, one set of checks. Nothing here may stop
+the control loop: every call is guarded and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dfav_fc.adapters.zenoh_bus import Bus, ModelUpdateReceiver
+from dfav_fc.core.controller import Controller
+from dfav_fc.core.discrepancy import Measurement
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.registry import ModelRegistry
+from dfav_fc.learner import LearnerConfig, LearnerThread
+from dfav_fc.model_sink import ControllerModelSink
+from dfav_fc.telemetry import LearnerPublisher, TelemetryPublisher
+
+log = logging.getLogger("dfav_fc.bus_link")
+LEARNER_MODES = ("builtin", "external", "off")
+
+
+class BusLink:
+    def __init__(self, bus: Bus, vehicle_id: str, controller: Controller,
+                 params: VehicleParams, learner: str = "builtin",
+                 registry_dir: str | None = None,
+                 learner_config: LearnerConfig | None = None) -> None:
+        if learner not in LEARNER_MODES:
+            raise ValueError(f"learner must be one of {LEARNER_MODES}, got {learner!r}")
+        self.bus, self.vehicle_id, self.controller = bus, vehicle_id, controller
+        library = controller.problem.discrepancy.library
+        self.sink = ControllerModelSink(controller, library.names)
+        self.rx = ModelUpdateReceiver(bus, controller, sink=self.sink, fetch_latest_s=0.5)
+        self.tele = TelemetryPublisher(bus, vehicle_id)
+        self.counters = {"errors": 0, "samples_offered": 0}
+        self.learner = None
+        self.lp = None
+        if learner == "builtin" and controller.config.kind == "proposed":
+            registry = ModelRegistry(Path(registry_dir)) if registry_dir else None
+            self.learner = LearnerThread(
+                params, learner_config or LearnerConfig(baseline_samples=400,
+                                                        recovery_samples=60),
+                registry=registry, library=library)
+            self.lp = LearnerPublisher(bus, vehicle_id, self.learner)
+            self.learner.start()
+        bus.announce("controller")
+        self._next_poll = 0.0
+
+    def _guard(self, what: str, fn, *a, **kw):
+        try:
+            return fn(*a, **kw)
+        except Exception as exc:  # the bus must never stop the control loop
+            self.counters["errors"] += 1
+            log.warning("bus link: %s failed: %s: %s", what, type(exc).__name__, exc)
+            return None
+
+    def before_step(self, t_s: float) -> None:
+        self._guard("apply model", self.sink.apply_pending, t_s)
+
+    def after_step(self, t_s: float, x: np.ndarray, out) -> None:
+        err = float(np.linalg.norm(np.asarray(x)[0:3] - np.asarray(out.x_ref)[0:3]))
+        self._guard("watchdog", self.sink.monitor, t_s, err)
+        self._guard("telemetry", self.tele.publish_step, t_s, x, out,
+                    model_version=self.controller.model_version)
+        now = time.monotonic()
+        if self.lp is not None and now >= self._next_poll:
+            self._next_poll = now + 0.2
+            self._guard("learner poll", self.lp.poll)
+
+    def on_sample(self, m: Measurement) -> None:
+        """An IMU-rate sample while flying: to the built-in learner, or to the bus."""
+        if self.learner is not None:
+            if self.learner.offer(m):
+                self.counters["samples_offered"] += 1
+            self._guard("learner note", self.lp.note_sample, m.t_us)
+        else:
+            self._guard("measurement", self.tele.publish_measurement, m)
+
+    def status(self) -> dict:
+        out = {"sink": dict(self.sink.counters), "bus": self.bus.counters(), **self.counters}
+        if self.learner is not None:
+            st = self.learner.status()
+            out["learner"] = {"alive": st["alive"], "version": st["current_version"],
+                              "counters": st["counters"]}
+        return out
+
+    def close(self) -> None:
+        if self.learner is not None:
+            self._guard("learner stop", self.learner.stop)
+            if self.lp is not None:
+                self._guard("learner event", self.lp.event, "learner_down", "daemon exiting")
+        self._guard("receiver close", self.rx.close)
+        self._guard("bus close", self.bus.close)

@@ -1,0 +1,44 @@
+# The whole system on one Docker network: Zenoh router, virtual vehicle, controller daemon
+# (with its learner thread) and the Rerun web viewer. Services find each other by name.
+#   docker compose -f docker/compose.yaml up --build
+# then open http://localhost:${DFAV_VIEWER_WEB_PORT:-9090} and fly with dfav-gcs against
+# udp port ${DFAV_GROUND_PORT:-14580}.
+name: dfav
+
+x-dfav: &dfav
+  image: dfav:latest
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  restart: unless-stopped
+
+services:
+  zenoh:
+    image: eclipse/zenoh:1.5.1
+    command: ["-l", "tcp/0.0.0.0:7447"]
+    ports:
+      - "${DFAV_ZENOH_PORT:-7447}:7447"
+
+  sim:
+    <<: *dfav
+    command: ["dfav-sim", "run", "--clock", "realtime", "--case", "${DFAV_CASE:-3}",
+              "--seed", "${DFAV_SEED:-0}", "--bind", "0.0.0.0:14560", "--peer", "fc:14561"]
+
+  fc:
+    <<: *dfav
+    depends_on: [sim, zenoh]
+    command: ["dfav-fc", "run", "--clock", "realtime", "--controller", "${DFAV_CONTROLLER:-proposed}",
+              "--vehicle-bind", "0.0.0.0:14561", "--vehicle", "sim:14560",
+              "--ground-bind", "0.0.0.0:14580", "--vehicle-id", "${DFAV_VEHICLE_ID:-dfav1}",
+              "--zenoh-connect", "tcp/zenoh:7447"]
+    ports:
+      - "${DFAV_GROUND_PORT:-14580}:14580/udp"
+
+  viewer:
+    <<: *dfav
+    depends_on: [zenoh]
+    command: ["dfav-gcs", "view", "--serve", "--bind", "0.0.0.0", "--web-port", "9090",
+              "--grpc-port", "9876", "--zenoh-connect", "tcp/zenoh:7447"]
+    ports:
+      - "${DFAV_VIEWER_WEB_PORT:-9090}:9090"
+      - "${DFAV_VIEWER_GRPC_PORT:-9876}:9876"

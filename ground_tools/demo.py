@@ -1,0 +1,272 @@
+"""``dfav-gcs demo``: the whole system on loopback, one command.
+
+Starts the virtual vehicle (Case 3 with the wing fault by default, lockstep), the daemon
+with its learner thread and the Rerun viewer (a window when a display exists, otherwise a
+``.rrd`` recording), arms, flies the feasible helix through the named-trajectory command,
+prints a tracking summary and where the recording is, and stops every process it started,
+also on Ctrl-C. ``--vehicles N`` starts N vehicle/daemon pairs with their own MAVLink ports
+and Zenoh namespaces; the viewer shows all of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dfav_fc import schema
+from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
+
+
+def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--case", type=int, default=3, choices=[0, 1, 2, 3])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fault-time", type=float, default=16.0,
+                   help="wing fault at this vehicle time, s (take-off takes ~5 s)")
+    p.add_argument("--altitude", type=float, default=5.0, help="take-off altitude, m")
+    p.add_argument("--trajectory", default="helix")
+    p.add_argument("--form", default="feasible", choices=["feasible", "printed"])
+    p.add_argument("--duration", type=float, default=20.0, help="trajectory length, s")
+    p.add_argument("--controller", default="proposed", choices=["proposed", "cfc", "nominal"])
+    p.add_argument("--vehicles", type=int, default=1, help="vehicle/daemon pairs")
+    p.add_argument("--out", default="results/demo", help="folder for the recording")
+    p.add_argument("--no-viewer", action="store_true", help="do not start the viewer")
+    p.add_argument("--quick", action="store_true",
+                   help="short run (CI): 8 s trajectory, fault at 9 s")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+@dataclass
+class VehicleRun:
+    vid: str
+    sysid: int
+    ground_port: int
+    procs: list = field(default_factory=list)
+    state: list = field(default_factory=list)        # (t_us, pos)
+    reference: dict = field(default_factory=dict)    # t_us -> pos
+    diag: list = field(default_factory=list)         # (t_us, mode, compute_ms, version)
+    events: list = field(default_factory=list)       # (kind, reason, version, t_us)
+    models: set = field(default_factory=set)
+
+
+class Demo:
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.out = Path(args.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.zenoh_port = _free_port(socket.SOCK_STREAM)
+        self.procs: list[subprocess.Popen] = []
+        self.runs: list[VehicleRun] = []
+        self.lock = threading.Lock()
+        self.bus: Bus | None = None
+
+    # ------------------------------------------------------------------ processes
+    def _spawn(self, name: str, cmd: list[str]) -> subprocess.Popen:
+        log = open(self.out / f"{name}.log", "w")  # noqa: SIM115 (closed with the process)
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                             start_new_session=True)
+        p._dfav_log = log  # type: ignore[attr-defined]
+        self.procs.append(p)
+        return p
+
+    def start(self) -> None:
+        a = self.args
+        py = sys.executable
+        zen = ["--zenoh-port", str(self.zenoh_port)]
+        for i in range(a.vehicles):
+            vid = f"dfav{i + 1}"
+            sim_port, fc_port, gnd_port = _free_port(), _free_port(), _free_port()
+            run = VehicleRun(vid, i + 1, gnd_port)
+            self._spawn(f"sim-{vid}", [py, "-m", "sim_bridge.cli", "run", "--clock", "lockstep",
+                                       "--case", str(a.case), "--seed", str(a.seed + i),
+                                       "--fault-time", str(a.fault_time), "--start", "ground",
+                                       "--bind", f"127.0.0.1:{sim_port}",
+                                       "--peer", f"127.0.0.1:{fc_port}"])
+            # The first daemon hosts the loopback hub; the others listen on their own port
+            # and connect to it.
+            role = [] if i == 0 else ["--zenoh-listen", f"tcp/127.0.0.1:{_free_port(1)}",
+                                      "--zenoh-connect", f"tcp/127.0.0.1:{self.zenoh_port}"]
+            self._spawn(f"fc-{vid}", [py, "-m", "dfav_fc.cli", "run", "--clock", "lockstep",
+                                      "--controller", a.controller, "--sysid", str(i + 1),
+                                      "--vehicle-bind", f"127.0.0.1:{fc_port}",
+                                      "--vehicle", f"127.0.0.1:{sim_port}",
+                                      "--ground-bind", f"127.0.0.1:{gnd_port}",
+                                      "--vehicle-id", vid, *(zen if i == 0 else role)])
+            self.runs.append(run)
+        cfg = BusConfig(mode="peer", listen=(),
+                        connect=(f"tcp/127.0.0.1:{self.zenoh_port}",))
+        for _ in range(100):  # the first daemon hosts the loopback hub
+            try:
+                self.bus = Bus(cfg, "demo-gcs")
+                break
+            except Exception:  # noqa: BLE001 - hub not up yet
+                time.sleep(0.1)
+        if self.bus is None:
+            raise RuntimeError("could not join the Zenoh bus of the daemon")
+        for run in self.runs:
+            self._subscribe(run)
+        if not a.no_viewer:
+            rrd = self.out / "demo.rrd"
+            view = [py, "-m", "ground_tools.cli", "view", "--all",
+                    "--zenoh-connect", f"tcp/127.0.0.1:{self.zenoh_port}"]
+            has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+            self.recording = None if has_display else rrd
+            self._spawn("viewer", view + ([] if has_display else ["--save", str(rrd),
+                                                                  "--no-spawn"]))
+
+    def _subscribe(self, run: VehicleRun) -> None:
+        assert self.bus is not None
+
+        def on(msg) -> None:
+            with self.lock:
+                if isinstance(msg, schema.StateMsg):
+                    run.state.append((msg.t_us, msg.pos_ned_m))
+                elif isinstance(msg, schema.ReferenceMsg):
+                    run.reference[msg.t_us] = msg.pos_ned_m
+                elif isinstance(msg, schema.DiagnosticsMsg):
+                    run.diag.append((msg.t_us, msg.mode, msg.compute_ms, msg.model_version))
+                elif isinstance(msg, schema.LearnerEvent):
+                    run.events.append((msg.kind, msg.reason, msg.version, msg.t_us))
+                elif isinstance(msg, schema.ModelUpdate):
+                    run.models.add(msg.version)
+
+        for topic in ("state", "reference", "diagnostics", "learner", "model"):
+            self.bus.subscribe(topic, on, vehicle_id=run.vid)
+
+    def stop(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGINT)
+        deadline = time.monotonic() + 10
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            p._dfav_log.close()  # type: ignore[attr-defined]
+        if self.bus is not None:
+            self.bus.close()
+
+    # ------------------------------------------------------------------ flight
+    def gcs(self, run: VehicleRun, *cmd: str, timeout: float = 120) -> None:
+        out = subprocess.run([sys.executable, "-m", "ground_tools.cli", *cmd,
+                              "--connect", f"udpout:127.0.0.1:{run.ground_port}",
+                              "--target-system", str(run.sysid), "--timeout", "20"],
+                             capture_output=True, text=True, timeout=timeout)
+        if out.returncode != 0:
+            raise RuntimeError(f"{run.vid}: dfav-gcs {' '.join(cmd)} failed: "
+                               f"{out.stderr.strip() or out.stdout.strip()}")
+
+    def fly(self) -> None:
+        a = self.args
+        threads, errors = [], []
+
+        def one(run: VehicleRun) -> None:
+            try:
+                self.gcs(run, "arm")
+                self.gcs(run, "takeoff", "--alt", str(a.altitude), "--wait", "120")
+                self.gcs(run, "fly", a.trajectory, "--form", a.form, "--duration",
+                         str(a.duration), timeout=a.duration * 20 + 120)
+                self.gcs(run, "land", "--wait", "120")
+            except Exception as exc:  # noqa: BLE001 - reported in the summary
+                errors.append(str(exc))
+
+        for run in self.runs:
+            t = threading.Thread(target=one, args=(run,))
+            t.start()
+            threads.append(t)
+        while any(t.is_alive() for t in threads):
+            with self.lock:
+                n = sum(len(r.state) for r in self.runs)
+            if not a.json and sys.stderr.isatty():
+                print(f"\r  flying: {n} state samples received", end="", file=sys.stderr)
+            time.sleep(0.5)
+        if not a.json and sys.stderr.isatty():
+            print(file=sys.stderr)
+        if errors:
+            raise RuntimeError("; ".join(errors))
+
+    # ------------------------------------------------------------------ summary
+    def summary(self) -> dict:
+        out = {"case": self.args.case, "controller": self.args.controller,
+               "trajectory": f"{self.args.trajectory} ({self.args.form})",
+               "recording": str(getattr(self, "recording", None)), "vehicles": []}
+        with self.lock:
+            for run in self.runs:
+                pairs = [(p, run.reference[t]) for t, p in run.state if t in run.reference]
+                err = (np.abs(np.array([p for p, _ in pairs]) - np.array([r for _, r in pairs]))
+                       if pairs else np.zeros((0, 3)))
+                comp = np.array([d[2] for d in run.diag]) if run.diag else np.zeros(0)
+                div = [e for e in run.events if e[0] == "divergence"]
+                out["vehicles"].append({
+                    "vehicle_id": run.vid,
+                    "samples": len(pairs),
+                    "mae_m": ({k: float(v) for k, v in zip(("north", "east", "down"),
+                                                           err.mean(axis=0), strict=True)}
+                              if len(err) else {}),
+                    "fault_detected_at_s": (div[0][3] / 1e6 if div and div[0][3] else None),
+                    "divergences": len(div),
+                    "model_updates_accepted": len(run.models),
+                    "compute_median_ms": float(np.median(comp)) if comp.size else None,
+                    "compute_p99_ms": float(np.percentile(comp, 99)) if comp.size else None,
+                    "modes": {m: sum(1 for d in run.diag if d[1] == m)
+                              for m in sorted({d[1] for d in run.diag})},
+                })
+        return out
+
+
+def _print(s: dict) -> None:
+    print(f"demo: case {s['case']}, {s['controller']} controller, {s['trajectory']}")
+    for v in s["vehicles"]:
+        mae = ", ".join(f"{k} {val * 100:.1f} cm" for k, val in v["mae_m"].items())
+        print(f"  {v['vehicle_id']}: position MAE {mae or 'n/a'} over {v['samples']} samples")
+        print(f"    fault detected at: {v['fault_detected_at_s']} s; divergences "
+              f"{v['divergences']}; model updates accepted: {v['model_updates_accepted']}")
+        if v["compute_median_ms"] is not None:
+            print(f"    time per control action: median {v['compute_median_ms']:.2f} ms, "
+                  f"p99 {v['compute_p99_ms']:.2f} ms; modes {v['modes']}")
+    print(f"  recording: {s['recording'] or 'shown live in the Rerun viewer'}")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.quick:
+        args.duration, args.fault_time = 8.0, 9.0
+    demo = Demo(args)
+    code = 0
+    try:
+        demo.start()
+        demo.fly()
+    except KeyboardInterrupt:
+        print("demo: interrupted, stopping", file=sys.stderr)
+        code = 130
+    except Exception as exc:  # noqa: BLE001 - the user gets the reason and the logs
+        print(f"demo: {exc} (logs in {demo.out})", file=sys.stderr)
+        code = 1
+    finally:
+        demo.stop()
+    s = demo.summary()
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        _print(s)
+    return code

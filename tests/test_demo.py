@@ -1,0 +1,40 @@
+"""The one-command demo, short and headless, end to end (as `make demo` runs it)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+
+def _our_processes(marker: str) -> list[str]:
+    """Command lines of live processes that mention ``marker`` (their --out folder)."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = (Path("/proc") / pid / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if marker in cmd:
+            found.append(cmd)
+    return found
+
+
+def test_quick_demo_flies_tracks_records_and_leaves_nothing_running(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    out_dir = tmp_path / "demo-out"
+    res = subprocess.run([sys.executable, "-m", "ground_tools.cli", "demo", "--quick",
+                          "--json", "--out", str(out_dir)],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert res.returncode == 0, res.stderr + "".join(
+        p.read_text() for p in out_dir.glob("*.log"))
+    summary = json.loads(res.stdout)
+    (veh,) = summary["vehicles"]
+    assert veh["samples"] > 200
+    assert max(veh["mae_m"].values()) < 0.25          # tracked within bounds
+    assert veh["compute_median_ms"] is not None
+    rrd = Path(summary["recording"])
+    assert rrd.exists() and rrd.stat().st_size > 10_000  # headless: recorded, not shown
+    assert _our_processes(str(out_dir)) == []           # every process it started is gone
