@@ -181,3 +181,13 @@ def test_dob_converges_to_a_constant_disturbance():
         x = np.asarray(step(x)).ravel()
     est = obs.update(x, tr.u, dt)
     assert np.allclose(est, d_true, rtol=0.02, atol=0.02)
+
+
+def test_lqr_fallback_survives_a_large_position_step():
+    """With the solver failing every step, a 5 m step is flown on the saturated LQR law."""
+    cfg = ControllerConfig(kind="nominal", mpc=MpcConfig(qp_iter_max=1))
+    _, log = hover_flight("nominal", PlantConfig(), 14.0, offset=(5.0, 0.0, 0.0), config=cfg)
+    assert "fallback_lqr" in log.mode and "mpc" not in log.mode
+    a = log.arrays()
+    assert np.max(np.abs(a["x"][:, 6:8])) < np.pi / 4      # tilt stays bounded
+    assert final_error_m(log, 2.0) < 0.1                    # and it arrives

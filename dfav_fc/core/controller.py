@@ -79,6 +79,21 @@ class ControlAction:
     x_plan: np.ndarray | None = None
 
 
+def _saturated_error(e: np.ndarray, pos_m: float = 1.0) -> np.ndarray:
+    """The error the linear fallback law may see: the position error clipped to ``pos_m``.
+
+    The LQR gain comes from the hover linearisation; fed a 5 m position error it commands a
+    tilt far outside the region where that linearisation holds (and loses the vehicle).
+    With the position error bounded it flies towards the target at bounded tilt; velocity,
+    attitude and rate errors stay whole, since they are what damps the motion.
+    """
+    out = e.copy()
+    n = float(np.linalg.norm(out[0:3]))
+    if n > pos_m:
+        out[0:3] *= pos_m / n
+    return out
+
+
 class Controller:
     """Algorithm 1 around one ``ProblemOne``; the same object runs in tests and the daemon."""
 
@@ -194,7 +209,7 @@ class Controller:
         xr, ur = self._target(ReferenceWindow(xr, ref.u_ref), d, coef)
         e = x - xr[0]
         enorm = float(np.linalg.norm(e))
-        lqr_u = ur[0] - self.K @ e
+        lqr_u = ur[0] - self.K @ _saturated_error(e)
         mode, reason, u = "", "", None
         solve_t, iters, cost, slack, plan = 0.0, 0, float("nan"), 0.0, None
         if self.config.use_terminal_lqr and enorm <= self.config.terminal_radius:

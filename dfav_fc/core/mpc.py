@@ -258,7 +258,16 @@ class ProblemOne:
         q_reg = q.copy()
         q_reg[pos, pos] = np.maximum(q_reg[pos, pos], 1e-6)
         s = scipy.linalg.solve_discrete_are(a, b, q_reg, p)
-        self.lqr_gain = np.linalg.solve(p + b.T @ s @ b, b.T @ s @ a)
+        # The linear law of Algorithm 1 (terminal region and fallback) gets its own, gentler
+        # Bryson weights (1 / largest acceptable value^2): with the MPC's stage weights a 1 m
+        # error already saturates the vanes and the hover linearisation no longer holds.
+        _, u_hi = input_bounds(self.params, self.limits)
+        qb = np.diag(1.0 / np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.3, 0.3, 0.5, 1.0, 1.0,
+                                     1.0]) ** 2)
+        rb = np.diag(1.0 / np.array([0.3 * self.params.mass_kg * self.params.g_m_s2,
+                                     *(0.5 * u_hi[1:])]) ** 2)
+        sb = scipy.linalg.solve_discrete_are(a, b, qb * self.config.dt_s, rb * self.config.dt_s)
+        self.lqr_gain = np.linalg.solve(rb * self.config.dt_s + b.T @ sb @ b, b.T @ sb @ a)
         return self.config.terminal_scale * s
 
     # ------------------------------------------------------------------ layout
