@@ -206,17 +206,21 @@ def cmd_fly(link: Link, args: argparse.Namespace) -> dict:
                  args.duration)
     start = time.monotonic()
     n_texts = len(link.texts)
-    while time.monotonic() - start < args.duration + args.timeout + 5:
+    # Vehicle time may run slower than the wall clock (a loaded machine, lockstep), so the
+    # default wait is generous; the daemon reports progress in STATUSTEXT as it goes.
+    wait = args.wait if args.wait > 0 else 10 * args.duration + 60
+    while time.monotonic() - start < wait:
         link.recv(0.2)
         done = [t for t in link.texts[n_texts:] if "finished" in t.lower()]
-        _progress(f"flying {args.trajectory} ({args.form}): "
-                  f"{min(time.monotonic() - start, args.duration):5.1f} / {args.duration:g} s",
-                  args.json)
+        pct = [t for t in link.texts[n_texts:] if "%" in t]
+        _progress(f"flying {args.trajectory} ({args.form}, {args.duration:g} s): "
+                  f"{pct[-1] if pct else 'started'}", args.json)
         if done:
             if not args.json:
                 print(file=sys.stderr)
             return {"trajectory": args.trajectory, "form": args.form, "status": done[-1]}
-    raise GcsError(EXIT_TIMEOUT, f"{args.trajectory} did not report 'finished' in time")
+    raise GcsError(EXIT_TIMEOUT, f"{args.trajectory} did not report 'finished' within "
+                                 f"{wait:g} s")
 
 
 def cmd_land(link: Link, args: argparse.Namespace) -> dict:
@@ -266,6 +270,8 @@ def add_arguments_fly(p):
     p.add_argument("trajectory", choices=sorted(TRAJECTORY_IDS.values()))
     p.add_argument("--form", choices=sorted(TRAJECTORY_FORMS.values()), default="feasible")
     p.add_argument("--duration", type=float, default=20.0, help="seconds")
+    p.add_argument("--wait", type=float, default=0.0,
+                   help="give up after this many wall seconds (0: 10 x duration + 60)")
 
 
 def add_arguments_land(p):
