@@ -38,3 +38,16 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+
+# Long runs, not in CI (docs/reliability.md): every decoder fuzzed for FUZZ_MINUTES, and the
+# real-time Case 3 stack soaked for SOAK_SECONDS.
+FUZZ_MINUTES ?= 10
+SOAK_SECONDS ?= 600
+
+.PHONY: fuzz soak
+
+fuzz: $(STAMP)
+	$(BIN)/python -m ground_tools.fuzz --minutes $(FUZZ_MINUTES)
+
+soak: $(STAMP)
+	$(BIN)/python -m ground_tools.soak --duration $(SOAK_SECONDS)
