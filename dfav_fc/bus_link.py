@@ -31,13 +31,17 @@ class BusLink:
     def __init__(self, bus: Bus, vehicle_id: str, controller: Controller,
                  params: VehicleParams, learner: str = "builtin",
                  registry_dir: str | None = None,
-                 learner_config: LearnerConfig | None = None) -> None:
+                 learner_config: LearnerConfig | None = None,
+                 adopt_from: str | tuple[str, ...] | None = None) -> None:
         if learner not in LEARNER_MODES:
             raise ValueError(f"learner must be one of {LEARNER_MODES}, got {learner!r}")
         self.bus, self.vehicle_id, self.controller = bus, vehicle_id, controller
         library = controller.problem.discrepancy.library
         self.sink = ControllerModelSink(controller, library.names)
-        self.rx = ModelUpdateReceiver(bus, controller, sink=self.sink, fetch_latest_s=0.5)
+        # adopt_from: other vehicles whose published models this controller may take too,
+        # through the same receiver and sink checks as its own (opt-in; default none).
+        self.rx = ModelUpdateReceiver(bus, controller, sink=self.sink, fetch_latest_s=0.5,
+                                      adopt_from=adopt_from)
         self.tele = TelemetryPublisher(bus, vehicle_id)
         self.counters = {"errors": 0, "samples_offered": 0}
         self.learner = None
@@ -84,7 +88,8 @@ class BusLink:
             self._guard("measurement", self.tele.publish_measurement, m)
 
     def status(self) -> dict:
-        out = {"sink": dict(self.sink.counters), "bus": self.bus.counters(), **self.counters}
+        out = {"sink": dict(self.sink.counters), "bus": self.bus.counters(), **self.counters,
+               "receiver": self.rx.counters(), "adopt_from": list(self.rx.adopt_from)}
         if self.learner is not None:
             st = self.learner.status()
             out["learner"] = {"alive": st["alive"], "version": st["current_version"],

@@ -698,6 +698,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="no Zenoh bus (no telemetry, no model updates, no learner)")
     p.add_argument("--learner", choices=LEARNER_MODES, default="builtin",
                    help="builtin thread (default), external (dfav-fc learner), or off")
+    def adopt_list(text: str) -> tuple[str, ...]:
+        from dfav_fc.adapters.zenoh_bus import parse_adopt_from
+        try:
+            return parse_adopt_from(text)
+        except ValueError as exc:   # SchemaError: a malformed vehicle id
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    p.add_argument("--adopt-from", type=adopt_list, default=(), metavar="ID,ID|*",
+                   help="also accept model updates other vehicles publish (comma-separated "
+                        "vehicle ids, or '*' for all), through the same checks as our own; "
+                        "default: none (foreign updates are refused and counted)")
     p.add_argument("--registry", default=None, metavar="DIR",
                    help="persist accepted models here; a restart resumes the last good one")
     add_bus_arguments(p, role="hub")
@@ -777,7 +788,8 @@ def _attach_bus(daemon: Daemon, args: argparse.Namespace) -> None:
         return
     daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.loop.controller,
                               daemon.config.commander.params, learner=args.learner,
-                              registry_dir=args.registry)
+                              registry_dir=args.registry,
+                              adopt_from=getattr(args, "adopt_from", ()))
 
 
 if __name__ == "__main__":   # python -m dfav_fc.daemon [flags]

@@ -42,10 +42,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="wing fault at this vehicle time, s (take-off takes ~5 s)")
     p.add_argument("--altitude", type=float, default=5.0, help="take-off altitude, m")
     p.add_argument("--trajectory", default="helix")
+    p.add_argument("--trajectories", default=None, metavar="NAME,NAME,...",
+                   help="one trajectory per vehicle (dfav1 first; cycled if shorter than "
+                        "--vehicles); default: --trajectory for every vehicle")
     p.add_argument("--form", default="feasible", choices=["feasible", "printed"])
     p.add_argument("--duration", type=float, default=20.0, help="trajectory length, s")
     p.add_argument("--controller", default="proposed", choices=["proposed", "cfc", "nominal"])
     p.add_argument("--vehicles", type=int, default=1, help="vehicle/daemon pairs")
+    p.add_argument("--zenoh-port", type=int, default=0,
+                   help="loopback port of the Zenoh hub the first daemon hosts (default: a "
+                        "free one); other tools can join the fleet's bus there")
     p.add_argument("--out", default="results/demo", help="folder for the recording")
     p.add_argument("--no-viewer", action="store_true", help="do not start the viewer")
     p.add_argument("--quick", action="store_true",
@@ -64,6 +70,8 @@ class VehicleRun:
     diag: list = field(default_factory=list)         # (t_us, mode, compute_ms, version)
     events: list = field(default_factory=list)       # (kind, reason, version, t_us)
     models: set = field(default_factory=set)
+    trajectory: str = "helix"
+    foreign: int = 0                                 # messages carrying another vehicle id
 
 
 class Demo:
@@ -71,7 +79,8 @@ class Demo:
         self.args = args
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.zenoh_port = _free_port(socket.SOCK_STREAM)
+        self.zenoh_port = int(getattr(args, "zenoh_port", 0) or 0) or _free_port(
+            socket.SOCK_STREAM)
         self.procs: list[subprocess.Popen] = []
         self.runs: list[VehicleRun] = []
         self.lock = threading.Lock()
@@ -93,7 +102,7 @@ class Demo:
         for i in range(a.vehicles):
             vid = f"dfav{i + 1}"
             sim_port, fc_port, gnd_port = _free_port(), _free_port(), _free_port()
-            run = VehicleRun(vid, i + 1, gnd_port)
+            run = VehicleRun(vid, i + 1, gnd_port, trajectory=self.trajectory_of(i))
             self._spawn(f"sim-{vid}", [py, "-m", "sim_bridge.cli", "run", "--clock", "lockstep",
                                        "--case", str(a.case), "--seed", str(a.seed + i),
                                        "--fault-time", str(a.fault_time), "--start", "ground",
@@ -131,12 +140,18 @@ class Demo:
             self._spawn("viewer", view + ([] if has_display else ["--save", str(rrd),
                                                                   "--no-spawn"]))
 
+    def trajectory_of(self, i: int) -> str:
+        names = [t.strip() for t in (self.args.trajectories or "").split(",") if t.strip()]
+        return names[i % len(names)] if names else self.args.trajectory
+
     def _subscribe(self, run: VehicleRun) -> None:
         assert self.bus is not None
 
         def on(msg) -> None:
             with self.lock:
-                if isinstance(msg, schema.StateMsg):
+                if msg.vehicle_id != run.vid:
+                    run.foreign += 1
+                elif isinstance(msg, schema.StateMsg):
                     run.state.append((msg.t_us, msg.pos_ned_m))
                 elif isinstance(msg, schema.ReferenceMsg):
                     run.reference[msg.t_us] = msg.pos_ned_m
@@ -177,17 +192,58 @@ class Demo:
             raise RuntimeError(f"{run.vid}: dfav-gcs {' '.join(cmd)} failed: "
                                f"{out.stderr.strip() or out.stdout.strip()}")
 
+    def fly_one(self, run: VehicleRun) -> None:
+        """Arm, take off, fly the trajectory and land over one ground link, in this process.
+
+        One link, not one ``dfav-gcs`` process per step: with several lockstep vehicles
+        sharing the CPUs, a process start between arm and take-off can outlast the idle
+        auto-disarm, and the wait for 'finished' keeps sending heartbeats (the daemon stops
+        telemetry, STATUSTEXT included, to a ground peer silent for 5 s)."""
+        from ground_tools import gcs_commands as g
+
+        a = self.args
+        ns = argparse.Namespace(connect=f"udpout:127.0.0.1:{run.ground_port}",
+                                target_system=run.sysid, timeout=20.0, signing_key_file=None,
+                                json=True, alt=a.altitude, wait=120.0, tolerance=0.3)
+        ids = {v: k for k, v in g.TRAJECTORY_IDS.items()}
+        forms = {v: k for k, v in g.TRAJECTORY_FORMS.items()}
+        if run.trajectory not in ids:
+            raise RuntimeError(f"{run.vid}: unknown trajectory {run.trajectory!r}; expected "
+                               f"one of {sorted(ids)}")
+        link = None
+        step = "connect"
+        try:
+            link = g.Link(ns)
+            link.connect()
+            step = "arm"
+            g.cmd_arm(link, ns)
+            step = "takeoff"
+            g.cmd_takeoff(link, ns)
+            step = f"fly {run.trajectory}"
+            n_texts = len(link.texts)
+            link.command(g.MAV_CMD_DFAV_FLY_TRAJECTORY, ids[run.trajectory], forms[a.form],
+                         a.duration)
+            # Wall time: lockstep vehicles sharing the CPUs can fly slower than real time.
+            deadline = time.monotonic() + a.duration * 20 + 60
+            while not any("finished" in t.lower() for t in link.texts[n_texts:]):
+                if time.monotonic() > deadline:
+                    raise g.GcsError(g.EXIT_TIMEOUT, "did not report 'finished' in time")
+                link.wait_for("STATUSTEXT", 0.5)      # sends our heartbeat every second
+            step = "land"
+            g.cmd_land(link, ns)
+        except g.GcsError as exc:
+            raise RuntimeError(f"{run.vid}: {step} failed: {exc}") from None
+        finally:
+            if link is not None:
+                link.conn.close()
+
     def fly(self) -> None:
         a = self.args
         threads, errors = [], []
 
         def one(run: VehicleRun) -> None:
             try:
-                self.gcs(run, "arm")
-                self.gcs(run, "takeoff", "--alt", str(a.altitude), "--wait", "120")
-                self.gcs(run, "fly", a.trajectory, "--form", a.form, "--duration",
-                         str(a.duration), timeout=a.duration * 20 + 120)
-                self.gcs(run, "land", "--wait", "120")
+                self.fly_one(run)
             except Exception as exc:  # noqa: BLE001 - reported in the summary
                 errors.append(str(exc))
 
@@ -220,6 +276,8 @@ class Demo:
                 div = [e for e in run.events if e[0] == "divergence"]
                 out["vehicles"].append({
                     "vehicle_id": run.vid,
+                    "trajectory": run.trajectory,
+                    "foreign_messages": run.foreign,
                     "samples": len(pairs),
                     "mae_m": ({k: float(v) for k, v in zip(("north", "east", "down"),
                                                            err.mean(axis=0), strict=True)}

@@ -166,7 +166,9 @@ def cmd_takeoff(link: Link, args: argparse.Namespace) -> dict:
 def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
     """Offboard position setpoints at 10 Hz until within --tolerance, then HOLD there."""
     target = (args.north, args.east, args.down)
-    mask = 0b0000_1111_1111_1000  # position only (and yaw)
+    # Ignore velocity (bits 3-5), acceleration (6-8) and yaw rate (11): a position (+ yaw)
+    # setpoint. Bit 9 would mean "force", which the daemon rightly refuses.
+    mask = 0b1001_1111_1000
     yaw = math.radians(args.yaw_deg) if args.yaw_deg is not None else 0.0
     if args.yaw_deg is None:
         mask |= 1 << 10
@@ -209,7 +211,11 @@ def cmd_fly(link: Link, args: argparse.Namespace) -> dict:
     # Vehicle time may run slower than the wall clock (a loaded machine, lockstep), so the
     # default wait is generous; the daemon reports progress in STATUSTEXT as it goes.
     wait = args.wait if args.wait > 0 else 10 * args.duration + 60
+    next_hb = 0.0
     while time.monotonic() - start < wait:
+        if time.monotonic() >= next_hb:  # stay a live peer: the daemon drops silent ones
+            link.heartbeat()
+            next_hb = time.monotonic() + 1.0
         link.recv(0.2)
         done = [t for t in link.texts[n_texts:] if "finished" in t.lower()]
         pct = [t for t in link.texts[n_texts:] if "%" in t]

@@ -31,7 +31,10 @@ on top of it), or single keys in ``overrides`` (``--zenoh-set KEY=JSON5``), appl
 on ``dfav/<id>/model`` (stale version, another vehicle, bad checksum, a library or shape the
 controller does not have, non-finite or out-of-bound coefficients), keeps the newest good
 one as *pending*, and the control-loop thread swaps it in between two steps with
-``apply_pending(controller)``, so no solve ever sees half an update.
+``apply_pending(controller)``, so no solve ever sees half an update. With ``adopt_from``
+(opt-in, ``dfav-fc run --adopt-from dfav2,dfav3`` or ``'*'``) it also listens on those
+vehicles' ``dfav/<other>/model`` and passes their updates through the same checks; without
+it, an update naming another vehicle is refused and counted as ``foreign_vehicle``.
 """
 
 from __future__ import annotations
@@ -133,6 +136,18 @@ class BusConfig:
             except zenoh.ZError as exc:
                 raise ValueError(f"zenoh config {path}={value}: {exc}") from exc
         return conf
+
+
+def parse_adopt_from(value: str | Sequence[str] | None) -> tuple[str, ...]:
+    """``--adopt-from`` text ('dfav1,dfav2', '*', '' or None) -> validated vehicle ids;
+    ``('*',)`` means every vehicle."""
+    if value is None:
+        return ()
+    items = value.split(",") if isinstance(value, str) else list(value)
+    ids = tuple(dict.fromkeys(i.strip() for i in items if i.strip()))
+    if "*" in ids:
+        return ("*",)
+    return tuple(validate_vehicle_id(i) for i in ids)
 
 
 def add_bus_arguments(p: argparse.ArgumentParser, role: str = "spoke") -> None:
@@ -453,7 +468,7 @@ class _Pending:
 RECEIVER_COUNTERS = ("received", "accepted", "applied", "stale", "foreign_vehicle",
                      "bad_checksum", "wrong_features", "wrong_shape", "non_finite",
                      "out_of_bounds", "decode_errors", "superseded", "apply_errors",
-                     "sink_refused")
+                     "sink_refused", "adopted")
 
 
 class ModelUpdateReceiver:
@@ -478,7 +493,8 @@ class ModelUpdateReceiver:
                  vehicle_id: str | None = None, feature_names: Sequence[str] | None = None,
                  output_names: Sequence[str] | None = None, n_coef: int | None = None,
                  current_version: int | None = None, max_abs_coef: float = 1e4,
-                 fetch_latest_s: float | None = None, sink: Any = None) -> None:
+                 fetch_latest_s: float | None = None, sink: Any = None,
+                 adopt_from: str | Sequence[str] | None = None) -> None:
         from dfav_fc.core.library import OUTPUT_NAMES
 
         if vehicle_id is None:
@@ -486,6 +502,8 @@ class ModelUpdateReceiver:
         if vehicle_id is None:
             raise ValueError("vehicle_id needed without a bus")
         self.vehicle_id = validate_vehicle_id(vehicle_id)
+        # Other vehicles whose updates this controller may adopt (same gate as its own).
+        self.adopt_from = tuple(i for i in parse_adopt_from(adopt_from) if i != self.vehicle_id)
         if feature_names is None and controller is not None:
             lib = getattr(getattr(controller.problem, "discrepancy", None), "library", None)
             feature_names = None if lib is None else lib.names
@@ -511,9 +529,13 @@ class ModelUpdateReceiver:
         self.last_applied: ModelUpdate | None = None
         self.last_reject: str | None = None
         self._sub = None
+        self._adopt_subs: list[Subscription] = []
         if bus is not None:
             self._sub = bus.subscribe("model", self.offer, self.vehicle_id,
                                       on_error=self._on_error)
+            for other in self.adopt_from:
+                self._adopt_subs.append(bus.subscribe("model", self._offer_adopted, other,
+                                                      on_error=self._on_adopted_error))
             if fetch_latest_s:
                 for msg in bus.query_latest("model", self.vehicle_id, fetch_latest_s):
                     self.offer(msg)   # type: ignore[arg-type]
@@ -522,6 +544,23 @@ class ModelUpdateReceiver:
         if self._sub is not None:
             self._sub.close()
             self._sub = None
+        subs, self._adopt_subs = self._adopt_subs, []
+        for sub in subs:
+            sub.close()
+
+    def adopts(self, vehicle_id: str) -> bool:
+        """Whether updates published by ``vehicle_id`` may be applied to this controller."""
+        return vehicle_id == self.vehicle_id or "*" in self.adopt_from or \
+            vehicle_id in self.adopt_from
+
+    def _offer_adopted(self, msg: Message) -> None:
+        # A '*' subscription also delivers our own updates, which the own one already does.
+        if getattr(msg, "vehicle_id", None) != self.vehicle_id:
+            self.offer(msg)
+
+    def _on_adopted_error(self, k: str, exc: SchemaError) -> None:
+        if k != key(self.vehicle_id, "model"):     # own key: counted by the own subscription
+            self._on_error(k, exc)
 
     def _count(self, name: str, reason: str | None = None) -> None:
         self._counters[name] += 1
@@ -566,6 +605,7 @@ class ModelUpdateReceiver:
                     return "sink_refused"
                 self._version = msg.version
                 self._counters["accepted"] += 1
+                self._counters["adopted"] += msg.vehicle_id != self.vehicle_id
                 return "pending"
             try:
                 flat = flatten_coefficients(msg.coef)
@@ -577,12 +617,13 @@ class ModelUpdateReceiver:
             self._pending = _Pending(msg, flat)
             self._version = msg.version
             self._counters["accepted"] += 1
+            self._counters["adopted"] += msg.vehicle_id != self.vehicle_id
             return "pending"
 
     def _check(self, msg: Message) -> str:
         if not isinstance(msg, ModelUpdate):
             return "decode_errors"
-        if msg.vehicle_id != self.vehicle_id:
+        if not self.adopts(msg.vehicle_id):
             return "foreign_vehicle"
         if msg.version <= self._version:
             return "stale"

@@ -1,0 +1,263 @@
+"""A fleet on one Zenoh bus: separate namespaces per vehicle, and opt-in model adoption.
+
+* three lockstep vehicles fly concurrently through ``dfav-gcs demo --vehicles 3``, each
+  tracks its own (offset) trajectory, and a wildcard subscriber sees every vehicle on its
+  own key only;
+* a controller adopts another vehicle's model only when configured to (``adopt_from`` /
+  ``dfav-fc run --adopt-from``), through the same receiver + sink checks as its own;
+  otherwise foreign updates are refused and counted.
+"""
+
+import dataclasses
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from dfav_fc import schema
+from dfav_fc.adapters.zenoh_bus import Bus, BusConfig, parse_adopt_from
+from dfav_fc.bus_link import BusLink
+from dfav_fc.core.library import OUTPUT_NAMES
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.setpoints import HoldReference
+from dfav_fc.schema import ModelUpdate
+from sim_bridge.lockstep import make_loop
+
+A, B = "dfav1", "dfav2"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(pred, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return bool(pred())
+
+
+# --------------------------------------------------------------------------- adoption
+
+
+@pytest.fixture(scope="module")
+def loops():
+    """Two controllers (vehicle A's and vehicle B's), built once for the module."""
+    return [make_loop("proposed", HoldReference((0.0, 0.0, -50.0)), VehicleParams())
+            for _ in range(2)]
+
+
+@pytest.fixture()
+def fleet_bus():
+    """Vehicle A's session (the hub) and vehicle B's (a spoke), linked on loopback."""
+    port = free_port()
+    bus_a = Bus(BusConfig.hub(port), A)
+    bus_b = Bus(BusConfig.spoke(port), B)
+    try:
+        assert bus_a.wait_for_peers(1, 10.0) and bus_b.wait_for_peers(1, 10.0)
+        yield bus_a, bus_b
+    finally:
+        bus_b.close()
+        bus_a.close()
+
+
+def model_for(vid: str, controller, version: int) -> ModelUpdate:
+    names = controller.problem.discrepancy.library.names
+    coef = np.zeros((len(names), len(OUTPUT_NAMES)))
+    coef[0, 2] = -0.01 * version                      # a small constant az offset
+    return ModelUpdate.create(1000 * version, vid, version, None, names, OUTPUT_NAMES, coef,
+                              {"score": 0.5})
+
+
+def link_for(bus, controller, adopt_from=None) -> BusLink:
+    # learner='off': the receiver + watchdog sink + telemetry, exactly as the daemon wires them
+    return BusLink(bus, bus.vehicle_id, controller, VehicleParams(), learner="off",
+                   adopt_from=adopt_from)
+
+
+def test_parse_adopt_from():
+    assert parse_adopt_from(None) == parse_adopt_from("") == ()
+    assert parse_adopt_from("dfav1, dfav2,dfav1") == ("dfav1", "dfav2")
+    assert parse_adopt_from("dfav1,*") == ("*",)
+    with pytest.raises(ValueError):
+        parse_adopt_from("dfav1,bad/id")
+
+
+def test_daemon_flag_parses_adopt_from():
+    import argparse
+
+    from dfav_fc import daemon
+
+    p = argparse.ArgumentParser()
+    daemon.add_arguments(p)
+    assert p.parse_args([]).adopt_from == ()
+    assert p.parse_args(["--adopt-from", "dfav1,dfav3"]).adopt_from == ("dfav1", "dfav3")
+    assert p.parse_args(["--adopt-from", "*"]).adopt_from == ("*",)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--adopt-from", "no/slash"])
+
+
+def test_configured_vehicle_adopts_a_foreign_model_through_the_gate(fleet_bus, loops):
+    bus_a, bus_b = fleet_bus
+    ctrl_b = loops[1].controller
+    link = link_for(bus_b, ctrl_b, adopt_from=A)        # dfav-fc run --adopt-from dfav1
+    try:
+        assert link.rx.adopt_from == (A,)
+        assert bus_a.wait_for_role("controller", B)
+        v = ctrl_b.model_version + 1
+        msg = model_for(A, loops[0].controller, v)
+        assert bus_a.publish("model", msg)                # on dfav/dfav1/model
+        assert wait_until(lambda: link.rx.counters()["accepted"] == 1)
+        assert ctrl_b.model_version == v - 1              # applied only between steps
+        link.before_step(1.0)
+        assert ctrl_b.model_version == v                  # B now flies A's model
+        assert link.sink.counters["applied"] == 1
+        c = link.rx.counters()
+        assert c["adopted"] == 1 and c["foreign_vehicle"] == 0
+
+        # Same gate as an own update: a replay is stale, a tampered one fails its checksum,
+        # a non-finite / out-of-bound one is refused.
+        assert bus_a.publish("model", msg)
+        bad = dataclasses.replace(model_for(A, loops[0].controller, v + 1), checksum="0" * 64)
+        assert bus_a.publish("model", bad)
+        huge = model_for(A, loops[0].controller, v + 2)
+        coef = huge.coef
+        coef[0, 0] = 1e9
+        huge = ModelUpdate.create(huge.t_us, A, huge.version, None, huge.feature_names,
+                                  huge.output_names, coef)
+        assert bus_a.publish("model", huge)
+        assert wait_until(lambda: link.rx.counters()["received"] >= 4)
+        c = link.rx.counters()
+        assert c["stale"] == 1 and c["bad_checksum"] == 1 and c["out_of_bounds"] == 1
+        assert c["accepted"] == 1
+        link.before_step(1.05)
+        assert ctrl_b.model_version == v
+
+        # Vehicles not listed stay foreign, even with a valid update.
+        assert link.rx.offer(model_for("dfav3", loops[0].controller, v + 3)) == \
+            "foreign_vehicle"
+        assert link.status()["receiver"]["foreign_vehicle"] == 1
+        assert link.status()["adopt_from"] == [A]
+    finally:
+        link.close()
+
+
+def test_wildcard_adopts_any_vehicle_and_own_updates_count_once(fleet_bus, loops):
+    bus_a, bus_b = fleet_bus
+    ctrl_b = loops[1].controller
+    link = link_for(bus_b, ctrl_b, adopt_from="*")
+    try:
+        assert bus_a.wait_for_role("controller", B)
+        v = ctrl_b.model_version + 1
+        assert bus_a.publish("model", model_for("dfav7", loops[0].controller, v))
+        assert wait_until(lambda: link.rx.counters()["accepted"] == 1)
+        link.before_step(2.0)
+        assert ctrl_b.model_version == v
+        # B's own update arrives on dfav/dfav2/model, which '*' also matches: counted once.
+        assert bus_a.publish("model", model_for(B, loops[0].controller, v + 1))
+        assert wait_until(lambda: link.rx.counters()["accepted"] == 2)
+        time.sleep(0.3)
+        c = link.rx.counters()
+        assert c["received"] == 2 and c["adopted"] == 1 and c["stale"] == 0
+        link.before_step(2.05)
+        assert ctrl_b.model_version == v + 1
+        # A malformed payload on B's own key is seen by both subscriptions, counted once.
+        bus_a.put_raw("model", b"not json", vehicle_id=B)
+        assert wait_until(lambda: link.rx.counters()["decode_errors"] >= 1)
+        time.sleep(0.3)
+        assert link.rx.counters()["decode_errors"] == 1
+    finally:
+        link.close()
+
+
+def test_without_the_option_foreign_updates_are_refused_and_counted(fleet_bus, loops):
+    bus_a, bus_b = fleet_bus
+    ctrl_b = loops[1].controller
+    link = link_for(bus_b, ctrl_b)                      # default: adopt from no one
+    try:
+        assert link.rx.adopt_from == ()
+        assert bus_a.wait_for_role("controller", B)
+        before = ctrl_b.model_version
+        v = before + 1
+        msg = model_for(A, loops[0].controller, v)
+        # A's update on A's key: B does not even listen there.
+        assert bus_a.publish("model", msg)
+        # A's update pushed onto B's key: refused (payload names another vehicle).
+        bus_a.put_raw("model", schema.encode(msg), vehicle_id=B)
+        assert wait_until(lambda: link.rx.counters()["foreign_vehicle"] == 1)
+        # Handed over in process (e.g. a learner for another vehicle): refused too.
+        assert link.rx.offer(msg) == "foreign_vehicle"
+        time.sleep(0.3)
+        c = link.rx.counters()
+        assert c["foreign_vehicle"] == 2 and c["received"] == 2
+        assert c["accepted"] == c["adopted"] == 0
+        link.before_step(3.0)
+        assert ctrl_b.model_version == before            # never applied
+        assert link.sink.counters["offered"] == 0
+    finally:
+        link.close()
+
+
+# --------------------------------------------------------------------------- fleet flight
+
+
+def test_three_vehicles_fly_concurrently_on_separate_topics(tmp_path):
+    """``dfav-gcs demo --vehicles 3`` in lockstep on loopback: dfav1 and dfav3 fly the helix,
+    dfav2 the take-off bank turn, all at once; a wildcard subscriber on the fleet's hub sees
+    each vehicle's state on its own key only, and the different trajectories apart."""
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    out_dir = tmp_path / "fleet"
+    seen: dict[str, list] = {}
+    lock = threading.Lock()
+
+    def on_state(msg) -> None:
+        with lock:
+            seen.setdefault(msg.vehicle_id, []).append((msg.t_us, msg.pos_ned_m))
+
+    # The hub comes up with the first daemon; a spoke retries its connect until then.
+    with Bus(BusConfig.spoke(port), "fleet-test") as bus:
+        bus.subscribe("state", on_state, "*")              # dfav/*/state
+        res = subprocess.run(
+            [sys.executable, "-m", "ground_tools.cli", "demo", "--vehicles", "3", "--quick",
+             "--no-viewer", "--json", "--case", "0", "--trajectories", "helix,takeoff_bank_turn",
+             "--zenoh-port", str(port), "--out", str(out_dir)],
+            capture_output=True, text=True, timeout=900, env=env)
+        counters = bus.counters()
+    logs = "".join(p.read_text()[-2000:] for p in sorted(out_dir.glob("*.log")))
+    assert res.returncode == 0, res.stderr[-3000:] + logs
+    summary = json.loads(res.stdout)
+    vehicles = {v["vehicle_id"]: v for v in summary["vehicles"]}
+    assert list(vehicles) == ["dfav1", "dfav2", "dfav3"]
+    assert [vehicles[v]["trajectory"] for v in vehicles] == \
+        ["helix", "takeoff_bank_turn", "helix"]
+    for vid, v in vehicles.items():
+        assert v["samples"] > 200, vid
+        assert max(v["mae_m"].values()) < 0.25, (vid, v["mae_m"])   # its own trajectory
+        assert v["foreign_messages"] == 0, vid        # its topics carried only its own id
+        assert v["compute_median_ms"] is not None, vid
+
+    # The wildcard subscription: every vehicle's state, each on its own key (the bus drops
+    # and counts a payload whose vehicle id differs from its key: none did).
+    assert set(seen) == {"dfav1", "dfav2", "dfav3"}
+    assert counters["decode_errors"] == 0
+    assert all(len(s) > 200 for s in seen.values())
+    # Same take-off spot, different flights: the helix climbs ~4 m while circling 3 m wide,
+    # the bank turn climbs ~1 m while turning 4 m east. Each vehicle's own key shows its own.
+    track = {vid: np.array([p for _, p in sorted(s, key=lambda e: e[0])]) for vid, s in
+             seen.items()}
+    top = {vid: float(-P[:, 2].min()) for vid, P in track.items()}     # highest altitude, m
+    east = {vid: float(np.ptp(P[:, 1])) for vid, P in track.items()}
+    assert top["dfav1"] - top["dfav2"] > 1.5 and top["dfav3"] - top["dfav2"] > 1.5, top
+    assert abs(top["dfav1"] - top["dfav3"]) < 0.5, top          # the same helix twice
+    assert east["dfav2"] - max(east["dfav1"], east["dfav3"]) > 0.5, east
