@@ -22,6 +22,7 @@ COMMANDS = {
     "land": (_GCS, "land"),
     "view": ("ground_tools.viewer", "live Rerun view of the Zenoh bus, or record it to .rrd"),
     "demo": ("ground_tools.demo", "the whole system on loopback: fly, summarise, record"),
+    "eval": ("ground_tools.evaluation", "reproduce the paper's study: Table 2, Figs. 5-9"),
 }
 
 

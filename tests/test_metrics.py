@@ -1,0 +1,117 @@
+"""Evaluation metrics on hand-computed cases: Eq. 67 MAE, pitch, body-x angle of attack."""
+
+import math
+
+import numpy as np
+import pytest
+
+from dfav_fc.core.frames import rotation_from_euler_zyx
+from ground_tools.metrics import (
+    AXES,
+    alpha_body_x_rad,
+    body_velocity_frd,
+    mae,
+    mae_per_axis,
+    theta_rad,
+    tracking_errors,
+    wrap_angle_rad,
+)
+
+
+def state(pos=(0, 0, 0), vel=(0, 0, 0), euler=(0, 0, 0), rates=(0, 0, 0)) -> np.ndarray:
+    return np.array([*pos, *vel, *euler, *rates], dtype=float)
+
+
+def test_mae_of_known_signals():
+    assert mae([1.0, -2.0, 3.0]) == pytest.approx(2.0)
+    assert mae(np.array([[1.0, -4.0], [-3.0, 0.0]])) == pytest.approx([2.0, 2.0])
+    # Mean |sin| over whole periods is 2/pi.
+    t = np.linspace(0.0, 4 * np.pi, 40000, endpoint=False)
+    assert mae(np.sin(t)) == pytest.approx(2 / np.pi, rel=1e-6)
+    # A constant offset e gives MAE |e| whatever its sign.
+    assert mae(np.full(7, -0.06)) == pytest.approx(0.06)
+    assert math.isnan(mae(np.zeros(0)))
+
+
+def test_theta_is_the_pitch_entry():
+    assert theta_rad(state(euler=(0.3, -0.1, 2.0))) == pytest.approx(-0.1)
+    many = np.stack([state(euler=(0, th, 0)) for th in (0.0, 0.2, -0.4)])
+    assert theta_rad(many) == pytest.approx([0.0, 0.2, -0.4])
+    with pytest.raises(ValueError):
+        theta_rad(np.zeros(11))
+
+
+def test_alpha_level_attitude_is_the_flight_path_angle_below_the_nose():
+    # Level attitude, 10 m/s north, 1 m/s DOWN (NED z +): the air comes from below the nose.
+    assert alpha_body_x_rad(state(vel=(10, 0, 1))) == pytest.approx(math.atan2(1, 10))
+    assert alpha_body_x_rad(state(vel=(10, 0, 0))) == pytest.approx(0.0)
+
+
+def test_alpha_equals_pitch_in_level_flight():
+    th = math.radians(5.0)
+    # Nose 5 deg up, velocity horizontal north: u = V cos th, w = V sin th, alpha = +5 deg.
+    x = state(vel=(10, 0, 0), euler=(0, th, 0))
+    assert body_velocity_frd(x) == pytest.approx([10 * math.cos(th), 0, 10 * math.sin(th)])
+    assert alpha_body_x_rad(x) == pytest.approx(th)
+    # Heading east (yaw 90 deg) with the velocity east: the same.
+    assert alpha_body_x_rad(state(vel=(0, 10, 0), euler=(0, th, math.pi / 2))) == \
+        pytest.approx(th)
+
+
+def test_alpha_rolled_90_deg_turns_climb_into_sideslip():
+    # Rolled 90 deg right, 10 m/s north, climbing 1 m/s: the body z axis is horizontal
+    # (east), the climb appears on body y (v = -1), alpha stays 0.
+    x = state(vel=(10, 0, -1), euler=(math.pi / 2, 0, 0))
+    assert body_velocity_frd(x) == pytest.approx([10, -1, 0], abs=1e-12)
+    assert alpha_body_x_rad(x) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_body_velocity_is_the_transposed_rotation_for_any_state():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        e = rng.uniform(-1.2, 1.2, 3)
+        v = rng.normal(size=3) * 5
+        r = rotation_from_euler_zyx(*e)
+        assert body_velocity_frd(state(vel=v, euler=e)) == pytest.approx(r.T @ v)
+
+
+def test_tracking_errors_units_and_attitude_reference():
+    x = state(pos=(1.0, -2.0, -50.5), vel=(10, 0, 0), euler=(0, 0.1, 0))
+    ref = state(pos=(1.5, -2.0, -50.0), vel=(10, 0, 0))
+    att = ref.copy()
+    att[7] = 0.1 + math.radians(1.0)            # trimmed target pitch: 1 deg above the vehicle
+    e = tracking_errors(x, ref, att)
+    assert tuple(e) == AXES
+    assert float(e["xi_x"]) == pytest.approx(-0.5)
+    assert float(e["xi_y"]) == pytest.approx(0.0)
+    assert float(e["xi_z"]) == pytest.approx(-0.5)
+    assert float(e["theta"]) == pytest.approx(-1.0)     # degrees, against the target
+    # Level velocity: alpha = pitch for both, so the alpha error is the pitch error too.
+    assert float(e["alpha"]) == pytest.approx(-1.0)
+    # Without a separate attitude reference the flat one is used.
+    assert float(tracking_errors(x, ref)["theta"]) == pytest.approx(math.degrees(0.1))
+
+
+def test_alpha_error_wraps_at_180_deg():
+    # Flying backwards, level attitude: alpha = +179 deg (vehicle) and -179 deg (reference).
+    w = 10 * math.tan(math.radians(1.0))
+    x, ref = state(vel=(-10, 0, w)), state(vel=(-10, 0, -w))
+    assert math.degrees(alpha_body_x_rad(x)) == pytest.approx(179.0)
+    assert math.degrees(alpha_body_x_rad(ref)) == pytest.approx(-179.0)
+    assert float(tracking_errors(x, ref)["alpha"]) == pytest.approx(-2.0)
+
+
+def test_mae_per_axis_over_a_mask():
+    t = np.arange(10) * 0.1
+    xs = np.stack([state(pos=(0.1 * k, 0, 0)) for k in range(10)])
+    ref = np.zeros_like(xs)
+    full = mae_per_axis(xs, ref)
+    assert full["xi_x"] == pytest.approx(0.45)
+    assert full["xi_y"] == 0 and full["theta"] == 0 and full["alpha"] == 0
+    late = mae_per_axis(xs, ref, mask=t >= 0.5)
+    assert late["xi_x"] == pytest.approx(np.mean([0.5, 0.6, 0.7, 0.8, 0.9]))
+
+
+def test_wrap_angle():
+    assert wrap_angle_rad([0.0, 3 * math.pi / 2, -3 * math.pi / 2, 2 * math.pi]) == \
+        pytest.approx([0.0, -math.pi / 2, math.pi / 2, 0.0])
