@@ -47,6 +47,8 @@ from dfav_fc.adapters.mavlink_link import (
     RateLimitedLog,
     load_signing_key,
     mavlink2,
+    parse_address,
+    parse_addresses,
 )
 from dfav_fc.core.actuator_codec import (
     FAN_CHANNEL,
@@ -568,23 +570,6 @@ def _fmt(addr: tuple[str, int]) -> str:
 
 
 # ---------------------------------------------------------------------- command line
-def parse_address(text: str) -> tuple[str, int]:
-    host, sep, port = str(text).strip().rpartition(":")
-    if not sep or not host:
-        raise ValueError(f"address must be host:port, got {text!r}")
-    try:
-        p = int(port)
-    except ValueError:
-        raise ValueError(f"address port must be an integer, got {text!r}") from None
-    if not 0 <= p <= 65535:
-        raise ValueError(f"address port must be 0..65535, got {text!r}")
-    return host, p
-
-
-def parse_addresses(text: str) -> tuple[tuple[str, int], ...]:
-    return tuple(parse_address(t) for t in str(text).split(",") if t.strip())
-
-
 # key (TOML key = argparse dest; '-' or '_' in TOML): type, default, help
 RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
     "vehicle_bind": ("addr", "127.0.0.1:14561", "vehicle link: our UDP address"),

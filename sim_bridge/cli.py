@@ -14,6 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from dfav_fc.adapters.mavlink_link import parse_address
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.trim import TrimError, trim_hover, trim_level, trim_level_at_pitch
 
@@ -42,20 +43,6 @@ def _cmd_trim(args: argparse.Namespace) -> int:
 
 class RunConfigError(ValueError):
     """A bad ``dfav-sim run`` option (command line or TOML file)."""
-
-
-def parse_address(text: str) -> tuple[str, int]:
-    """``"host:port"`` -> ``(host, port)``."""
-    host, sep, port = str(text).rpartition(":")
-    if not sep or not host:
-        raise ValueError(f"address must be host:port, got {text!r}")
-    try:
-        p = int(port)
-    except ValueError:
-        raise ValueError(f"address port must be an integer, got {text!r}") from None
-    if not 0 <= p <= 65535:
-        raise ValueError(f"address port must be 0..65535, got {text!r}")
-    return host, p
 
 
 def _peer(text: str) -> tuple[str, int] | None:

@@ -296,3 +296,22 @@ class MavlinkLink:
                 "socket_errors": c.get("socket_errors", 0), "rejected": rejected,
                 "rejected_total": sum(rejected.values()), "signing": self.signature is not None,
                 "rx_by_type": dict(self.rx_by_type), "tx_by_type": dict(self.tx_by_type)}
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``"host:port"`` -> ``(host, port)``: the address syntax of every UDP option."""
+    host, sep, port = str(text).strip().rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"address must be host:port, got {text!r}")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"address port must be an integer, got {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise ValueError(f"address port must be 0..65535, got {text!r}")
+    return host, p
+
+
+def parse_addresses(text: str) -> tuple[tuple[str, int], ...]:
+    """Comma-separated ``host:port`` list (empty text: no addresses)."""
+    return tuple(parse_address(t) for t in str(text).split(",") if t.strip())
