@@ -32,10 +32,14 @@ class BusLink:
                  params: VehicleParams, learner: str = "builtin",
                  registry_dir: str | None = None,
                  learner_config: LearnerConfig | None = None,
+                 apply_models: bool = False,
                  adopt_from: str | tuple[str, ...] | None = None) -> None:
         if learner not in LEARNER_MODES:
             raise ValueError(f"learner must be one of {LEARNER_MODES}, got {learner!r}")
         self.bus, self.vehicle_id, self.controller = bus, vehicle_id, controller
+        # Shadow mode (default): models are learned, checked and published, but the
+        # controller flies on physics alone; see docs/learner.md for why.
+        self.apply_models = apply_models
         library = controller.problem.discrepancy.library
         self.sink = ControllerModelSink(controller, library.names)
         # adopt_from: other vehicles whose published models this controller may take too,
@@ -66,7 +70,8 @@ class BusLink:
             return None
 
     def before_step(self, t_s: float) -> None:
-        self._guard("apply model", self.sink.apply_pending, t_s)
+        if self.apply_models:
+            self._guard("apply model", self.sink.apply_pending, t_s)
 
     def after_step(self, t_s: float, x: np.ndarray, out) -> None:
         err = float(np.linalg.norm(np.asarray(x)[0:3] - np.asarray(out.x_ref)[0:3]))
@@ -89,7 +94,8 @@ class BusLink:
 
     def status(self) -> dict:
         out = {"sink": dict(self.sink.counters), "bus": self.bus.counters(), **self.counters,
-               "receiver": self.rx.counters(), "adopt_from": list(self.rx.adopt_from)}
+               "receiver": self.rx.counters(), "adopt_from": list(self.rx.adopt_from),
+               "learned_models": "apply" if self.apply_models else "shadow"}
         if self.learner is not None:
             st = self.learner.status()
             out["learner"] = {"alive": st["alive"], "version": st["current_version"],

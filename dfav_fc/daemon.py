@@ -694,6 +694,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also accept model updates other vehicles publish (comma-separated "
                         "vehicle ids, or '*' for all), through the same checks as our own; "
                         "default: none (foreign updates are refused and counted)")
+    p.add_argument("--learned-models", choices=("shadow", "apply"), default="shadow",
+                   help="shadow (default): learn and publish, fly on physics; apply: the "
+                        "controller takes the learned models (watchdog-guarded)")
     p.add_argument("--registry", default=None, metavar="DIR",
                    help="persist accepted models here; a restart resumes the last good one")
     add_bus_arguments(p, role="hub")
@@ -774,6 +777,7 @@ def _attach_bus(daemon: Daemon, args: argparse.Namespace) -> None:
     daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.loop.controller,
                               daemon.config.commander.params, learner=args.learner,
                               registry_dir=args.registry,
+                              apply_models=getattr(args, "learned_models", "") == "apply",
                               adopt_from=getattr(args, "adopt_from", ()))
 
 

@@ -368,10 +368,16 @@ class Stack:
         vehicle_addr = self.tap.daemon_facing if self.tap else ("127.0.0.1", self.sim_port)
         sim_peer = self.tap.vehicle_facing if self.tap else ("127.0.0.1",
                                                             self.daemon_vehicle_port)
+        # Off the Zenoh bus unless asked: daemons of concurrent or consecutive tests would
+        # otherwise share the default hub port and each other's topics.
+        wants_bus = any(a.startswith("--zenoh") or a in ("--learner", "--registry",
+                                                          "--vehicle-id")
+                        for a in daemon_args)
         self.daemon_cmd = _cmd("dfav_fc.cli") + [
             "run", "--vehicle-bind", f"127.0.0.1:{self.daemon_vehicle_port}",
             "--vehicle", f"{vehicle_addr[0]}:{vehicle_addr[1]}",
-            "--ground-bind", f"127.0.0.1:{self.ground_port}", *daemon_args]
+            "--ground-bind", f"127.0.0.1:{self.ground_port}", *daemon_args,
+            *([] if wants_bus else ["--no-bus"])]
         self.sim_cmd = _cmd("sim_bridge.cli") + [
             "run", "--clock", "lockstep", "--start", "ground", "--bind",
             f"127.0.0.1:{self.sim_port}", "--peer", f"{sim_peer[0]}:{sim_peer[1]}",

@@ -117,7 +117,8 @@ class Demo:
                                       "--vehicle-bind", f"127.0.0.1:{fc_port}",
                                       "--vehicle", f"127.0.0.1:{sim_port}",
                                       "--ground-bind", f"127.0.0.1:{gnd_port}",
-                                      "--vehicle-id", vid, *(zen if i == 0 else role)])
+                                      "--vehicle-id", vid, "--learned-models", "apply",
+                                      *(zen if i == 0 else role)])
             self.runs.append(run)
         cfg = BusConfig(mode="peer", listen=(),
                         connect=(f"tcp/127.0.0.1:{self.zenoh_port}",))

@@ -80,9 +80,10 @@ def model_for(vid: str, controller, version: int) -> ModelUpdate:
 
 
 def link_for(bus, controller, adopt_from=None) -> BusLink:
-    # learner='off': the receiver + watchdog sink + telemetry, exactly as the daemon wires them
+    # learner='off': the receiver + watchdog sink + telemetry, exactly as the daemon wires
+    # them with --learned-models apply
     return BusLink(bus, bus.vehicle_id, controller, VehicleParams(), learner="off",
-                   adopt_from=adopt_from)
+                   adopt_from=adopt_from, apply_models=True)
 
 
 def test_parse_adopt_from():
@@ -261,3 +262,4 @@ def test_three_vehicles_fly_concurrently_on_separate_topics(tmp_path):
     assert top["dfav1"] - top["dfav2"] > 1.5 and top["dfav3"] - top["dfav2"] > 1.5, top
     assert abs(top["dfav1"] - top["dfav3"]) < 0.5, top          # the same helix twice
     assert east["dfav2"] - max(east["dfav1"], east["dfav3"]) > 0.5, east
+
