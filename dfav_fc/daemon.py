@@ -591,6 +591,7 @@ RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
     "state_loss_timeout": ("float", 0.5, "vehicle state loss -> failsafe, s"),
     "failsafe_trim_time": ("float", 2.0, "failsafe: hover trim this long, then cut, s"),
     "takeoff_alt": ("float", 2.5, "default takeoff climb above the current altitude, m"),
+    "idle_disarm": ("float", 10.0, "armed but idle on the ground this long -> disarm, s"),
     "geofence_horizontal": ("float", 500.0, "geofence |north|, |east| around home, m"),
     "geofence_altitude": ("float", 120.0, "geofence ceiling above home, m"),
     "max_speed": ("float", 15.0, "setpoint speed limit, m/s"),
@@ -659,7 +660,8 @@ def build_config(opts: dict[str, Any]) -> DaemonConfig:
                              offboard_loss_land_s=opts["offboard_land_after"],
                              state_loss_timeout_s=opts["state_loss_timeout"],
                              failsafe_trim_s=opts["failsafe_trim_time"],
-                             takeoff_alt_m=opts["takeoff_alt"])
+                             takeoff_alt_m=opts["takeoff_alt"],
+                             idle_disarm_s=opts["idle_disarm"])
         return DaemonConfig(
             vehicle_bind=opts["vehicle_bind"], vehicle_addr=opts["vehicle"],
             ground_bind=opts["ground_bind"], ground_out=opts["ground_out"], sysid=opts["sysid"],

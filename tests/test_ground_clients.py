@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import queue
 import shutil
@@ -84,14 +85,29 @@ def test_mavsdk_connects_arms_flies_offboard_and_disarms():
 
     udpin = free_udp_port()
     # 3 s offboard timeout: see test_daemon_integration (lockstep vs a stalled client)
+    # and 60 s idle disarm: between arm and offboard start a client spends ~1 s of wall
+    # time, which lockstep (~10x real time here) turns into 10 s on the ground
     stack = Stack(daemon_args=("--ground-out", f"127.0.0.1:{udpin}",
-                               "--offboard-timeout", "3")).start()
+                               "--offboard-timeout", "3", "--idle-disarm", "60")).start()
     try:
-        res = asyncio.run(asyncio.wait_for(_mavsdk_flight(udpin, stack.ground_port), 150))
+        # MAVSDK's native library and event loop run in a process of their own: state left
+        # in this test process by other tests (Zenoh sessions) made the flight fail.
+        root = str(Path(__file__).parents[1])
+        code = (f"import asyncio, json, sys; sys.path.insert(0, {root!r}); "
+                "from tests.test_ground_clients import _mavsdk_flight; "
+                f"r = asyncio.run(asyncio.wait_for(_mavsdk_flight({udpin}, "
+                f"{stack.ground_port}), 150)); "
+                "print(json.dumps({k: (v.name if hasattr(v, 'name') else v) "
+                "for k, v in r.items()}))")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             timeout=240)
+        assert out.returncode == 0, out.stderr[-3000:]
+        res = json.loads(out.stdout.strip().splitlines()[-1])
     finally:
         daemon, vehicle = stack.stop()
-    assert res["mode0"] == FlightMode.HOLD and res["armed"] is True
-    assert res["offboard"] == FlightMode.OFFBOARD and res["after_stop"] == FlightMode.HOLD
+    assert res["mode0"] == FlightMode.HOLD.name and res["armed"] is True
+    assert res["offboard"] == FlightMode.OFFBOARD.name
+    assert res["after_stop"] == FlightMode.HOLD.name
     assert math.dist(res["reached"], (1.0, -1.0, -3.0)) < 0.2
     assert res["disarmed_after_landing"] is False and res["in_air"] is False
     assert abs(res["udpout_position"][2]) < 0.3
