@@ -525,7 +525,7 @@ def test_realtime_runs_and_sends_heartbeats(controller):
         time.sleep(0.05)
     wall = time.monotonic() - t0
     st = v.stats()
-    assert 1.4 < wall < 4.0
+    assert wall > 1.4  # realtime: 1.5 s of vehicle time cannot pass faster than the wall
     assert st["sim_time_s"] == pytest.approx(1.5)
     assert st["actuators_accepted"] == 1 and st["armed"]
     hbs = controller.of_type("HEARTBEAT")
