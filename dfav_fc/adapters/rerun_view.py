@@ -38,6 +38,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from dfav_fc.core.frames import quat_from_euler_zyx
 from dfav_fc.schema import (
     CONTROLLER_MODES,
     ActuatorMsg,
@@ -61,14 +62,7 @@ _LEVEL = {"divergence": "WARN", "update_rejected": "WARN", "learner_down": "ERRO
 
 def _quat_xyzw(euler_rad: Sequence[float]) -> list[float]:
     """Body FRD -> NED rotation of ZYX Euler angles, as Rerun's (x, y, z, w)."""
-    phi, theta, psi = (0.5 * float(a) for a in euler_rad)
-    cf, sf = np.cos(phi), np.sin(phi)
-    ct, st = np.cos(theta), np.sin(theta)
-    cp, sp = np.cos(psi), np.sin(psi)
-    w = cf * ct * cp + sf * st * sp
-    x = sf * ct * cp - cf * st * sp
-    y = cf * st * cp + sf * ct * sp
-    z = cf * ct * sp - sf * st * cp
+    w, x, y, z = quat_from_euler_zyx(*(float(a) for a in euler_rad))
     return [float(x), float(y), float(z), float(w)]
 
 
