@@ -167,6 +167,7 @@ class Daemon:
         self.counters: Counter[str] = Counter()
         self.modes: Counter[str] = Counter()
         self.actions: Counter[str] = Counter()
+        self.fallback_reasons: Counter[str] = Counter()   # why the MPC was not used
         self.rlog = RateLimitedLog(log)
         self._stop = False
         self._ref_version = -1
@@ -435,6 +436,8 @@ class Daemon:
                 if self.bus_link is not None:
                     self.bus_link.after_step(now, est.x, out)
                 self.modes[out.action.mode] += 1
+                if out.action.reason:
+                    self.fallback_reasons[out.action.reason] += 1
                 cmd = (float(out.omega_r_rad_s), np.asarray(out.delta_rad, dtype=float))
                 if math.isfinite(cmd[0]) and np.all(np.isfinite(cmd[1])):
                     self._last_cmd = cmd
@@ -548,6 +551,7 @@ class Daemon:
             "step_compute_ms_p99": round(float(np.percentile(ms, 99)), 3),
             "armed": self.commander.armed, "mode": self.commander.mode.value,
             "guidance_actions": dict(self.actions), "controller_modes": dict(self.modes),
+            "fallback_reasons": dict(self.fallback_reasons),
             "commander": dict(self.commander.counters),
             "counters": dict(self.counters),
             "estimator": self.estimator.stats(),

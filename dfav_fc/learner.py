@@ -50,7 +50,7 @@ from dfav_fc.core.library import (
     largest_real_eigenvalue_1_s,
 )
 from dfav_fc.core.params import VehicleParams
-from dfav_fc.core.registry import ModelRecord, ModelRegistry, gate
+from dfav_fc.core.registry import ModelRecord, ModelRegistry, compose_per_output, gate
 from dfav_fc.core.sindy import (
     DEFAULT_LAMBDAS,
     DivergenceConfig,
@@ -59,6 +59,7 @@ from dfav_fc.core.sindy import (
     RecoveryConfig,
     SparseModel,
     fit_baseline,
+    modify,
     recover,
 )
 
@@ -91,6 +92,20 @@ class LearnerConfig:
     # effectiveness (a sign flip) is the one model error feedback cannot survive.
     excluded_terms: tuple[str, ...] = ("u11", "u12", "u13")
     envelope_scaling: bool = True     # floor column scales by their flight-envelope spread
+    # Model order, simplest first: the baseline is fitted on each cumulative tier (the last
+    # tier is the whole library) and, per output, a richer fit replaces a simpler one only
+    # if it lowers the holdout error by more than ``tier_margin`` (compose_per_output).
+    # Closed-loop data of a short flight identify little more than the constant offsets;
+    # an identification flight earns the richer terms.
+    term_tiers: tuple[tuple[str, ...], ...] = (
+        ("1",),
+        ("vb_x", "vb_y", "vb_z", "p", "q", "r", "T", "sin(phi)", "sin(theta)"),
+        ("V_af^2", "V_af*vb_x", "V_af*vb_y", "|V_B|*vb_x", "|V_B|*vb_y", "|V_B|*vb_z",
+         "p*omega_r", "q*omega_r", "r*omega_r"),
+    )
+    tier_margin: float = 0.1
+    # At most one active term per this many training samples in a chosen output column.
+    samples_per_term: int = 40
     poll_timeout_s: float = 0.05
     max_consecutive_errors: int = 1000
 
@@ -103,6 +118,10 @@ class LearnerConfig:
             raise ValueError("need 2 <= recovery_samples <= recovery_max_samples <= capacity")
         if self.baseline_samples > self.buffer.capacity:
             raise ValueError("baseline_samples must fit in the buffer")
+        if self.samples_per_term < 1:
+            raise ValueError("samples_per_term must be >= 1")
+        if not 0.0 <= self.tier_margin < 1.0:
+            raise ValueError("tier_margin must be in [0, 1)")
 
 
 def default_instability(library: Library, params: VehicleParams) -> InstabilityFn:
@@ -184,6 +203,7 @@ class LearnerThread:
             maxlen=max(1, cfg.buffer.capacity))
         self._allowed = np.array([not any(t in n for t in cfg.excluded_terms)
                                   for n in self.library.names], dtype=float)
+        self._tier_masks = self._build_tier_masks()
         if cfg.envelope_scaling and cfg.fit.column_floor is None:
             floor = envelope_column_scale(self.library, params)
             self.config = cfg = dataclasses.replace(
@@ -311,13 +331,48 @@ class LearnerThread:
         th, y = np.array(w.features), np.array(w.targets)
         return th[:-n_hold], y[:-n_hold], th[-n_hold:], y[-n_hold:]
 
+    def _build_tier_masks(self) -> list[np.ndarray]:
+        """Cumulative column masks of the model-order tiers (the last: every allowed term)."""
+        names = self.library.names
+        masks, seen = [], np.zeros(len(names), bool)
+        for tier in self.config.term_tiers:
+            unknown = sorted(set(tier) - set(names))
+            if unknown:
+                raise ValueError(f"term_tiers names not in the library: {unknown}")
+            seen = seen | np.array([n in tier for n in names])
+            masks.append(seen * self._allowed)
+        full = self._allowed.copy()
+        if not masks or np.any(masks[-1] != full):
+            masks.append(full)
+        return masks
+
     def _fit_baseline(self, t_us: int) -> bool:
         cfg = self.config
         th, y, th_h, y_h = self._split(len(self._buffer))
         with self._lock:
             self._counters["baseline_fits"] += 1
-        cand = fit_baseline(th, y, cfg.lambdas_grid, cfg.n_folds, self.library.names, cfg.fit)
-        return self._gate_and_publish(cand, th_h, y_h, t_us, {"kind": "baseline"})
+        fits = [fit_baseline(th * m, y, cfg.lambdas_grid, cfg.n_folds, self.library.names,
+                             cfg.fit) for m in self._tier_masks]
+        return self._compose_gate_publish(fits, th_h, y_h, t_us, {"kind": "baseline"},
+                                          th.shape[0])
+
+    def _compose_gate_publish(self, candidates: list[SparseModel], th_h: np.ndarray,
+                              y_h: np.ndarray, t_us: int, info: dict[str, Any],
+                              n_train: int) -> bool:
+        """Per-output choice among the candidates, then the whole-model gate."""
+        current = None if self.current is None else self.current.model
+        probe = self._probe_features()
+        limit = np.asarray(self.config.probe_limit)
+        cand, chosen, cm = compose_per_output(candidates, current, th_h, y_h,
+                                              self.config.max_abs_coef, probe, limit,
+                                              self.config.tier_margin,
+                                              max(1, n_train // self.config.samples_per_term))
+        if cand is None:
+            with self._lock:
+                self._last_gate = "no output improved on the holdout data"
+                self._counters["gate_rejections"] += 1
+            return False
+        return self._gate_and_publish(cand, th_h, y_h, t_us, {**info, **cm}, probe)
 
     def _try_recovery(self, have: int, t_us: int) -> None:
         cfg = self.config
@@ -341,7 +396,10 @@ class LearnerThread:
                 "added": {k: list(v) for k, v in report.added.items()},
                 "deleted": {k: list(v) for k, v in report.deleted.items()},
                 "onset_t_us": self._detector.onset_t_us if self._detector else None}
-        if self._gate_and_publish(cand, th_h, y_h, t_us, info):
+        # Per output: the modification alone (active terms refit) or the full recovery,
+        # whichever earns its place on the holdout; the others keep the current column.
+        mod = modify(self.current.model, th, y, cfg.recovery.modification_ridge_per_sample)
+        if self._compose_gate_publish([mod, cand], th_h, y_h, t_us, info, th.shape[0]):
             with self._lock:
                 self._counters["recoveries_accepted"] += 1
             self._recovery_start = None
@@ -377,10 +435,12 @@ class LearnerThread:
         return self.library.evaluate(np.array(xs), np.array(us)) * self._allowed
 
     def _gate_and_publish(self, cand: SparseModel, th_h: np.ndarray, y_h: np.ndarray,
-                          t_us: int, info: dict[str, Any]) -> bool:
+                          t_us: int, info: dict[str, Any],
+                          probe: np.ndarray | None = None) -> bool:
         current = None if self.current is None else self.current.model
+        probe = self._probe_features() if probe is None else probe
         ok, reason, metrics = gate(cand, current, th_h, y_h, self.config.max_abs_coef,
-                                   self._probe_features(), np.asarray(self.config.probe_limit))
+                                   probe, np.asarray(self.config.probe_limit))
         with self._lock:
             self._last_gate = reason
             if not ok:
@@ -406,6 +466,12 @@ class LearnerThread:
                     self._counters["callback_errors"] += 1
                     self._last_error = f"callback: {exc!r}"
         return True
+
+    def adopt(self, rec: ModelRecord) -> None:
+        """Start from a model identified elsewhere (an identification flight, a registry)."""
+        if rec.model.feature_names != self.library.names:
+            raise ValueError("the model's features differ from the learner's library")
+        self._adopt(rec)
 
     def _adopt(self, rec: ModelRecord) -> None:
         with self._lock:

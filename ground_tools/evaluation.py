@@ -31,6 +31,7 @@ import argparse
 import csv
 import dataclasses
 import datetime as _dt
+import functools
 import json
 import math
 import os
@@ -122,6 +123,10 @@ class RunSpec:
     diverge_m: float = 10.0
     late_from_s: float = 6.0
     keep_trace: bool = False
+    # Proposed only: seconds of identification flight (sim_bridge.identification) on the
+    # same vehicle before the run, whose baseline model the run starts from; 0 = learn
+    # online from physics alone.
+    preflight_s: float = 30.0
 
     @property
     def run_id(self) -> str:
@@ -176,6 +181,17 @@ def _rounded(a: np.ndarray, decimals: int = 5) -> list:
     return np.round(np.asarray(a, dtype=float), decimals).tolist()
 
 
+@functools.lru_cache(maxsize=32)
+def identified_baseline(seed: int, uncertainty: float, duration_s: float
+                        ) -> tuple[Any, dict[str, Any]]:
+    """The identification flight of one vehicle (seed), once per worker process."""
+    from sim_bridge.identification import IdentificationConfig, identification_flight
+    from sim_bridge.scenario import plant_config
+
+    return identification_flight(plant_config(1, seed=seed, uncertainty=uncertainty),
+                                 config=IdentificationConfig(duration_s=duration_s))
+
+
 def run_one(spec: RunSpec) -> dict[str, Any]:
     """Fly one run; never raises for a lost vehicle (the result says so)."""
     from dfav_fc.core.params import VehicleParams
@@ -195,7 +211,13 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
                                             "compute_ms", "solve_ms", "iterations",
                                             "model_version")}
     learner_s = [0.0]
-    il = attach_learner(loop) if spec.controller == "proposed" else None
+    il, preflight = None, None
+    if spec.controller == "proposed":
+        initial = None
+        if spec.preflight_s > 0:
+            initial, preflight = identified_baseline(spec.seed, spec.uncertainty,
+                                                     spec.preflight_s)
+        il = attach_learner(loop, initial=initial)
 
     def record(m, out) -> None:
         if il is not None:
@@ -289,6 +311,9 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
             "counters": st.get("counters", {}),
             "last_gate_reason": st.get("last_gate_reason"),
             "learner_ms_total": learner_s[0] * 1e3,
+            "preflight": None if preflight is None else {
+                k: preflight[k] for k in ("duration_s", "gate", "max_speed_m_s",
+                                          "active_terms")},
         }
     if spec.keep_trace:
         # The reference is analytic (trace_arrays recomputes it) and the target differs from
@@ -1454,6 +1479,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="re-fly the feasible paper trajectories (first seed) one run at a time "
                         "for the timing table and Fig. 9; auto: on when --jobs > 1 without "
                         "--quick (parallel runs share the cores and inflate the timings)")
+    p.add_argument("--preflight", type=float, default=30.0, metavar="S",
+                   help="proposed controller: seconds of identification flight on the same "
+                        "vehicle (calm air, multisine) whose baseline model each run starts "
+                        "from; 0 = learn online from physics alone (default 30)")
     p.add_argument("--replot", action="store_true",
                    help="rebuild tables, figures and docs from OUT/runs without flying")
 
@@ -1469,6 +1498,7 @@ def _grid(args: argparse.Namespace) -> dict[str, Any]:
         "duration": args.duration or base["duration"],
         "horizon": args.horizon, "solver": args.solver, "fault_time": args.fault_time,
         "uncertainty": args.uncertainty, "diverge_m": args.diverge_m,
+        "preflight_s": args.preflight,
     }
     g["late_from_s"] = args.late_from if args.late_from is not None else 0.6 * g["duration"]
     # De-duplicate, keep order.
@@ -1488,7 +1518,8 @@ def build_specs(grid: dict[str, Any], traces: str = "first") -> list[RunSpec]:
                             traj, form, int(case), ctrl, int(seed), grid["duration"],
                             grid["horizon"], grid["solver"], grid["fault_time"],
                             grid["uncertainty"], grid["diverge_m"], grid["late_from_s"],
-                            keep_trace=traces == "all" or (traces == "first" and k == 0)))
+                            keep_trace=traces == "all" or (traces == "first" and k == 0),
+                            preflight_s=float(grid.get("preflight_s", 30.0))))
     return specs
 
 

@@ -17,7 +17,8 @@ passive tap between them; a pymavlink ground client takes off to 2.5 m and holds
   and actuator messages daemon -> tap -> vehicle (the daemon is stopped first, so neither
   counts the shutdown; the realtime daemon's answers before the vehicle process is up are
   reported apart), plus the links' rejected/error counters;
-* ``controller_modes``/``fallback_fraction``: how often the MPC fell back;
+* ``controller_modes``/``fallback_fraction``/``fallback_reasons``: how often the MPC fell
+  back, and why (solver status or deadline);
 * ``max_position_error_m``: the largest distance from the hold point after takeoff, before
   and after the wing fault (wall time since the vehicle started ~ its realtime clock).
 
@@ -165,6 +166,7 @@ def run_soak(duration_s: float = 600.0, fault_time_s: float = 30.0, alt_m: float
         "vehicle_actuators_rejected": vehicle.get("actuators_rejected"),
         "controller_modes": modes,
         "fallback_fraction": round(fallback / total, 4),
+        "fallback_reasons": daemon.get("fallback_reasons") or {},
         "actuator_bounds_violations": daemon.get("actuator_bounds_violations"),
         "actuator_violations_at_tap": tap_violations,
         "max_position_error_m": {k: round(v, 3) for k, v in worst.items()},

@@ -161,16 +161,27 @@ class InlineLearner:
 
 
 def attach_learner(loop: ControlLoop, config=None, synchronous: bool = True,
-                   registry=None) -> InlineLearner:
-    """A learner on the loop controller's own library, handing models to its controller."""
+                   registry=None, initial=None) -> InlineLearner:
+    """A learner on the loop controller's own library, handing models to its controller.
+
+    ``initial`` (a ``ModelRecord``, e.g. from ``sim_bridge.identification``) is flown from
+    the start: the controller takes it, the watchdog counts it as proven, and the learner
+    adapts from it instead of waiting for its own baseline.
+    """
+    from dfav_fc.core.library import flatten_coefficients
     from dfav_fc.learner import LearnerConfig, LearnerThread
     from dfav_fc.model_sink import ControllerModelSink
 
     library = loop.controller.problem.discrepancy.library
+    if initial is not None:
+        loop.controller.set_coefficients(flatten_coefficients(initial.model.coef),
+                                         initial.version)
     sink = ControllerModelSink(loop.controller, library.names)
     learner = LearnerThread(loop.params, config or LearnerConfig(baseline_samples=400,
                                                                  recovery_samples=60),
                             registry=registry, on_update=[sink.offer_record], library=library)
+    if initial is not None:
+        learner.adopt(initial)
     if not synchronous:
         learner.start()
     return InlineLearner(learner, sink, synchronous)

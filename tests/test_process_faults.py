@@ -1,6 +1,8 @@
 """Process faults on loopback, with real processes: kill -9 of the virtual vehicle and of the
 external learner in flight. What is asserted is behaviour: the daemon notices and says so,
 stays alive, keeps answering every lockstep step, and resumes when the process comes back.
+In the second learner test the model the daemon flies on after the kill was learned by
+that learner process in the same flight.
 
 (kill -9 during a model write is covered by tests/test_registry.py.)
 """
@@ -115,12 +117,13 @@ def _seed_registry(path: Path, versions: int) -> None:
         reg.store(m, v or None, {"seeded": True}, 1000 * v)
 
 
-def _start_learner(port: int, registry: Path, log: Path) -> subprocess.Popen:
+def _start_learner(port: int, registry: Path, log: Path,
+                   extra: tuple[str, ...] = ()) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     err = open(log, "w")   # noqa: SIM115 - closed with the process
     proc = subprocess.Popen(
         [sys.executable, "-m", "dfav_fc.cli", "learner", "--vehicle-id", "dfav1",
-         "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--registry", str(registry)],
+         "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--registry", str(registry), *extra],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=err, text=True)
     proc._err_file = err   # type: ignore[attr-defined]
     t_end = time.monotonic() + 60
@@ -178,3 +181,154 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
     assert daemon["actuator_bounds_violations"] == 0
     assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
     assert "dfav-fc bus:" in stack.daemon_out
+
+
+# Thresholds of the learner that learns in flight: a baseline after 150 samples (1.5 s of
+# vehicle time at the 100 Hz IMU rate) instead of 2000; the recovery window as in
+# tests/test_zenoh_bus.py::test_learner_process_closes_the_loop.
+LEARN_FAST = ("--baseline-samples", "150", "--recovery-samples", "50",
+              "--recovery-max-samples", "200")
+
+
+class _BusWatch:
+    """A ground-side Zenoh session on the daemon's hub: what the daemon and learner say."""
+
+    def __init__(self, port: int) -> None:
+        from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
+
+        # a spoke: it also listens, so the learner's session can link to it directly
+        self.bus = Bus(BusConfig.spoke(port), "dfav1")
+        self.diag: list[tuple[int, int]] = []        # (vehicle t_us, model_version) per step
+        self.models: list[int] = []                   # versions published on dfav/dfav1/model
+        self.events: list[tuple[str, int | None, str]] = []
+        self.bus.subscribe("diagnostics",
+                           lambda m: self.diag.append((m.t_us, m.model_version)))
+        self.bus.subscribe("model", lambda m: self.models.append(m.version))
+        self.bus.subscribe("learner",
+                           lambda m: self.events.append((m.kind, m.version, m.reason)))
+
+    def wait(self, pred, timeout_s: float) -> bool:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if pred():
+                return True
+            time.sleep(0.05)
+        return pred()
+
+    def served_model_versions(self) -> list[int]:
+        """Versions the learner answers a query for its current model with."""
+        return [m.version for m in self.bus.query_latest("model", timeout_s=1.0)]
+
+    def learner_alive(self) -> bool:
+        return any(k.endswith("/learner") for k in self.bus.roles_alive("dfav1"))
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_resumes(
+        tmp_path):
+    """The model the daemon flies on after the kill was learned in this flight.
+
+    Empty registry; Case 1 vehicle (30 % parametric uncertainty: a real discrepancy);
+    ``--learned-models apply``. The external learner fits its baseline during takeoff and
+    hover and publishes it; the daemon applies it (its diagnostics carry the version).
+    Then kill -9 of the learner; the daemon flies on with that version; a restarted learner
+    resumes it from the registry."""
+    registry = tmp_path / "registry"                  # empty: nothing learned before
+    zport = free_udp_port()
+    stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
+                               "--learned-models", "apply",
+                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
+                  sim_args=("--case", "1", "--seed", "0")).start()
+    gcs = GroundClient(stack.ground_addr)
+    watch = _BusWatch(zport)
+    procs = []
+    try:
+        gcs.heartbeat()
+        learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_FAST)
+        procs.append(learner)
+        assert not (registry / "latest.json").exists()    # it starts from nothing
+        arm_and_take_off(gcs, 2.5)
+
+        # 1. the learner learns and publishes; the daemon applies it
+        def applied() -> int:
+            return max((v for _, v in watch.diag[-20:]), default=0)
+
+        assert watch.wait(lambda: applied() > 0, 60), (
+            watch.events, watch.models, (tmp_path / "learner1.err").read_text(), stack.logs())
+        v = applied()
+        assert v in watch.models                       # published on the bus in this flight
+        assert any(k == "update_accepted" and ev == v for k, ev, _ in watch.events), \
+            watch.events
+        # fly on learned models for 4 s of vehicle time (longer than the sink's 3 s watchdog
+        # window); the learner keeps refitting, so newer versions may come meanwhile
+        t_applied = next(t for t, mv in watch.diag if mv == v)
+        assert watch.wait(lambda: watch.diag[-1][0] - t_applied > 4_000_000, 30)
+        assert min(mv for t, mv in watch.diag if t >= t_applied) > 0, watch.diag[-40:]
+        ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
+        assert ok, (last, stack.logs())
+
+        # 2. kill -9 of the learner in flight
+        assert watch.learner_alive()
+        learner.send_signal(signal.SIGKILL)
+        learner.wait(timeout=10)
+        # A killed learner sends no learner_down event, and the daemon has no report of its
+        # own for an external learner; what shows it is the bus: its liveliness token goes.
+        assert watch.wait(lambda: not watch.learner_alive(), 30), watch.bus.roles_alive()
+        published = max(watch.models)                  # the last model it learned
+        k0 = len(watch.diag)
+        n0 = _steps(stack)
+        worst = _hold(gcs, (0.0, 0.0, -2.5), 4.0)
+        assert _steps(stack) - n0 >= 40, stack.logs()      # steps keep being answered
+        assert worst < 0.3, worst                          # and it holds position
+        assert stack.daemon.poll() is None
+        # every step since flew the last learned version: no rollback to physics (0)
+        after = {mv for _, mv in watch.diag[k0:]}
+        assert len(watch.diag) - k0 >= 40, len(watch.diag) - k0
+        assert after == {published} and published >= v > 0, (after, v, published)
+
+        # 3. the learner comes back on the same registry: it resumes the learned version
+        assert (registry / "latest.json").exists()
+        # (a recovery window longer than the rest of the test: it cannot publish a newer
+        # version, so what it serves and ends with is what it resumed)
+        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err",
+                                  ("--recovery-samples", "20000",
+                                   "--recovery-max-samples", "20000"))
+        procs.append(learner2)
+        served: list[int] = []
+
+        def query() -> bool:
+            served.extend(watch.served_model_versions())
+            return bool(served)
+
+        assert watch.wait(query, 30), (watch.events, (tmp_path / "learner2.err").read_text())
+        assert set(served) == {published}, (served, published)    # the stored version
+        k1 = len(watch.diag)
+        worst = _hold(gcs, (0.0, 0.0, -2.5), 2.0)
+        assert worst < 0.3, worst
+        # its republication is stale for the daemon, which keeps flying that version
+        assert {mv for _, mv in watch.diag[k1:]} == {published}, watch.diag[-40:]
+        learner2.send_signal(signal.SIGINT)
+        out, _ = learner2.communicate(timeout=30)
+        assert learner2.returncode == 0, (tmp_path / "learner2.err").read_text()
+        status = json.loads(out.strip().splitlines()[-1])
+        assert status["learner"]["current_version"] == published, status
+        assert status["input"]["measurements"] > 0, status   # fed by the daemon again
+        assert len(watch.diag) > k1
+    finally:
+        watch.close()
+        gcs.close()
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+            p._err_file.close()
+        daemon, vehicle = stack.stop()
+    assert stack.daemon_returncode == 0, stack.logs()
+    assert daemon["actuator_bounds_violations"] == 0
+    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
+    line = next(ln for ln in stack.daemon_out.splitlines() if ln.startswith("dfav-fc bus: "))
+    bus = json.loads(line[len("dfav-fc bus: "):])
+    assert bus["learned_models"] == "apply" and bus["sink"]["applied"] >= 1, bus
+    assert bus["sink"]["rollbacks"] == 0, bus

@@ -23,6 +23,7 @@ import math
 import os
 import re
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -86,12 +87,9 @@ def gate(candidate: SparseModel, current: SparseModel | None, Theta_holdout: np.
     metrics["rmse_candidate"] = rmse_new.tolist()
     metrics["score_candidate"] = _normalised_rmse(rmse_new, scale)
     if probe_theta is not None and probe_limit is not None and probe_theta.size:
-        pred = np.asarray(probe_theta, dtype=float) @ coef
-        # The limit grows with what the data themselves show (3x their largest value).
-        limit = np.maximum(np.asarray(probe_limit, dtype=float), 3.0 * np.max(np.abs(y), axis=0))
-        worst = np.max(np.abs(pred), axis=0) / limit
+        worst = probe_ratios(coef, probe_theta, probe_limit, y)
         metrics["probe_worst_ratio"] = float(np.max(worst))
-        if not (np.all(np.isfinite(pred)) and np.max(worst) <= 1.0):
+        if not np.max(worst) <= 1.0:
             j = int(np.argmax(worst))
             return False, (f"extrapolates: output {j} reaches {worst[j]:.3g} x its limit "
                            f"near the data"), metrics
@@ -112,6 +110,81 @@ def gate(candidate: SparseModel, current: SparseModel | None, Theta_holdout: np.
         return False, (f"holdout error not lower ({metrics['score_candidate']:.4g} >= "
                        f"{metrics['score_current']:.4g})"), metrics
     return True, "accepted: lower holdout error", metrics
+
+
+def probe_ratios(coef: np.ndarray, probe_theta: np.ndarray, probe_limit: np.ndarray,
+                 y: np.ndarray) -> np.ndarray:
+    """Per output: largest |prediction| at the probe states over its limit (inf if NaN).
+
+    The limit grows with what the data themselves show (3x their largest value).
+    """
+    pred = np.asarray(probe_theta, dtype=float) @ np.asarray(coef, dtype=float)
+    limit = np.maximum(np.asarray(probe_limit, dtype=float),
+                       3.0 * np.max(np.abs(np.asarray(y, dtype=float)), axis=0))
+    worst = np.max(np.abs(pred), axis=0) / limit
+    return np.where(np.all(np.isfinite(pred), axis=0), worst, np.inf)
+
+
+def compose_per_output(candidates: Sequence[SparseModel], current: SparseModel | None,
+                       Theta_holdout: np.ndarray, Y_holdout: np.ndarray,
+                       max_abs_coef: float, probe_theta: np.ndarray | None = None,
+                       probe_limit: np.ndarray | None = None, margin: float = 0.05,
+                       max_terms: int | None = None
+                       ) -> tuple[SparseModel | None, list[int | None], dict[str, Any]]:
+    """Choose each output's column among candidates ordered simplest first (Occam).
+
+    The six outputs are separate regressions, so one output's bad fit (a yaw row built
+    from collinear terms that blows up off the data) must not throw away another output's
+    good one. Per output, starting from the current model's column (zeros = physics alone
+    when there is none), a candidate's column replaces the choice only if it is finite,
+    bounded, sane at the probe states and lowers that output's holdout RMSE by more than
+    ``margin`` (relative): a richer model must earn its extra terms on data it was not
+    fitted on. ``max_terms`` caps the active terms of a chosen column (the caller derives it
+    from the length of the training window: a short window cannot support many terms, and
+    a holdout of a dozen samples cannot expose the overfit). Returns the composed model
+    (None if no output improved), the chosen candidate index per output (None = kept), and
+    metrics. The composed model still has to pass ``gate``.
+    """
+    theta = np.asarray(Theta_holdout, dtype=float)
+    y = np.asarray(Y_holdout, dtype=float)
+    if not candidates:
+        raise ValueError("no candidates")
+    ref = current if current is not None else candidates[-1]
+    n_out = y.shape[1]
+    coef = np.zeros_like(ref.coef) if current is None else current.coef.copy()
+    noise = np.array(ref.noise_rms, dtype=float)
+    lambdas = list(ref.lambdas)
+    rmse = np.sqrt(np.mean((y - theta @ coef) ** 2, axis=0))
+    chosen: list[int | None] = [None] * n_out
+    for k, cand in enumerate(candidates):
+        if cand.feature_names != ref.feature_names or cand.coef.shape != coef.shape:
+            continue
+        ok = np.all(np.isfinite(cand.coef), axis=0) & (
+            np.max(np.abs(np.nan_to_num(cand.coef, nan=np.inf)), axis=0) <= max_abs_coef)
+        if probe_theta is not None and probe_limit is not None and probe_theta.size:
+            ok &= probe_ratios(np.nan_to_num(cand.coef), probe_theta, probe_limit, y) <= 1.0
+        if max_terms is not None:
+            ok &= np.count_nonzero(cand.coef, axis=0) <= max_terms
+        r = np.sqrt(np.mean((y - theta @ np.nan_to_num(cand.coef)) ** 2, axis=0))
+        for i in np.flatnonzero(ok & (r < (1.0 - margin) * rmse)):
+            coef[:, i] = cand.coef[:, i]
+            rmse[i] = r[i]
+            chosen[i] = k
+            if current is None:
+                noise[i] = cand.noise_rms[i]
+                lambdas[i] = cand.lambdas[i]
+    if current is None:
+        # An output left to physics alone is as noisy as its holdout residual says.
+        for i in range(n_out):
+            if chosen[i] is None:
+                noise[i] = max(float(rmse[i]), float(noise[i]))
+    metrics = {"chosen_candidate": chosen, "rmse_composed": rmse.tolist()}
+    if all(c is None for c in chosen):
+        return None, chosen, metrics
+    n = max(c.n_samples for c in candidates)
+    model = SparseModel(coef, ref.feature_names, tuple(lambdas), ref.column_scale,
+                        ref.target_scale, noise, n, ref.output_names)
+    return model, chosen, metrics
 
 
 # --------------------------------------------------------------------------- registry
