@@ -60,6 +60,7 @@ from dfav_fc.core.sindy import (
     SparseModel,
     fit_baseline,
     modify,
+    offset_update,
     recover,
 )
 
@@ -194,6 +195,10 @@ class LearnerThread:
         self._stopped_reason: str | None = None
         self._consecutive_errors = 0
         self.current: ModelRecord | None = None
+        # (t_us, library row, measured discrepancy) of the newest accepted sample: any
+        # model's one-step prediction error is target - row @ coef (for monitoring; read
+        # without the lock, one tuple assignment is atomic).
+        self.last_sample: tuple[int, np.ndarray, np.ndarray] | None = None
         self._detector: DivergenceDetector | None = None
         self._recovery_start: int | None = None    # buffer.total_accepted at onset
         self._recovery_needed = cfg.recovery_samples
@@ -295,6 +300,7 @@ class LearnerThread:
         if not self._buffer.push(ds.t_us, features, ds.target):
             return
         self._recent_xu.append((ds.x, ds.u))
+        self.last_sample = (ds.t_us, features, ds.target)
         if self.current is None:
             if (self._buffer.total_accepted >= self._next_baseline_at
                     and not self._fit_baseline(ds.t_us)):
@@ -358,7 +364,7 @@ class LearnerThread:
 
     def _compose_gate_publish(self, candidates: list[SparseModel], th_h: np.ndarray,
                               y_h: np.ndarray, t_us: int, info: dict[str, Any],
-                              n_train: int) -> bool:
+                              n_train: int, free_terms: list | None = None) -> bool:
         """Per-output choice among the candidates, then the whole-model gate."""
         current = None if self.current is None else self.current.model
         probe = self._probe_features()
@@ -366,10 +372,12 @@ class LearnerThread:
         cand, chosen, cm = compose_per_output(candidates, current, th_h, y_h,
                                               self.config.max_abs_coef, probe, limit,
                                               self.config.tier_margin,
-                                              max(1, n_train // self.config.samples_per_term))
+                                              max(1, n_train // self.config.samples_per_term),
+                                              free_terms)
         if cand is None:
             with self._lock:
-                self._last_gate = "no output improved on the holdout data"
+                self._last_gate = "no output improved: " + "; ".join(
+                    f"{o}: {w}" for o, w in cm["kept_because"].items())
                 self._counters["gate_rejections"] += 1
             return False
         return self._gate_and_publish(cand, th_h, y_h, t_us, {**info, **cm}, probe)
@@ -391,15 +399,9 @@ class LearnerThread:
             assert self._detector is not None
             self._detector.reset()
             return
-        info = {"kind": "recovery", "steps": list(report.steps),
-                "outputs": list(report.outputs),
-                "added": {k: list(v) for k, v in report.added.items()},
-                "deleted": {k: list(v) for k, v in report.deleted.items()},
-                "onset_t_us": self._detector.onset_t_us if self._detector else None}
-        # Per output: the modification alone (active terms refit) or the full recovery,
-        # whichever earns its place on the holdout; the others keep the current column.
-        mod = modify(self.current.model, th, y, cfg.recovery.modification_ridge_per_sample)
-        if self._compose_gate_publish([mod, cand], th_h, y_h, t_us, info, th.shape[0]):
+        info = self._recovery_info(report, "recovery")
+        cands, free = self._recovery_candidates(cand, th, y)
+        if self._compose_gate_publish(cands, th_h, y_h, t_us, info, th.shape[0], free):
             with self._lock:
                 self._counters["recoveries_accepted"] += 1
             self._recovery_start = None
@@ -410,6 +412,26 @@ class LearnerThread:
         else:
             self._recovery_rejected = True
             self._recovery_needed = min(2 * self._recovery_needed, cfg.recovery_max_samples)
+
+    def _recovery_info(self, report: Any, kind: str) -> dict[str, Any]:
+        return {"kind": kind, "steps": list(report.steps), "outputs": list(report.outputs),
+                "added": {k: list(v) for k, v in report.added.items()},
+                "deleted": {k: list(v) for k, v in report.deleted.items()},
+                "onset_t_us": self._detector.onset_t_us if self._detector else None}
+
+    def _recovery_candidates(self, recovered: SparseModel, th: np.ndarray, y: np.ndarray
+                             ) -> tuple[list[SparseModel], list[np.ndarray | None]]:
+        """Simplest first: the offset alone (one coefficient per output), the modification
+        (active terms refit), the full recovery; compose_per_output takes, per output, the
+        one that earns its place on the holdout (the others keep the current column)."""
+        cur = self.current.model if self.current is not None else recovered
+        mod = modify(cur, th, y, self.config.recovery.modification_ridge_per_sample)
+        cands: list[SparseModel] = [mod, recovered]
+        free: list[np.ndarray | None] = [None, None]
+        if "1" in cur.feature_names and self._allowed[cur.feature_names.index("1")]:
+            cands.insert(0, offset_update(cur, th, y))
+            free.insert(0, np.ones(cur.coef.shape[1], int))
+        return cands, free
 
     def _probe_features(self) -> np.ndarray:
         """Library rows at recent states pushed a little beyond the data (gate's guard)."""

@@ -81,3 +81,121 @@ def test_learner_thread_feeds_the_loop_without_blocking_it():
         assert len(log.t_s) == 160
     finally:
         il.learner.stop()
+
+
+def _helix():
+    from ground_tools.evaluation import make_reference
+
+    return make_reference("helix", "feasible", 10.0, P)
+
+
+def test_case1_feasible_helix_tracked_within_5_cm_once_the_online_baseline_is_in():
+    """Learning from physics alone in flight, three vehicles (seeds)."""
+    for seed in (0, 1, 2):
+        loop = make_loop("proposed", _helix(), P)
+        il = attach_learner(loop)
+        builds = ProblemOne.builds
+        log = run_lockstep(loop, plant_config(1, seed=seed), 10.0, measurement_rate_hz=100,
+                           on_measurement=il.on_measurement, before_step=il.before_step,
+                           step_hook=il.step_hook)
+        t, err = position_error(log)
+        versions = np.asarray(log.model_version)
+        assert versions.max() >= 1, il.learner.status()
+        t_in = t[np.argmax(versions > 0)]
+        mae_after = err[t >= t_in].mean()
+        print(f"seed {seed}: model in at {t_in:.2f} s, {versions.max()} versions, position "
+              f"MAE after {mae_after * 100:.2f} cm, before {err[t < t_in].mean() * 100:.2f} "
+              f"cm, rollbacks {il.sink.counters['rollbacks']}")
+        assert mae_after <= 0.05
+        assert il.sink.counters["rollbacks"] == 0
+        assert ProblemOne.builds == builds     # every update was a parameter change
+
+
+def test_identification_flight_gives_a_richer_baseline_that_the_helix_starts_from():
+    from sim_bridge.identification import identification_flight
+
+    rec, report = identification_flight(plant_config(1, seed=0))
+    assert rec is not None, report
+    assert report["max_speed_m_s"] > 8.0          # the excitation covers the SLF speed
+    terms = rec.model.active_terms()
+    assert any(set(t) - {"1"} for t in terms.values()), terms   # more than offsets
+    errs = {}
+    for kind in ("nominal", "proposed"):
+        loop = make_loop(kind, _helix(), P)
+        il = attach_learner(loop, initial=rec) if kind == "proposed" else None
+        kw = {} if il is None else {"measurement_rate_hz": 100,
+                                    "on_measurement": il.on_measurement,
+                                    "before_step": il.before_step, "step_hook": il.step_hook}
+        log = run_lockstep(loop, plant_config(1, seed=0), 10.0, **kw)
+        if il is not None:
+            assert np.asarray(log.model_version)[0] == rec.version   # flown from t = 0
+        errs[kind] = position_error(log)[1].mean()
+    print(f"helix case 1 seed 0, position MAE: nominal {errs['nominal'] * 100:.2f} cm, "
+          f"proposed from the identified baseline {errs['proposed'] * 100:.2f} cm")
+    assert errs["proposed"] <= 0.02
+    assert errs["proposed"] < 0.5 * errs["nominal"]
+
+
+def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild():
+    """Straight-and-level flight at 10 m/s, the right wing lost at t = 5 s.
+
+    The fault in calm air (Case 3 without its turbulence): with the paper's Dryden gusts the
+    prediction error of any wind-blind model is ~40x its calm-air level before the fault
+    and the fault is lost in it (docs/learner.md). Measured: the learned model's one-step
+    prediction error (the six outputs, each over the baseline noise, RMS over 0.5 s
+    windows), against the same error of the model frozen at the fault.
+    """
+    import dataclasses
+
+    from ground_tools.evaluation import identified_baseline, make_reference
+    from sim_bridge.wind import WindConfig
+
+    fault_s, seed = 5.0, 0
+    rec, _ = identified_baseline(seed, 0.3, 30.0)
+    assert rec is not None
+    loop = make_loop("proposed", make_reference("straight_level", "feasible", 10.0, P), P)
+    il = attach_learner(loop, initial=rec)
+    noise = rec.model.noise_rms
+    rows: list[tuple[float, float, float]] = []
+
+    def on_measurement(m) -> None:
+        il.on_measurement(m)
+        s = il.learner.last_sample
+        if s is not None and (not rows or s[0] * 1e-6 > rows[-1][0]):
+            t_us, theta, y = s
+            cur = il.learner.current.model.coef
+            rows.append((t_us * 1e-6, float(np.sqrt(np.mean(((y - theta @ cur) / noise) ** 2))),
+                         float(np.sqrt(np.mean(((y - theta @ rec.model.coef) / noise) ** 2)))))
+
+    pcfg = dataclasses.replace(plant_config(3, seed=seed, fault_time_s=fault_s),
+                               wind=WindConfig())
+    builds = ProblemOne.builds
+    log = run_lockstep(loop, pcfg, 10.0, measurement_rate_hz=100,
+                       on_measurement=on_measurement, before_step=il.before_step,
+                       step_hook=il.step_hook)
+    r = np.asarray(rows)
+
+    def rms(a: float, b: float, col: int) -> float:
+        sel = (r[:, 0] >= a) & (r[:, 0] < b)
+        return float(np.sqrt(np.mean(r[sel, col] ** 2)))
+
+    pre = rms(3.0, fault_s, 1)
+    peak = max(rms(a, a + 0.5, 1) for a in np.arange(fault_s, fault_s + 1.0, 0.25))
+    starts = np.arange(fault_s, fault_s + 2.0 + 1e-9, 0.25)
+    back = [a for a in starts if rms(a, a + 0.5, 1) < 2 * pre]
+    frozen_after = rms(fault_s + 2.0, 10.0, 2)
+    adapted_after = rms(fault_s + 2.0, 10.0, 1)
+    versions = np.asarray(log.model_version)
+    t = np.asarray(log.t_s)
+    print(f"pre-fault {pre:.2f} (noise units), peak {peak / pre:.1f}x; back below 2x at "
+          f"+{(back[0] - fault_s) if back else float('nan'):.2f} s; after +2 s adapted "
+          f"{adapted_after / pre:.2f}x vs frozen {frozen_after / pre:.1f}x; versions "
+          f"{versions.min()}..{versions.max()}, {il.learner.status()['counters']}")
+    assert peak > 10 * pre                       # the fault is plainly visible
+    assert back, "not back below twice the pre-fault error within 2 s"
+    assert frozen_after > 10 * pre               # without adaptation it stays wrong
+    assert adapted_after < 0.25 * frozen_after
+    assert versions[t > fault_s].max() > versions[t <= fault_s].max()   # updates flown
+    assert ProblemOne.builds == builds           # as parameter changes, no rebuild
+    err = position_error(log)[1]
+    assert err.max() < 0.5

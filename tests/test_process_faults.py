@@ -183,11 +183,13 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
     assert "dfav-fc bus:" in stack.daemon_out
 
 
-# Thresholds of the learner that learns in flight: a baseline after 150 samples (1.5 s of
-# vehicle time at the 100 Hz IMU rate) instead of 2000; the recovery window as in
-# tests/test_zenoh_bus.py::test_learner_process_closes_the_loop.
-LEARN_FAST = ("--baseline-samples", "150", "--recovery-samples", "50",
-              "--recovery-max-samples", "200")
+# The learner that learns in flight: a baseline after 150 samples (1.5 s of vehicle time
+# at the 100 Hz IMU rate) instead of 2000, and a recovery window (after a divergence alarm)
+# longer than the whole test, so the baseline is the one model it learns. With short
+# recovery windows it refits every few seconds of hover, and a refit that flies badly is
+# rolled back by the daemon's watchdog: a moving target, not the fault under test here.
+LEARN_ONCE = ("--baseline-samples", "150", "--recovery-samples", "20000",
+              "--recovery-max-samples", "20000")
 
 
 class _BusWatch:
@@ -246,10 +248,13 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     procs = []
     try:
         gcs.heartbeat()
-        learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_FAST)
+        arm_and_take_off(gcs, 2.5)
+        ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
+        assert ok, (last, stack.logs())
+        # started in the hover, so its baseline is fitted on hover data, not the climb
+        learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_ONCE)
         procs.append(learner)
         assert not (registry / "latest.json").exists()    # it starts from nothing
-        arm_and_take_off(gcs, 2.5)
 
         # 1. the learner learns and publishes; the daemon applies it
         def applied() -> int:
@@ -261,11 +266,11 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         assert v in watch.models                       # published on the bus in this flight
         assert any(k == "update_accepted" and ev == v for k, ev, _ in watch.events), \
             watch.events
-        # fly on learned models for 4 s of vehicle time (longer than the sink's 3 s watchdog
-        # window); the learner keeps refitting, so newer versions may come meanwhile
+        # fly on it for 4 s of vehicle time, past the sink's 3 s watchdog window
         t_applied = next(t for t, mv in watch.diag if mv == v)
         assert watch.wait(lambda: watch.diag[-1][0] - t_applied > 4_000_000, 30)
-        assert min(mv for t, mv in watch.diag if t >= t_applied) > 0, watch.diag[-40:]
+        assert {mv for t, mv in watch.diag if t >= t_applied} == {v}, \
+            (watch.diag[-40:], (tmp_path / "learner1.err").read_text(), stack.logs())
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
         assert ok, (last, stack.logs())
 
@@ -276,7 +281,8 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         # A killed learner sends no learner_down event, and the daemon has no report of its
         # own for an external learner; what shows it is the bus: its liveliness token goes.
         assert watch.wait(lambda: not watch.learner_alive(), 30), watch.bus.roles_alive()
-        published = max(watch.models)                  # the last model it learned
+        published = max(watch.models)                  # the model it learned
+        assert published == v == 1, (watch.models, v)
         k0 = len(watch.diag)
         n0 = _steps(stack)
         worst = _hold(gcs, (0.0, 0.0, -2.5), 4.0)
@@ -286,15 +292,13 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         # every step since flew the last learned version: no rollback to physics (0)
         after = {mv for _, mv in watch.diag[k0:]}
         assert len(watch.diag) - k0 >= 40, len(watch.diag) - k0
-        assert after == {published} and published >= v > 0, (after, v, published)
+        assert after == {published}, (after, published)
 
         # 3. the learner comes back on the same registry: it resumes the learned version
         assert (registry / "latest.json").exists()
-        # (a recovery window longer than the rest of the test: it cannot publish a newer
-        # version, so what it serves and ends with is what it resumed)
-        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err",
-                                  ("--recovery-samples", "20000",
-                                   "--recovery-max-samples", "20000"))
+        # (LEARN_ONCE: it publishes no newer version, so what it serves and ends with is
+        # what it resumed)
+        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err", LEARN_ONCE)
         procs.append(learner2)
         served: list[int] = []
 

@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from dfav_fc.core.library import N_OUT
-from dfav_fc.core.registry import ModelRegistry, RegistryError, gate, model_checksum
+from dfav_fc.core.registry import (
+    ModelRegistry,
+    RegistryError,
+    compose_per_output,
+    gate,
+    model_checksum,
+)
 from dfav_fc.core.sindy import SparseModel
 
 NAMES = ("1", "a", "b")
@@ -34,6 +40,34 @@ def holdout():
     truth[2, 3] = -1.0
     y = theta @ truth + rng.normal(0, 0.1, (200, N_OUT))
     return theta, y, truth
+
+
+def test_compose_takes_each_output_from_the_simplest_candidate_that_earns_it(holdout):
+    theta, y, truth = holdout
+    const_only = model(np.zeros((3, N_OUT)))            # a fit that found nothing
+    probe = np.array([[1.0, 0.0, 100.0]])               # a state where only b is large
+    limit = np.full(N_OUT, 10.0)
+    cm, chosen, m = compose_per_output([const_only, model(truth)], None, theta, y, 1e3,
+                                       probe, limit)
+    # Output 3 uses b (|-1 * 100| > 3 max|y_3| at the probe): it stays physics alone;
+    # the other outputs take the fit.
+    assert chosen == [1, 1, 1, None, 1, 1]
+    keep = [0, 1, 2, 4, 5]
+    assert np.array_equal(cm.coef[:, keep], truth[:, keep]) and not np.any(cm.coef[:, 3])
+    assert "extrapolates" in m["kept_because"]["p_dot_rad_s2"]
+    assert cm.noise_rms[3] > 0.5                        # physics alone is that noisy there
+    # A richer candidate must beat the simpler choice by the margin on the holdout.
+    near = truth.copy()
+    near[0, :] += 1e-4                                  # same accuracy, one more term
+    _, chosen, _ = compose_per_output([model(truth), model(near)], None, theta, y, 1e3)
+    assert chosen == [0] * N_OUT
+    # The term cap refuses a column with more active terms than the window supports.
+    _, chosen, m = compose_per_output([model(truth)], None, theta, y, 1e3, max_terms=1)
+    assert chosen == [0, 0, 0, None, 0, 0]              # output 3 needs two terms
+    assert "more than 1 terms" in m["kept_because"]["p_dot_rad_s2"]
+    # Starting from a current model: an equal candidate changes nothing.
+    cm, chosen, _ = compose_per_output([model(truth)], model(truth), theta, y, 1e3)
+    assert cm is None and chosen == [None] * N_OUT
 
 
 def test_gate_rejects_nan_huge_and_worse(holdout):

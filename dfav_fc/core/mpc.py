@@ -492,6 +492,10 @@ class ProblemOne:
             self._warm.w = w
         else:
             success = False
+            # The next solve starts cold, from the reference: re-shifting the last good
+            # plan grows staler with every failure (the state moved on without it), and a
+            # guess far from the state keeps the QP failing.
+            self.reset_warm_start()
         xs, us, smax = self._unpack(w)
         return MpcResult(success, status, xs, us, smax, iters, time.perf_counter() - t0, cost)
 

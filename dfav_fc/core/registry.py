@@ -129,7 +129,8 @@ def compose_per_output(candidates: Sequence[SparseModel], current: SparseModel |
                        Theta_holdout: np.ndarray, Y_holdout: np.ndarray,
                        max_abs_coef: float, probe_theta: np.ndarray | None = None,
                        probe_limit: np.ndarray | None = None, margin: float = 0.05,
-                       max_terms: int | None = None
+                       max_terms: int | None = None,
+                       free_terms: Sequence[np.ndarray | None] | None = None
                        ) -> tuple[SparseModel | None, list[int | None], dict[str, Any]]:
     """Choose each output's column among candidates ordered simplest first (Occam).
 
@@ -139,9 +140,11 @@ def compose_per_output(candidates: Sequence[SparseModel], current: SparseModel |
     when there is none), a candidate's column replaces the choice only if it is finite,
     bounded, sane at the probe states and lowers that output's holdout RMSE by more than
     ``margin`` (relative): a richer model must earn its extra terms on data it was not
-    fitted on. ``max_terms`` caps the active terms of a chosen column (the caller derives it
-    from the length of the training window: a short window cannot support many terms, and
-    a holdout of a dozen samples cannot expose the overfit). Returns the composed model
+    fitted on. ``max_terms`` caps the coefficients of a chosen column that were fitted on
+    the window (the caller derives it from the window's length: a short window cannot
+    support many, and a holdout of a dozen samples cannot expose the overfit); by default
+    every active term counts, ``free_terms[k]`` (per output) says otherwise for candidate k
+    (an offset update fits one coefficient whatever the column holds). Returns the composed model
     (None if no output improved), the chosen candidate index per output (None = kept), and
     metrics. The composed model still has to pass ``gate``.
     """
@@ -156,17 +159,31 @@ def compose_per_output(candidates: Sequence[SparseModel], current: SparseModel |
     lambdas = list(ref.lambdas)
     rmse = np.sqrt(np.mean((y - theta @ coef) ** 2, axis=0))
     chosen: list[int | None] = [None] * n_out
+    why = ["not better on the holdout data"] * n_out    # why each output was kept
     for k, cand in enumerate(candidates):
         if cand.feature_names != ref.feature_names or cand.coef.shape != coef.shape:
+            why = [f"candidate {k}: different library"] * n_out
             continue
-        ok = np.all(np.isfinite(cand.coef), axis=0) & (
-            np.max(np.abs(np.nan_to_num(cand.coef, nan=np.inf)), axis=0) <= max_abs_coef)
+        c = np.nan_to_num(cand.coef, nan=0.0, posinf=0.0, neginf=0.0)
+        r = np.sqrt(np.mean((y - theta @ c) ** 2, axis=0))
+        checks = [
+            (~np.all(np.isfinite(cand.coef), axis=0), "non-finite coefficients"),
+            (np.max(np.abs(c), axis=0) > max_abs_coef,
+             f"coefficient exceeds bound {max_abs_coef:.3g}"),
+        ]
         if probe_theta is not None and probe_limit is not None and probe_theta.size:
-            ok &= probe_ratios(np.nan_to_num(cand.coef), probe_theta, probe_limit, y) <= 1.0
+            checks.append((probe_ratios(c, probe_theta, probe_limit, y) > 1.0,
+                           "extrapolates near the data"))
         if max_terms is not None:
-            ok &= np.count_nonzero(cand.coef, axis=0) <= max_terms
-        r = np.sqrt(np.mean((y - theta @ np.nan_to_num(cand.coef)) ** 2, axis=0))
-        for i in np.flatnonzero(ok & (r < (1.0 - margin) * rmse)):
+            free = None if free_terms is None else free_terms[k]
+            n_free = np.count_nonzero(c, axis=0) if free is None else np.asarray(free)
+            checks.append((n_free > max_terms, f"more than {max_terms} terms for the window"))
+        better = r < (1.0 - margin) * rmse
+        for i in np.flatnonzero(better):
+            failed = [msg for bad, msg in checks if bad[i]]
+            if failed:
+                why[i] = failed[0]
+                continue
             coef[:, i] = cand.coef[:, i]
             rmse[i] = r[i]
             chosen[i] = k
@@ -178,7 +195,9 @@ def compose_per_output(candidates: Sequence[SparseModel], current: SparseModel |
         for i in range(n_out):
             if chosen[i] is None:
                 noise[i] = max(float(rmse[i]), float(noise[i]))
-    metrics = {"chosen_candidate": chosen, "rmse_composed": rmse.tolist()}
+    metrics = {"chosen_candidate": chosen, "rmse_composed": rmse.tolist(),
+               "kept_because": {ref.output_names[i]: why[i] for i in range(n_out)
+                                if chosen[i] is None}}
     if all(c is None for c in chosen):
         return None, chosen, metrics
     n = max(c.n_samples for c in candidates)

@@ -579,6 +579,28 @@ def modify(model: SparseModel, Theta_new: np.ndarray, Y_new: np.ndarray,
     return _replace_coef(model, coef, theta.shape[0])
 
 
+def offset_update(model: SparseModel, Theta_new: np.ndarray, Y_new: np.ndarray,
+                  constant: str = "1") -> SparseModel:
+    """The cheapest modification: re-fit only the constant term, every other term fixed.
+
+    One coefficient per output, so a window of a few dozen samples after an abrupt change
+    (a lost wing: a new moment and force at the flight condition) supports it even when the
+    model has many terms, which a full modification could not refit from so few samples.
+    The constant becomes the old one plus the mean residual of the window.
+    """
+    theta = np.asarray(Theta_new, dtype=float)
+    y = np.asarray(Y_new, dtype=float)
+    _check_window(model, theta, y)
+    if constant not in model.feature_names:
+        raise ValueError(f"the library has no constant term {constant!r}")
+    j = model.feature_names.index(constant)
+    coef = np.array(model.coef, dtype=float)
+    resid = y - theta @ coef
+    col = theta[:, j]
+    coef[j, :] += (col @ resid) / max(float(col @ col), 1e-300)
+    return _replace_coef(model, coef, theta.shape[0])
+
+
 def _replace_coef(model: SparseModel, coef: np.ndarray, n: int) -> SparseModel:
     return SparseModel(coef, model.feature_names, model.lambdas, model.column_scale,
                        model.target_scale, model.noise_rms, n, model.output_names)
