@@ -301,7 +301,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     }
     if il is not None:
         st = il.learner.status()
-        applied = mv > 0
+        applied = mv > mv[0] if mv.size else mv > 0      # an update over the start model
         result["learner"] = {
             "applied": int(il.sink.counters["applied"]),
             "rollbacks": int(il.sink.counters["rollbacks"]),
@@ -1028,7 +1028,8 @@ def discussion(results, rows, timing, grid, campaign_timing=None,
                        f"proposed vs nominal {_change(vs_n)}.")
     if feas and {"proposed", "cfc"} <= have:
         late = grid["late_from_s"]
-        out.append(f"Late window only (t >= {late:g} s, after the learner's baseline): "
+        out.append(f"Late window only (t >= {late:g} s: start transients over and, "
+                   f"learning online, the learner's baseline in): "
                    f"proposed vs MPC-CFC "
                    f"{_change(_paired(idx, trajs, feas, cases, 'proposed', 'cfc', 'mae_late'))}"
                    f"; proposed vs nominal "
@@ -1099,9 +1100,19 @@ def discussion(results, rows, timing, grid, campaign_timing=None,
         gates = Counter(_gate_kind(r["learner"]["last_gate_reason"]) for r in lr
                         if r["learner"]["applied"] == 0 and r["learner"]["last_gate_reason"])
         no_model = Counter(r["spec"]["trajectory"] for r in lr if r["learner"]["applied"] == 0)
-        s = (f"Learner: a model was applied in {len(with_model)} of {len(lr)} proposed runs "
-             f"(median first model at t = {_fmt(float(np.median(first)) if first else math.nan)}"
-             f" s); {rb} watchdog rollbacks in total.")
+        pre = [r for r in lr if (r["learner"].get("preflight") or {}).get("active_terms")]
+        s = ""
+        if pre:
+            n_terms = [sum(len(v) for v in r["learner"]["preflight"]["active_terms"].values())
+                       for r in pre]
+            s = (f"Identification flights: {len(pre)} of {len(lr)} proposed runs started from "
+                 f"an identified baseline (median {int(np.median(n_terms))} active terms over "
+                 f"the six outputs). ")
+        s += (f"Learner: an online update was applied in {len(with_model)} of {len(lr)} "
+              f"proposed runs (median first update at t = "
+              f"{_fmt(float(np.median(first)) if first else math.nan)} s; "
+              f"{sum(r['learner']['applied'] for r in lr)} updates in all); {rb} watchdog "
+              f"rollbacks in total.")
         if with_model and "nominal" in have:
             nom = {(r["spec"]["trajectory"], r["spec"]["form"], r["spec"]["case"],
                     r["spec"]["seed"]): r for r in results if r["spec"]["controller"] == "nominal"}
@@ -1272,7 +1283,18 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
              f"{' (as the paper)' if grid['duration'] == 10 else ''}; prediction horizon "
              f"N = {grid['horizon']} x 0.05 s; solver `{grid['solver']}`; 30 % parametric "
              f"uncertainty (the seed draws it, and the turbulence); case 3 wing fault at "
-             f"t = {grid['fault_time']:g} s (after the learner's ~4 s baseline).",
+             f"t = {grid['fault_time']:g} s.",
+             (f"* The proposed controller starts each run from the baseline model of a "
+              f"{grid.get('preflight_s', 0):g} s identification flight on the same vehicle "
+              "(its seeded parametric uncertainty, calm air, nominal MPC along a multisine "
+              "reaching ~10 m/s: `sim_bridge/identification.py`, `docs/learner.md`), as the "
+              "paper identifies its baseline from data, and adapts it online (divergence "
+              "detection, recovery). MPC-CFC and nominal MPC get no such flight: MPC-CFC's "
+              "observer needs none."
+              if grid.get("preflight_s", 0) > 0 else
+              "* The proposed controller learns online from physics alone (`--preflight 0`): "
+              "it flies as nominal MPC until its first baseline (400 samples at 100 Hz, "
+              "~4 s)."),
              "* In-process lockstep harness (`sim_bridge/lockstep.py`): true plant RK4 at "
              "500 Hz, control loop at 20 Hz; the proposed controller's learner runs inline "
              "(synchronous) at 100 Hz with its watchdog.",
@@ -1381,8 +1403,8 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
     # Whole flight vs late window.
     lines += ["", "## Position MAE: whole flight vs late window", "",
               "Mean of the xi_x, xi_y, xi_z MAEs (m), averaged over the seeds that kept the "
-              f"vehicle. Late window: t >= {grid['late_from_s']:g} s (after the learner's "
-              f"baseline; also in [`table2_late.csv`]({rel}/table2_late.csv)).", "",
+              f"vehicle. Late window: t >= {grid['late_from_s']:g} s (start transients "
+              f"over; also in [`table2_late.csv`]({rel}/table2_late.csv)).", "",
               "Whole flight (Eq. 67):", ""] + _position_table(results, grid, "mae") + [
               "", f"Late window (t >= {grid['late_from_s']:g} s):", ""] + _position_table(
               results, grid, "mae_late")
