@@ -41,6 +41,38 @@ def _cmd_trim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    """Identification flight of the simulated vehicle; the baseline into a registry."""
+    from dfav_fc.core.registry import ModelRegistry
+    from sim_bridge.identification import IdentificationConfig, identification_flight
+    from sim_bridge.scenario import plant_config
+
+    try:
+        cfg = IdentificationConfig(duration_s=args.duration)
+        pcfg = plant_config(1, seed=args.seed, uncertainty=args.uncertainty)
+    except ValueError as exc:
+        print(f"dfav-sim identify: {exc}", file=sys.stderr)
+        return 2
+    rec, report = identification_flight(pcfg, config=cfg)
+    out: dict[str, Any] = {"seed": args.seed, "uncertainty": args.uncertainty,
+                           "accepted": rec is not None, **report}
+    if rec is not None and args.registry:
+        stored = ModelRegistry(Path(args.registry)).store(
+            rec.model, None, {**rec.metrics, "source": "dfav-sim identify",
+                              "seed": args.seed}, rec.created_t_us)
+        out["registry"] = {"dir": str(args.registry), "version": stored.version}
+    if args.json:
+        print(json.dumps(out, indent=2, default=str))
+    else:
+        print(f"identification flight {args.duration:g} s, seed {args.seed}: "
+              f"{'accepted' if rec is not None else 'refused'} ({report['gate']})")
+        for o, terms in (report["active_terms"] or {}).items():
+            print(f"  {o:14s} {', '.join(terms) or '(physics alone)'}")
+        if "registry" in out:
+            print(f"stored as version {out['registry']['version']} in {args.registry}")
+    return 0 if rec is not None else 1
+
+
 class RunConfigError(ValueError):
     """A bad ``dfav-sim run`` option (command line or TOML file)."""
 
@@ -253,6 +285,15 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pitch-deg", type=float, default=None,
                    help="level flight at this pitch (deg); solves for the speed")
     t.set_defaults(func=_cmd_trim)
+    i = sub.add_parser("identify", help="identification flight of the simulated vehicle "
+                                        "(in-process, calm air); baseline model into a "
+                                        "registry that dfav-fc run --registry resumes")
+    i.add_argument("--seed", type=int, default=0, help="the vehicle: uncertainty draw seed")
+    i.add_argument("--uncertainty", type=float, default=0.3, help="parametric uncertainty")
+    i.add_argument("--duration", type=float, default=30.0, help="flight time, s (>= 5)")
+    i.add_argument("--registry", default=None, metavar="DIR", help="store the model here")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.set_defaults(func=_cmd_identify)
     r = sub.add_parser("run", help="run the virtual vehicle (MAVLink 2 over UDP)")
     _add_run_arguments(r)
     r.set_defaults(func=_cmd_run)

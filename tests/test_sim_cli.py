@@ -25,3 +25,28 @@ def test_unreachable_trim_fails_with_a_reason():
     out = run_cli("trim", "--pitch-deg", "5")
     assert out.returncode == 2
     assert "negative speed" in out.stderr or "saturated" in out.stderr
+
+
+def test_identify_stores_a_baseline_the_learner_resumes(tmp_path):
+    from dfav_fc.core.library import default_library
+    from dfav_fc.core.params import VehicleParams
+    from dfav_fc.core.registry import ModelRegistry
+    from dfav_fc.learner import LearnerThread
+
+    reg = tmp_path / "registry"
+    out = run_cli("identify", "--seed", "0", "--duration", "20", "--registry", str(reg),
+                  "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["accepted"] and d["registry"]["version"] == 1
+    assert d["max_speed_m_s"] > 5.0
+    rec = ModelRegistry(reg).load_latest()
+    assert rec is not None and rec.version == 1
+    assert rec.metrics["source"] == "dfav-sim identify"
+    # What dfav-fc run --registry does: its learner starts from the stored model.
+    lib = default_library(VehicleParams())
+    assert rec.model.feature_names == lib.names
+    learner = LearnerThread(VehicleParams(), registry=ModelRegistry(reg), library=lib)
+    assert learner.status()["current_version"] == 1
+    bad = run_cli("identify", "--duration", "1")
+    assert bad.returncode == 2 and "at least 5 s" in bad.stderr
