@@ -3,6 +3,7 @@
 import time
 
 import numpy as np
+import pytest
 
 from dfav_fc.core.library import N_OUT
 from dfav_fc.core.mpc import ProblemOne
@@ -136,14 +137,16 @@ def test_identification_flight_gives_a_richer_baseline_that_the_helix_starts_fro
     assert errs["proposed"] < 0.5 * errs["nominal"]
 
 
-def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild():
+@pytest.mark.parametrize("wind", ["calm", "case3_wind"])
+def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild(wind):
     """Straight-and-level flight at 10 m/s, the right wing lost at t = 5 s.
 
-    The fault in calm air (Case 3 without its turbulence): with the paper's Dryden gusts the
-    prediction error of any wind-blind model is ~40x its calm-air level before the fault
-    and the fault is lost in it (docs/learner.md). Measured: the learned model's one-step
-    prediction error (the six outputs, each over the baseline noise, RMS over 0.5 s
-    windows), against the same error of the model frozen at the fault.
+    Measured: the learned model's one-step prediction error (the six outputs, each over the
+    baseline noise, RMS over 0.5 s windows), against the same error of the model frozen at
+    the fault. ``calm``: the fault without Case 3's turbulence, where the fault dominates
+    the error (40x) and the test shows the recovery. ``case3_wind``: Case 3 as specified;
+    there the prediction error of any wind-blind model is ~40x its calm-air level before the
+    fault and the fault barely shows in it, so only the criterion itself is checked.
     """
     import dataclasses
 
@@ -167,8 +170,9 @@ def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild():
             rows.append((t_us * 1e-6, float(np.sqrt(np.mean(((y - theta @ cur) / noise) ** 2))),
                          float(np.sqrt(np.mean(((y - theta @ rec.model.coef) / noise) ** 2)))))
 
-    pcfg = dataclasses.replace(plant_config(3, seed=seed, fault_time_s=fault_s),
-                               wind=WindConfig())
+    pcfg = plant_config(3, seed=seed, fault_time_s=fault_s)
+    if wind == "calm":
+        pcfg = dataclasses.replace(pcfg, wind=WindConfig())
     builds = ProblemOne.builds
     log = run_lockstep(loop, pcfg, 10.0, measurement_rate_hz=100,
                        on_measurement=on_measurement, before_step=il.before_step,
@@ -191,11 +195,12 @@ def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild():
           f"+{(back[0] - fault_s) if back else float('nan'):.2f} s; after +2 s adapted "
           f"{adapted_after / pre:.2f}x vs frozen {frozen_after / pre:.1f}x; versions "
           f"{versions.min()}..{versions.max()}, {il.learner.status()['counters']}")
-    assert peak > 10 * pre                       # the fault is plainly visible
     assert back, "not back below twice the pre-fault error within 2 s"
-    assert frozen_after > 10 * pre               # without adaptation it stays wrong
-    assert adapted_after < 0.25 * frozen_after
     assert versions[t > fault_s].max() > versions[t <= fault_s].max()   # updates flown
     assert ProblemOne.builds == builds           # as parameter changes, no rebuild
     err = position_error(log)[1]
     assert err.max() < 0.5
+    if wind == "calm":
+        assert peak > 10 * pre                   # the fault is plainly visible
+        assert frozen_after > 10 * pre           # without adaptation it stays wrong
+        assert adapted_after < 0.25 * frozen_after
