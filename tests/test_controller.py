@@ -101,6 +101,25 @@ def test_forced_solver_failure_falls_back_and_keeps_flying():
     assert final_error_m(log, 1.0) < 0.5  # still flying near the hold point
 
 
+def test_a_failed_solve_does_not_poison_the_next_one():
+    """A QP that fails (here: absurd body rates, HPIPM stops at its minimum step) leaves no
+    stale guess behind: the next solve starts cold from the reference and succeeds."""
+    loop = make_loop("nominal", HoldReference(HOLD, params=P), P)
+    pb = loop.controller.problem
+    h = trim_hover(P, LIM)
+    x = h.x.copy()
+    x[0:3] = HOLD
+    xr, ur = np.tile(x, (pb.n + 1, 1)), np.tile(h.u, (pb.n, 1))
+    assert pb.solve(x, xr, ur).success
+    for _ in range(3):
+        bad = x.copy()
+        bad[9:12] = 1e3
+        assert not pb.solve(bad, xr, ur).success
+    res = pb.solve(x, xr, ur)
+    assert res.success and np.all(np.isfinite(res.u_plan))
+    assert np.max(np.abs(res.u_plan[0] - h.u)) < 0.05 * max(1.0, float(np.max(np.abs(h.u))))
+
+
 def test_forced_deadline_miss_uses_the_shifted_plan_then_lqr():
     loop = make_loop("nominal", HoldReference(HOLD, params=P), P)
     ctrl = loop.controller
