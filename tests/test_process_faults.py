@@ -186,8 +186,8 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
 # The learner that learns in flight: a baseline after 150 samples (1.5 s of vehicle time
 # at the 100 Hz IMU rate) instead of 2000, and a recovery window (after a divergence alarm)
 # longer than the whole test, so the baseline is the one model it learns. With short
-# recovery windows it refits every few seconds of hover, and a refit that flies badly is
-# rolled back by the daemon's watchdog: a moving target, not the fault under test here.
+# recovery windows it refits every few seconds of hover, and under load the daemon's
+# watchdog once rolled a refit back to physics: a moving target, not the fault tested here.
 LEARN_ONCE = ("--baseline-samples", "150", "--recovery-samples", "20000",
               "--recovery-max-samples", "20000")
 
@@ -233,10 +233,12 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     """The model the daemon flies on after the kill was learned in this flight.
 
     Empty registry; Case 1 vehicle (30 % parametric uncertainty: a real discrepancy);
-    ``--learned-models apply``. The external learner fits its baseline during takeoff and
-    hover and publishes it; the daemon applies it (its diagnostics carry the version).
-    Then kill -9 of the learner; the daemon flies on with that version; a restarted learner
-    resumes it from the registry."""
+    ``--learned-models apply``. The external learner, started in the hover, fits its
+    baseline and publishes it; the daemon applies it (its diagnostics on the bus carry the
+    version). Then kill -9 of the learner; the daemon flies on with that version; a
+    restarted learner resumes it from the registry. (Started before takeoff, the learner
+    fits partly on climb data, and that model flew badly in runs under load: see
+    docs/reliability.md.)"""
     registry = tmp_path / "registry"                  # empty: nothing learned before
     zport = free_udp_port()
     stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
