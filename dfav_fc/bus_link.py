@@ -9,6 +9,7 @@ the control loop: every call is guarded and counted.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -58,8 +59,33 @@ class BusLink:
                 registry=registry, library=library)
             self.lp = LearnerPublisher(bus, vehicle_id, self.learner)
             self.learner.start()
+        # Whether the learner (thread or process) is alive, and the changes not yet reported
+        # to the ground (``learner_reports``); an external learner is watched through its
+        # liveliness token, which Zenoh drops with the session even on kill -9.
+        self.learner_alive: bool | None = None
+        self._learner_changes: list[bool] = []
+        self._changes_lock = threading.Lock()
+        if learner == "external":
+            bus.watch_role("learner", self._on_learner_alive)
         bus.announce("controller")
         self._next_poll = 0.0
+
+    def _on_learner_alive(self, alive: bool) -> None:
+        with self._changes_lock:
+            if alive != self.learner_alive:
+                self.learner_alive = alive
+                self._learner_changes.append(alive)
+
+    def learner_reports(self) -> list[tuple[str, str]]:
+        """(severity, text) for the ground, once per learner up/down change."""
+        if self.learner is not None:
+            self._on_learner_alive(bool(self.learner.status()["alive"]))
+        with self._changes_lock:
+            changes, self._learner_changes = self._learner_changes, []
+        v = self.controller.model_version
+        return [("notice", f"learner up; flying model v{v}") if up else
+                ("warning", f"learner down; flying on last good model v{v}")
+                for up in changes]
 
     def _guard(self, what: str, fn, *a, **kw):
         try:
@@ -95,7 +121,8 @@ class BusLink:
     def status(self) -> dict:
         out = {"sink": dict(self.sink.counters), "bus": self.bus.counters(), **self.counters,
                "receiver": self.rx.counters(), "adopt_from": list(self.rx.adopt_from),
-               "learned_models": "apply" if self.apply_models else "shadow"}
+               "learned_models": "apply" if self.apply_models else "shadow",
+               "learner_alive": self.learner_alive}
         if self.learner is not None:
             st = self.learner.status()
             out["learner"] = {"alive": st["alive"], "version": st["current_version"],

@@ -497,6 +497,15 @@ class Daemon:
             self.ground.statustext("warning", f"vehicle link silent for "
                                               f"{wall - seen:.1f} s ({what})")
 
+    def _report_learner(self) -> None:
+        try:
+            reports = self.bus_link.learner_reports()
+        except Exception as exc:  # noqa: BLE001 - a report must not stop the loop
+            self.rlog("learner_report", f"learner report failed: {exc}", logging.WARNING)
+            return
+        for severity, text in reports:
+            self.ground.statustext(severity, text)
+
     def stop(self) -> None:
         self._stop = True
 
@@ -528,6 +537,8 @@ class Daemon:
                     self.counters["realtime_overruns"] += 1
                     self._next_tick_wall = wall + period
             self._check_vehicle_silence(wall)
+            if self.bus_link is not None:
+                self._report_learner()
             try:
                 self.ground.service()
             except Exception as exc:   # never let telemetry kill the loop

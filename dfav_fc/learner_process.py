@@ -10,7 +10,8 @@ It answers queries for the current model, so a controller started later gets it,
 restart (republished at start).
 
 The learner's data thresholds are flags: the defaults are the daemon's (a baseline after
-2000 samples = 100 s at 20 Hz); tests and short demos lower ``--baseline-samples``.
+2000 samples; the daemon forwards one sample per HIGHRES_IMU, 100 Hz of vehicle time, so
+about 20 s); tests and short demos lower ``--baseline-samples``.
 
 Exit: after ``--duration`` seconds (wall clock), on SIGINT/SIGTERM, or when the learner
 thread stops by itself (exit code 1). A JSON status line goes to stdout at exit.

@@ -453,7 +453,9 @@ def main(argv: list[str] | None = None) -> int:
                         "daemon_ground, vehicle, daemon_toml, sim_toml, decode_controls")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     args = p.parse_args(argv)
-    res = run(args.minutes, args.examples_per_round, args.only)
+    # With --json, stdout carries the summary alone; progress goes to stderr.
+    res = run(args.minutes, args.examples_per_round, args.only,
+              out=sys.stderr if args.json else sys.stdout)
     if args.json:
         import json
 

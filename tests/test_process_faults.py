@@ -280,9 +280,11 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         assert watch.learner_alive()
         learner.send_signal(signal.SIGKILL)
         learner.wait(timeout=10)
-        # A killed learner sends no learner_down event, and the daemon has no report of its
-        # own for an external learner; what shows it is the bus: its liveliness token goes.
+        # A killed learner sends no learner_down event; its liveliness token goes with its
+        # session, and the daemon (watching the token) tells the ground.
         assert watch.wait(lambda: not watch.learner_alive(), 30), watch.bus.roles_alive()
+        down = gcs.wait_text("learner down", 15, since=0)
+        assert down is not None and "v1" in down, gcs.statustexts[-8:]
         published = max(watch.models)                  # the model it learned
         assert published == v == 1, (watch.models, v)
         k0 = len(watch.diag)
@@ -300,6 +302,8 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         assert (registry / "latest.json").exists()
         # (LEARN_ONCE: it publishes no newer version, so what it serves and ends with is
         # what it resumed)
+        gcs.poll(0.2)
+        k_txt = len(gcs.statustexts)
         learner2 = _start_learner(zport, registry, tmp_path / "learner2.err", LEARN_ONCE)
         procs.append(learner2)
         served: list[int] = []
@@ -309,6 +313,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
             return bool(served)
 
         assert watch.wait(query, 30), (watch.events, (tmp_path / "learner2.err").read_text())
+        assert gcs.wait_text("learner up", 15, since=k_txt) is not None, gcs.statustexts[-8:]
         assert set(served) == {published}, (served, published)    # the stored version
         k1 = len(watch.diag)
         worst = _hold(gcs, (0.0, 0.0, -2.5), 2.0)

@@ -341,6 +341,26 @@ class Bus:
         with self._lock:
             self._queryables.append(token)
 
+    def watch_role(self, role: str, callback: Callable[[bool], None],
+                   vehicle_id: str | None = None) -> None:
+        """``callback(True)`` when some session announces ``role`` for ``vehicle_id``, and
+        ``callback(False)`` when its token goes (a clean close or a killed process: the
+        router or peer drops the token with the session). Runs on Zenoh's threads; the
+        current state is delivered at once (history)."""
+        role = validate_vehicle_id(role)
+        k = f"{LIVELINESS_PREFIX}/{validate_vehicle_id(vehicle_id or self.vehicle_id)}/{role}"
+
+        def on_sample(sample: Any) -> None:
+            try:
+                callback(sample.kind == zenoh.SampleKind.PUT)
+            except Exception:  # noqa: BLE001
+                self._count("callback_errors")
+                log.exception("liveliness callback for %s failed", k)
+
+        sub = self._session.liveliness().declare_subscriber(k, on_sample, history=True)
+        with self._lock:
+            self._queryables.append(sub)
+
     def roles_alive(self, vehicle_id: str = "*", timeout_s: float = 0.5) -> list[str]:
         """Liveliness keys currently announced for ``vehicle_id`` ('*' = any)."""
         ke = f"{LIVELINESS_PREFIX}/{vehicle_id}/*"
