@@ -77,6 +77,7 @@ GROUND_BATCH = 32
 VEHICLE_BATCH = 256
 MAV_COMP_ID_IMU = 200
 CONTROLLER_KINDS = ("nominal", "cfc", "proposed")
+COMPUTE_RING = 20_000      # step times kept for the stats (the newest)
 
 
 class DaemonConfigError(ValueError):
@@ -182,7 +183,8 @@ class Daemon:
         self._vehicle_silent = False
         self._est: StateEstimate | None = None
         self._x_valid: np.ndarray | None = None
-        self._compute_ms: list[float] = []
+        self._compute_ms = np.zeros(COMPUTE_RING)
+        self._n_compute = 0
         self._load = 0.0
         self._ch_min = [math.inf] * N_CONTROLS
         self._ch_max = [-math.inf] * N_CONTROLS
@@ -405,9 +407,9 @@ class Daemon:
         self._send_actuators(stamp_us, omega, delta, armed)
         self.ground.publish_events()
         dt_ms = (time.perf_counter() - t0) * 1e3
-        self._compute_ms.append(dt_ms)
-        if len(self._compute_ms) > 20000:
-            del self._compute_ms[:10000]
+        # Fixed-size ring of the newest step times: constant memory however long it runs.
+        self._compute_ms[self._n_compute % COMPUTE_RING] = dt_ms
+        self._n_compute += 1
         self._load += 0.05 * (dt_ms * 1e-3 / (self.config.period_us * 1e-6) - self._load)
         self.counters["control_steps"] += 1
 
@@ -548,7 +550,8 @@ class Daemon:
         return 0
 
     def stats(self) -> dict:
-        ms = np.asarray(self._compute_ms) if self._compute_ms else np.zeros(1)
+        ms = self._compute_ms[:min(self._n_compute, COMPUTE_RING)] if self._n_compute \
+            else np.zeros(1)
         used = [i for i in range(N_CONTROLS) if math.isfinite(self._ch_min[i])]
         return {
             "clock": self.config.clock,
