@@ -204,3 +204,18 @@ def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild(wi
         assert peak > 10 * pre                   # the fault is plainly visible
         assert frozen_after > 10 * pre           # without adaptation it stays wrong
         assert adapted_after < 0.25 * frozen_after
+
+
+def test_identification_flight_aborts_a_departing_vehicle_and_retries_smaller():
+    """Seed 2's true plant cannot follow the full multisine (nominal MPC departs by > 1 m):
+    that flight is aborted (its data would describe a vehicle out of control) and flown
+    again at half amplitude, whose baseline is the one returned."""
+    from sim_bridge.identification import identification_flight
+
+    rec, report = identification_flight(plant_config(1, seed=2))
+    attempts = report["attempts"]
+    assert attempts[0]["amplitude_scale"] == 1.0 and attempts[0]["aborted"]
+    assert attempts[0]["max_pos_err_m"] > 1.0
+    assert report["amplitude_scale"] == 0.5 and not attempts[-1]["aborted"]
+    assert rec is not None and report["max_pos_err_m"] <= 1.0
+    assert 4.0 < report["max_speed_m_s"] < 7.0          # half of the ~10.5 m/s sweep
