@@ -58,6 +58,10 @@ class BusLink:
                                                         recovery_samples=60),
                 registry=registry, library=library)
             self.lp = LearnerPublisher(bus, vehicle_id, self.learner)
+            if self.learner.current is not None:
+                # Resumed from the registry: the controller starts on it (when models are
+                # applied), not on physics until the next update.
+                self.sink.offer_record(self.learner.current)
             self.learner.start()
         # Whether the learner (thread or process) is alive, and the changes not yet reported
         # to the ground (``learner_reports``); an external learner is watched through its

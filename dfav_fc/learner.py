@@ -213,10 +213,11 @@ class LearnerThread:
             floor = envelope_column_scale(self.library, params)
             self.config = cfg = dataclasses.replace(
                 cfg, fit=dataclasses.replace(cfg.fit, column_floor=tuple(floor)))
+        self._calibration: list[np.ndarray] | None = None   # see adopt()
         if registry is not None:
             rec = registry.load_latest()
             if rec is not None and rec.model.feature_names == self.library.names:
-                self._adopt(rec)
+                self.adopt(rec)
 
     # ------------------------------------------------------------------ control-loop side
 
@@ -311,6 +312,8 @@ class LearnerThread:
         model = self.current.model
         assert self._detector is not None
         residual = ds.target - features @ model.coef
+        if self._calibration is not None:
+            self._calibrate(residual, model)
         lam = self._instability(ds.x, ds.u, model)
         st = self._detector.update(ds.t_us, residual, lam)
         if st.event == "on" and (self._recovery_start is None or self._recovery_rejected):
@@ -330,6 +333,17 @@ class LearnerThread:
             have = self._buffer.total_accepted - self._recovery_start
             if have >= self._recovery_needed:
                 self._try_recovery(have, ds.t_us)
+
+    def _calibrate(self, residual: np.ndarray, model: SparseModel) -> None:
+        assert self._calibration is not None and self._detector is not None
+        self._calibration.append(residual)
+        if len(self._calibration) < self.config.recovery_samples:
+            return
+        r = np.asarray(self._calibration)
+        self._calibration = None
+        mad = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)), axis=0)
+        if np.any(mad > model.noise_rms):
+            self._detector.reset(np.maximum(model.noise_rms, mad))
 
     def _split(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         w = self._buffer.window(n)
@@ -489,11 +503,22 @@ class LearnerThread:
                     self._last_error = f"callback: {exc!r}"
         return True
 
-    def adopt(self, rec: ModelRecord) -> None:
-        """Start from a model identified elsewhere (an identification flight, a registry)."""
+    def adopt(self, rec: ModelRecord, calibrate: bool = True) -> None:
+        """Start from a model identified elsewhere (an identification flight, a registry).
+
+        Its noise level may have been measured on other data (another flight, other
+        sensors: the harness's identification flight has no sensor noise). With
+        ``calibrate`` the divergence detector starts from it and, after
+        ``recovery_samples`` samples of this learner's own data, raises it to their robust
+        spread (MAD) where that is larger: with noisier sensors than the model was
+        identified with, every window would otherwise look like a divergence. The lockstep
+        harness passes ``calibrate=False`` for a model identified on its own measurement
+        path (same sensors: nothing to calibrate).
+        """
         if rec.model.feature_names != self.library.names:
             raise ValueError("the model's features differ from the learner's library")
         self._adopt(rec)
+        self._calibration = [] if calibrate else None
 
     def _adopt(self, rec: ModelRecord) -> None:
         with self._lock:

@@ -181,7 +181,7 @@ def attach_learner(loop: ControlLoop, config=None, synchronous: bool = True,
                                                                  recovery_samples=60),
                             registry=registry, on_update=[sink.offer_record], library=library)
     if initial is not None:
-        learner.adopt(initial)
+        learner.adopt(initial, calibrate=False)   # identified on this same measurement path
     if not synchronous:
         learner.start()
     return InlineLearner(learner, sink, synchronous)

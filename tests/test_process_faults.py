@@ -343,3 +343,47 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     bus = json.loads(line[len("dfav-fc bus: "):])
     assert bus["learned_models"] == "apply" and bus["sink"]["applied"] >= 1, bus
     assert bus["sink"]["rollbacks"] == 0, bus
+
+
+def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
+    """The workflow of docs/learner.md: ``dfav-sim identify --registry DIR`` (here its
+    function), then ``dfav-fc run --registry DIR --learned-models apply``: the built-in
+    learner resumes the identified model and the controller flies it from the start."""
+    from dfav_fc.core.registry import ModelRegistry
+    from sim_bridge.identification import IdentificationConfig, identification_flight
+    from sim_bridge.scenario import plant_config
+
+    registry = tmp_path / "registry"
+    rec, report = identification_flight(plant_config(1, seed=0),
+                                        config=IdentificationConfig(duration_s=20.0))
+    assert rec is not None, report
+    stored = ModelRegistry(registry).store(rec.model, None, {"source": "test"}, 0)
+    zport = free_udp_port()
+    stack = Stack(daemon_args=("--log-level", "warning", "--learned-models", "apply",
+                               "--registry", str(registry),
+                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
+                  sim_args=("--case", "1", "--seed", "0")).start()
+    gcs = GroundClient(stack.ground_addr)
+    watch = _BusWatch(zport)
+    try:
+        gcs.heartbeat()
+        arm_and_take_off(gcs, 2.5)
+        assert watch.wait(lambda: len(watch.diag) > 20, 30), stack.logs()
+        ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.1, 20, settle_s=0.5)
+        assert ok, (last, stack.logs())
+        print("first diagnostics (t_us, model_version):", watch.diag[:3], "last:",
+              watch.diag[-1], "learner events:", watch.events[:5])
+        # flown from the first step on: the identified version, or a newer one the
+        # learner adapted from it; never physics alone
+        assert watch.diag[0][1] == stored.version, watch.diag[:5]
+        assert min(v for _, v in watch.diag) >= stored.version
+    finally:
+        watch.close()
+        gcs.close()
+        daemon, vehicle = stack.stop()
+    assert stack.daemon_returncode == 0, stack.logs()
+    assert daemon["actuator_bounds_violations"] == 0
+    line = next(ln for ln in stack.daemon_out.splitlines() if ln.startswith("dfav-fc bus: "))
+    bus = json.loads(line[len("dfav-fc bus: "):])
+    assert bus["learner"]["version"] is not None and bus["learner"]["version"] >= 1, bus
+    assert bus["sink"]["rollbacks"] == 0, bus
