@@ -1191,14 +1191,19 @@ statements are the bullets, these are our reading of them):
   errors (up to 2.9 m on xi_y) suggest a much weaker baseline than this one. Where the
   plant has little authority left, the observer's estimate can also push the vehicle over
   the edge (compare its lost runs with nominal MPC's).
-* **The learner rarely gets a model in, and late.** The proposed controller flies on physics
-  alone (identical to nominal MPC) until its baseline model: 400 samples at 100 Hz, ~4 s of
-  a 10 s flight. Its gate then refuses most fitted models (see the learner bullet: mostly
-  `extrapolates`), so in most runs the proposed controller *is* nominal MPC; the models it
-  did fly changed the late-window error little (learner bullet), and the watchdog rolled
-  some back only after the error had grown, too late for some vehicles. The whole-flight
-  MAE (Eq. 67) carries the nominal error for at least ~40 % of each run by construction;
-  the late window isolates the learned part.
+* **What the learned model can and cannot know.** The proposed controller starts from the
+  baseline identified on the same vehicle in calm air and adapts it online; against nominal
+  MPC (same physics, no correction) that model is the whole difference, and it lowers the
+  error in nearly every paired run of every case. Against MPC-CFC it is on par in calm air
+  (Case 1) but about twice as large in the median paired run with wind (Cases 2 and 3): the
+  discrepancy of the wind is not a function of the state the library sees (the controller
+  knows no wind), so the model can only follow it through its online offset updates, which
+  start after a detected divergence and need ~0.6 s of data each, while the observer tracks
+  a gust continuously. The means are dominated by a few runs on vehicles with little
+  authority left (lost or metres off), which is why the mean and the median paired ratio
+  disagree; the healthy-seed bullets avoid them. A vehicle whose identification flight
+  departed even at a quarter of the excitation gets no baseline and learns from physics
+  alone (the identification bullet counts them).
 * **Uncertainty draws.** 30 % independent uniform errors on every parameter produce vehicles
   that need most of their vane range just to trim (the authority table); all three
   controllers lose largely the same seeds, so these losses say little about the

@@ -22,17 +22,22 @@ def position_error(log) -> tuple[np.ndarray, np.ndarray]:
     return a["t_s"], np.linalg.norm(a["x"][:, :3] - a["x_ref"][:, :3], axis=1)
 
 
-def test_case1_hover_holds_within_2_cm_once_the_baseline_is_in():
-    loop = make_loop("proposed", HoldReference(HOLD, params=P), P)
-    il = attach_learner(loop)
-    builds = ProblemOne.builds
-    log = run_lockstep(loop, plant_config(1, seed=0), 10.0, measurement_rate_hz=100,
+def fly_learning(loop, il, pcfg, duration_s: float):
+    """Lockstep flight with the learner on the IMU-rate samples; (log, t, err, t_in)."""
+    log = run_lockstep(loop, pcfg, duration_s, measurement_rate_hz=100,
                        on_measurement=il.on_measurement, before_step=il.before_step,
                        step_hook=il.step_hook)
     t, err = position_error(log)
     versions = np.asarray(log.model_version)
     assert versions.max() >= 1, il.learner.status()
-    t_in = t[np.argmax(versions > 0)]
+    return log, t, err, t[np.argmax(versions > 0)]
+
+
+def test_case1_hover_holds_within_2_cm_once_the_baseline_is_in():
+    loop = make_loop("proposed", HoldReference(HOLD, params=P), P)
+    il = attach_learner(loop)
+    builds = ProblemOne.builds
+    log, t, err, t_in = fly_learning(loop, il, plant_config(1, seed=0), 10.0)
     before = err[(t >= 2.0) & (t < t_in)]
     after = err[t >= t_in + 2.0]
     print(f"case 1 hover: model in at {t_in:.2f} s; error before {before.mean() * 100:.1f} cm,"
@@ -96,13 +101,8 @@ def test_case1_feasible_helix_tracked_within_5_cm_once_the_online_baseline_is_in
         loop = make_loop("proposed", _helix(), P)
         il = attach_learner(loop)
         builds = ProblemOne.builds
-        log = run_lockstep(loop, plant_config(1, seed=seed), 10.0, measurement_rate_hz=100,
-                           on_measurement=il.on_measurement, before_step=il.before_step,
-                           step_hook=il.step_hook)
-        t, err = position_error(log)
+        log, t, err, t_in = fly_learning(loop, il, plant_config(1, seed=seed), 10.0)
         versions = np.asarray(log.model_version)
-        assert versions.max() >= 1, il.learner.status()
-        t_in = t[np.argmax(versions > 0)]
         mae_after = err[t >= t_in].mean()
         print(f"seed {seed}: model in at {t_in:.2f} s, {versions.max()} versions, position "
               f"MAE after {mae_after * 100:.2f} cm, before {err[t < t_in].mean() * 100:.2f} "
