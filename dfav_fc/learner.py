@@ -351,6 +351,11 @@ class LearnerThread:
         th, y = np.array(w.features), np.array(w.targets)
         return th[:-n_hold], y[:-n_hold], th[-n_hold:], y[-n_hold:]
 
+    @property
+    def tier_masks(self) -> list[np.ndarray]:
+        """The cumulative column masks of the model-order tiers (copies)."""
+        return [m.copy() for m in self._tier_masks]
+
     def _build_tier_masks(self) -> list[np.ndarray]:
         """Cumulative column masks of the model-order tiers (the last: every allowed term)."""
         names = self.library.names

@@ -26,15 +26,18 @@ import numpy as np
 
 from dfav_fc.core.library import N_OUT, default_library
 from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.registry import compose_per_output
 from dfav_fc.core.sindy import (
     DEFAULT_LAMBDAS,
     DivergenceDetector,
     GramData,
     fit_baseline,
     modify,
+    offset_update,
     recover,
     stlsq_gram,
 )
+from dfav_fc.learner import LearnerConfig, LearnerThread
 
 PLANTED = {0: {"V_af*vb_x": -0.06, "|V_B|*vb_x": -0.01},
            1: {"V_af*vb_y": -0.06, "vb_y": 0.1},
@@ -43,7 +46,8 @@ PLANTED = {0: {"V_af*vb_x": -0.06, "|V_B|*vb_x": -0.01},
            4: {"V_af^2*u12": 0.25, "q": -0.5, "vb_x": 0.1},
            5: {"V_af^2*u13": 0.3, "T": 0.2}}
 NOISE = np.array([0.05, 0.05, 0.05, 0.45, 0.45, 0.45])
-GOALS = {"modify_ms": 1.0, "update_ms": 10.0, "grid_search_s": 2.0}
+GOALS = {"modify_ms": 1.0, "update_ms": 10.0, "grid_search_s": 2.0,
+         "update_composed_ms": 10.0, "baseline_tiers_s": 2.0}
 
 
 def planted_data(n: int, seed: int, change: tuple[int, str, float] | None = None
@@ -131,6 +135,30 @@ def run(json_out: bool = False, n_samples: int = 3000, repeats: int = 7,
         for k in range(resid.shape[0]):
             det.update(k * 10_000, resid[k], 0.7)
 
+    # What the learner runs end to end: the baseline on every model-order tier plus the
+    # per-output choice, and a recovery step with its three candidates (offset update,
+    # modification, full recovery) and the per-output choice.
+    learner = LearnerThread(VehicleParams(), LearnerConfig(envelope_scaling=False,
+                                                           excluded_terms=()), library=lib)
+    n_hold = n_samples // 5
+    th_fit, y_fit, th_h, y_h = theta[:-n_hold], y[:-n_hold], theta[-n_hold:], y[-n_hold:]
+
+    def tiered() -> None:
+        fits = [fit_baseline(th_fit * m, y_fit, DEFAULT_LAMBDAS, 5, lib.names)
+                for m in learner.tier_masks]
+        compose_per_output(fits, None, th_h, y_h, 1e4, margin=0.1)
+
+    res["baseline_tiers_s"] = _median_ms(tiered, max(3, repeats // 2)) / 1e3
+    res["tiers"] = len(learner.tier_masks)
+    w_fit = window * 4 // 5
+
+    def composed_update() -> None:
+        cands = [offset_update(model, th_add[:w_fit], y_add[:w_fit]),
+                 modify(model, th_add[:w_fit], y_add[:w_fit]),
+                 recover(model, th_add[:w_fit], y_add[:w_fit])[0]]
+        compose_per_output(cands, model, th_add[w_fit:], y_add[w_fit:], 1e4, margin=0.1)
+
+    res["update_composed_ms"] = _median_ms(composed_update, repeats * 3)
     res["detector_us_per_sample"] = _median_ms(detect, repeats) / resid.shape[0] * 1e3
     res["gram_window_ms"] = _median_ms(lambda: GramData.from_data(th_add, y_add), repeats * 5)
     res["goals"] = {k: {"goal": g, "met": bool(res[k] <= g)} for k, g in GOALS.items()}
@@ -150,7 +178,11 @@ def _table(res: dict[str, Any]) -> str:
          f"max rel. diff {res['ours_vs_pysindy_max_rel_diff']:.1e}"),
         ("grid search + CV (baseline)", f"{res['grid_search_s']:.3f} s",
          f"{res['grid_points']} lambdas x 5 folds"),
+        ("baseline on every tier + choice", f"{res['baseline_tiers_s']:.3f} s",
+         f"{res['tiers']} tiers (what the learner runs)"),
         ("modification step", f"{res['modify_ms']:.3f} ms", f"window {res['window']}"),
+        ("update as the learner runs it", f"{res['update_composed_ms']:.3f} ms",
+         "offset + modification + recovery, per-output choice"),
         ("full update (mod+del+add)", f"{res['update_ms']:.3f} ms",
          ",".join(res["update_steps"])),
         ("divergence detector", f"{res['detector_us_per_sample']:.2f} us/sample", ""),

@@ -310,5 +310,6 @@ def test_bench_reports_finite_positive_figures(capsys):
     res = bench_learner.run(json_out=True, n_samples=600, repeats=1)
     printed = capsys.readouterr().out
     assert '"modify_ms"' in printed
-    for key in ("modify_ms", "update_ms", "grid_search_s", "ours_fit_ms", "pysindy_fit_ms"):
+    for key in ("modify_ms", "update_ms", "grid_search_s", "ours_fit_ms", "pysindy_fit_ms",
+                "baseline_tiers_s", "update_composed_ms"):
         assert np.isfinite(res[key]) and res[key] > 0
