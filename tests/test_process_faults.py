@@ -387,3 +387,51 @@ def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
     bus = json.loads(line[len("dfav-fc bus: "):])
     assert bus["learner"]["version"] is not None and bus["learner"]["version"] >= 1, bus
     assert bus["sink"]["rollbacks"] == 0, bus
+
+
+def test_daemon_kill_9_while_learning_then_restart_flies_the_last_good_model(tmp_path):
+    """kill -9 of the daemon itself while its built-in learner stores models (the kill
+    lands wherever it lands: between or inside writes); a new daemon on the same registry
+    loads an intact last model and flies it from its first step."""
+    from dfav_fc.core.registry import ModelRegistry
+
+    registry = tmp_path / "registry"
+    args = ("--log-level", "warning", "--learned-models", "apply", "--registry",
+            str(registry))
+    zport = free_udp_port()
+    stack = Stack(daemon_args=(*args, "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
+                  sim_args=("--case", "1", "--seed", "0")).start()
+    gcs = GroundClient(stack.ground_addr)
+    try:
+        gcs.heartbeat()
+        arm_and_take_off(gcs, 2.5)
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end and not list(registry.glob("model_v*.json")):
+            gcs.poll(0.2)
+        assert list(registry.glob("model_v*.json")), stack.logs()
+        _hold(gcs, (0.0, 0.0, -2.5), 1.0)         # it keeps learning and writing
+        stack.daemon.send_signal(signal.SIGKILL)
+        stack.daemon.wait(timeout=10)
+    finally:
+        gcs.close()
+        stack.stop()
+    assert stack.daemon_returncode == -signal.SIGKILL
+    rec = ModelRegistry(registry).load_latest()   # verifies the checksum
+    assert rec is not None and rec.version >= 1
+    assert not list(registry.glob("*.corrupt")), list(registry.iterdir())
+
+    zport = free_udp_port()
+    stack = Stack(daemon_args=(*args, "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
+                  sim_args=("--case", "1", "--seed", "0")).start()
+    gcs = GroundClient(stack.ground_addr)
+    watch = _BusWatch(zport)
+    try:
+        gcs.heartbeat()
+        arm_and_take_off(gcs, 2.5)
+        assert watch.wait(lambda: len(watch.diag) > 10, 30), stack.logs()
+        assert watch.diag[0][1] == rec.version, (watch.diag[:5], rec.version)
+    finally:
+        watch.close()
+        gcs.close()
+        stack.stop()
+    assert stack.daemon_returncode == 0, stack.logs()
