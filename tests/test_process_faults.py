@@ -102,6 +102,30 @@ def test_vehicle_killed_mid_flight_then_restarted_on_the_same_port():
 
 
 # ---------------------------------------------------------------------- learner
+def _stop_all(stack: Stack, procs: list) -> tuple[dict, dict]:
+    """Kill the learner processes and stop the stack; (daemon, vehicle) exit stats."""
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+        p._err_file.close()
+    return stack.stop()
+
+
+def _assert_clean_exit(stack: Stack, stats: tuple[dict, dict]) -> None:
+    """The daemon exited cleanly; no actuator command was out of bounds or refused."""
+    daemon, vehicle = stats
+    assert stack.daemon_returncode == 0, stack.logs()
+    assert daemon["actuator_bounds_violations"] == 0
+    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
+
+
+def _bus_status(stack: Stack) -> dict:
+    """The daemon's ``dfav-fc bus:`` exit line as a dict."""
+    line = next(ln for ln in stack.daemon_out.splitlines() if ln.startswith("dfav-fc bus: "))
+    return json.loads(line[len("dfav-fc bus: "):])
+
+
 def _seed_registry(path: Path, versions: int) -> None:
     """Versions 1..n of a (zero) model with the learner's library, as if learned before."""
     from dfav_fc.core.library import N_OUT, default_library
@@ -171,15 +195,8 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
         assert status["input"]["measurements"] > 0, status   # it was fed by the daemon
     finally:
         gcs.close()
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
-            p._err_file.close()
-        daemon, vehicle = stack.stop()
-    assert stack.daemon_returncode == 0, stack.logs()
-    assert daemon["actuator_bounds_violations"] == 0
-    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
+        stats = _stop_all(stack, procs)
+    _assert_clean_exit(stack, stats)
     assert "dfav-fc bus:" in stack.daemon_out
 
 
@@ -330,17 +347,9 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     finally:
         watch.close()
         gcs.close()
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
-            p._err_file.close()
-        daemon, vehicle = stack.stop()
-    assert stack.daemon_returncode == 0, stack.logs()
-    assert daemon["actuator_bounds_violations"] == 0
-    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
-    line = next(ln for ln in stack.daemon_out.splitlines() if ln.startswith("dfav-fc bus: "))
-    bus = json.loads(line[len("dfav-fc bus: "):])
+        stats = _stop_all(stack, procs)
+    _assert_clean_exit(stack, stats)
+    bus = _bus_status(stack)
     assert bus["learned_models"] == "apply" and bus["sink"]["applied"] >= 1, bus
     assert bus["sink"]["rollbacks"] == 0, bus
 
@@ -383,8 +392,7 @@ def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
         daemon, vehicle = stack.stop()
     assert stack.daemon_returncode == 0, stack.logs()
     assert daemon["actuator_bounds_violations"] == 0
-    line = next(ln for ln in stack.daemon_out.splitlines() if ln.startswith("dfav-fc bus: "))
-    bus = json.loads(line[len("dfav-fc bus: "):])
+    bus = _bus_status(stack)
     assert bus["learner"]["version"] is not None and bus["learner"]["version"] >= 1, bus
     assert bus["sink"]["rollbacks"] == 0, bus
 
