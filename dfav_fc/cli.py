@@ -7,8 +7,9 @@ stays fast and a broken optional part cannot stop the daemon from starting.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
+
+from dfav_fc.lazy_cli import add_command, run, wants
 
 # name -> (module, help); each module has add_arguments(parser) and main(args) -> int
 COMMANDS = {
@@ -22,43 +23,22 @@ BENCHES = {
 }
 
 
-def _add(sub: argparse._SubParsersAction, name: str, module: str, help_: str) -> None:
-    p = sub.add_parser(name, help=help_)
-    p.set_defaults(_module=module)
-    try:
-        mod = importlib.import_module(module)
-    except ImportError:
-        return  # not installed in this build; running it reports the error
-    if hasattr(mod, "add_arguments"):
-        mod.add_arguments(p)
-
-
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="dfav-fc", description="DFAV flight-control daemon")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    wanted = argv[0] if argv else None
     for name, (module, help_) in COMMANDS.items():
-        if wanted in (name, None, "-h", "--help"):
-            _add(sub, name, module, help_)
-        else:
-            sub.add_parser(name, help=help_).set_defaults(_module=module)
+        add_command(sub, name, module, help_, wants(argv, name))
     bench = sub.add_parser("bench", help="benchmarks (figures, JSON with --json)")
     bsub = bench.add_subparsers(dest="bench", required=True)
+    asked = bool(argv) and argv[0] == "bench"
     for name, (module, help_) in BENCHES.items():
-        if wanted == "bench":
-            _add(bsub, name, module, help_)
+        if asked:
+            add_command(bsub, name, module, help_, True)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(argv).parse_args(argv)
-    try:
-        mod = importlib.import_module(args._module)
-    except ImportError as exc:
-        print(f"dfav-fc: {args.cmd} is unavailable: {exc}", file=sys.stderr)
-        return 2
-    return int(mod.main(args) or 0)
+    return run("dfav-fc", build_parser, argv)
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@ Like ``dfav-fc``, every subcommand lives in its own module (``add_arguments(pars
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
+
+from dfav_fc.lazy_cli import add_command, run, wants
 
 # name -> (module, help)
 _GCS = "ground_tools.gcs_commands"
@@ -29,31 +30,13 @@ COMMANDS = {
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="dfav-gcs", description="DFAV ground tools")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    wanted = argv[0] if argv else None
     for name, (module, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_)
-        p.set_defaults(_module=module)
-        if wanted not in (name, None, "-h", "--help"):
-            continue
-        try:
-            mod = importlib.import_module(module)
-        except ImportError:
-            continue  # not available in this build; running it reports the error
-        add = getattr(mod, f"add_arguments_{name}", None) or getattr(mod, "add_arguments", None)
-        if add is not None:
-            add(p)
+        add_command(sub, name, module, help_, wants(argv, name))
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(argv).parse_args(argv)
-    try:
-        mod = importlib.import_module(args._module)
-    except ImportError as exc:
-        print(f"dfav-gcs: {args.cmd} is unavailable: {exc}", file=sys.stderr)
-        return 2
-    return int(mod.main(args) or 0)
+    return run("dfav-gcs", build_parser, argv)
 
 
 if __name__ == "__main__":
