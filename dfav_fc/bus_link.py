@@ -55,7 +55,7 @@ class BusLink:
             registry = ModelRegistry(Path(registry_dir)) if registry_dir else None
             self.learner = LearnerThread(
                 params, learner_config or LearnerConfig(baseline_samples=400,
-                                                        recovery_samples=60),
+                                                        recovery_samples=150),
                 registry=registry, library=library)
             self.lp = LearnerPublisher(bus, vehicle_id, self.learner)
             if self.learner.current is not None:

@@ -20,6 +20,7 @@ thread stops by itself (exit code 1). A JSON status line goes to stdout at exit.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import signal
 import sys
@@ -92,6 +93,9 @@ def main(args: argparse.Namespace) -> int:
 
     def on_signal(signum: int, _frame: Any) -> None:
         stop.set()
+        # A shutdown that hangs (a blocked publish or session close) must not keep the
+        # process: after 20 s dump every thread's stack to stderr and exit.
+        faulthandler.dump_traceback_later(20.0, exit=True)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
@@ -141,10 +145,16 @@ def main(args: argparse.Namespace) -> int:
         else:
             pub.poll()      # alive -> dead: learner_down with the thread's reason
         time.sleep(0.05)       # let the last events leave before the session closes
-        bus.close()
+        closer = threading.Thread(target=bus.close, name="bus-close", daemon=True)
+        closer.start()
+        closer.join(5.0)
+        if closer.is_alive():
+            print("dfav-fc learner: the bus did not close within 5 s; exiting anyway",
+                  file=sys.stderr, flush=True)
     print(json.dumps({"vehicle_id": vehicle_id, "bus": bus.counters(), "input": counts,
                       "learner": {k: st[k] for k in ("current_version", "counters",
                                                      "stopped_reason", "last_error",
                                                      "last_gate_reason")}},
                      default=str), flush=True)
+    faulthandler.cancel_dump_traceback_later()
     return rc
