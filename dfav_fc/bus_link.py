@@ -83,7 +83,7 @@ class BusLink:
     def learner_reports(self) -> list[tuple[str, str]]:
         """(severity, text) for the ground, once per learner up/down change."""
         if self.learner is not None:
-            self._on_learner_alive(bool(self.learner.status()["alive"]))
+            self._on_learner_alive(self.learner.alive)
         with self._changes_lock:
             changes, self._learner_changes = self._learner_changes, []
         v = self.controller.model_version

@@ -248,6 +248,11 @@ class LearnerThread:
         if self._thread.is_alive():
             self._thread.join(timeout_s)
 
+    @property
+    def alive(self) -> bool:
+        """Whether the thread runs (cheap: no lock, no copies; for per-loop checks)."""
+        return self._thread.is_alive()
+
     def status(self) -> dict[str, Any]:
         with self._lock:
             cur = self.current
@@ -476,10 +481,8 @@ class LearnerThread:
         return self.library.evaluate(np.array(xs), np.array(us)) * self._allowed
 
     def _gate_and_publish(self, cand: SparseModel, th_h: np.ndarray, y_h: np.ndarray,
-                          t_us: int, info: dict[str, Any],
-                          probe: np.ndarray | None = None) -> bool:
+                          t_us: int, info: dict[str, Any], probe: np.ndarray) -> bool:
         current = None if self.current is None else self.current.model
-        probe = self._probe_features() if probe is None else probe
         ok, reason, metrics = gate(cand, current, th_h, y_h, self.config.max_abs_coef,
                                    probe, np.asarray(self.config.probe_limit))
         with self._lock:

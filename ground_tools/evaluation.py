@@ -32,6 +32,7 @@ import csv
 import dataclasses
 import datetime as _dt
 import functools
+import itertools
 import json
 import math
 import os
@@ -1243,20 +1244,26 @@ def _timing_table(timing: list[dict[str, Any]], results: list[dict[str, Any]]) -
 def _position_table(results, grid, key: str) -> list[str]:
     """Position MAE (mean of the three axes) per trajectory/form/case, mean over survivors."""
     idx = index_results(results)
+
+    def cell(rs: list[dict[str, Any]]) -> str:
+        v = [_position_mae(r, key) for r in rs if not r["diverged"]]
+        lost = len(rs) - len(v)
+        text = _fmt(float(np.mean(v))) if v else "lost"
+        return text + (f" ({lost}/{len(rs)} lost)" if lost and v else "")
+
+    return _grid_table(idx, grid, cell)
+
+
+def _grid_table(idx, grid: dict[str, Any], cell: Callable[[list[dict[str, Any]]], str]
+                ) -> list[str]:
+    """Markdown rows trajectory x form x case, one column per controller: cell(runs)."""
     ctrls = grid["controllers"]
     lines = ["| trajectory | form | case | " + " | ".join(LABELS[c] for c in ctrls) + " |",
              "|" + "---|" * (3 + len(ctrls))]
-    for traj in grid["trajectories"]:
-        for form in grid["forms"]:
-            for case in grid["cases"]:
-                cells = []
-                for c in ctrls:
-                    rs = idx.get((traj, form, case, c), [])
-                    v = [_position_mae(r, key) for r in rs if not r["diverged"]]
-                    lost = len(rs) - len(v)
-                    cell = _fmt(float(np.mean(v))) if v else "lost"
-                    cells.append(cell + (f" ({lost}/{len(rs)} lost)" if lost and v else ""))
-                lines.append(f"| {traj} | {form} | {case} | " + " | ".join(cells) + " |")
+    for traj, form, case in itertools.product(grid["trajectories"], grid["forms"],
+                                              grid["cases"]):
+        cells = [cell(idx.get((traj, form, case, c), [])) for c in ctrls]
+        lines.append(f"| {traj} | {form} | {case} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -1346,21 +1353,15 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
               INFEASIBLE_TEXT.format(tmax=rep[0]["thrust_max_n_limit"],
                                      table="\n".join(tab), div=grid["diverge_m"]), ""]
     # Survival table.
-    lines += ["## Lost runs", "", "| trajectory | form | case | "
-              + " | ".join(LABELS[c] for c in ctrls) + " |",
-              "|" + "---|" * (3 + len(ctrls))]
-    for traj in grid["trajectories"]:
-        for form in grid["forms"]:
-            for case in grid["cases"]:
-                cells = []
-                for c in ctrls:
-                    rs = idx.get((traj, form, case, c), [])
-                    lost = [r for r in rs if r["diverged"]]
-                    cell = f"{len(lost)}/{len(rs)}"
-                    if lost:
-                        cell += " (at " + ", ".join(f"{r['t_flown_s']:.1f}" for r in lost) + " s)"
-                    cells.append(cell)
-                lines.append(f"| {traj} | {form} | {case} | " + " | ".join(cells) + " |")
+
+    def lost_cell(rs: list[dict[str, Any]]) -> str:
+        lost = [r for r in rs if r["diverged"]]
+        text = f"{len(lost)}/{len(rs)}"
+        if lost:
+            text += " (at " + ", ".join(f"{r['t_flown_s']:.1f}" for r in lost) + " s)"
+        return text
+
+    lines += ["## Lost runs", ""] + _grid_table(idx, grid, lost_cell)
     auth = plant_authority(grid["seeds"], grid["uncertainty"])
     lines += ["", "## Plant authority per seed", "",
               "The seed draws the true plant's 30 % parameter errors. Its own trims (calm air, "

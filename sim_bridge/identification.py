@@ -15,8 +15,11 @@ then learns online from physics alone).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from dfav_fc.core.excitation import Multisine, MultisineConfig
 from dfav_fc.core.params import VehicleParams
@@ -87,8 +90,7 @@ def _fly(plant_config: PlantConfig, params: VehicleParams, cfg: IdentificationCo
     worst = [0.0]
 
     def watch(m, out) -> None:
-        err = float(sum((a - b) ** 2 for a, b in zip(m.x[:3], out.x_ref[:3], strict=True))
-                    ** 0.5)
+        err = math.dist(m.x[:3], out.x_ref[:3])
         worst[0] = max(worst[0], err)
         if not err <= cfg.abort_error_m:
             raise _Departed(f"position error {err:.2f} m at t = {out.t_s:.2f} s")
@@ -104,8 +106,8 @@ def _fly(plant_config: PlantConfig, params: VehicleParams, cfg: IdentificationCo
     report = {"duration_s": cfg.duration_s, "samples": st["buffer"], "aborted": aborted,
               "gate": st["last_gate_reason"], "counters": st["counters"],
               "excitation": dataclasses.asdict(excitation),
-              "max_speed_m_s": float(max((sum(v * v for v in x[3:6]) ** 0.5
-                                          for x in (log.x if log else [])), default=0.0)),
+              "max_speed_m_s": float(np.max(np.linalg.norm(np.asarray(log.x)[:, 3:6], axis=1)))
+              if log is not None else 0.0,
               "max_pos_err_m": worst[0],
               "active_terms": None if rec is None else
               {o: list(t) for o, t in rec.model.active_terms().items()}}

@@ -354,6 +354,17 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     assert bus["sink"]["rollbacks"] == 0, bus
 
 
+def _registry_stack(registry: Path) -> tuple[Stack, int]:
+    """``dfav-fc run --registry DIR --learned-models apply`` (built-in learner, its own
+    Zenoh hub) and a Case 1 vehicle (seed 0), started; (stack, Zenoh port)."""
+    zport = free_udp_port()
+    stack = Stack(daemon_args=("--log-level", "warning", "--learned-models", "apply",
+                               "--registry", str(registry),
+                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
+                  sim_args=("--case", "1", "--seed", "0")).start()
+    return stack, zport
+
+
 def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
     """The workflow of docs/learner.md: ``dfav-sim identify --registry DIR`` (here its
     function), then ``dfav-fc run --registry DIR --learned-models apply``: the built-in
@@ -367,11 +378,7 @@ def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
                                         config=IdentificationConfig(duration_s=20.0))
     assert rec is not None, report
     stored = ModelRegistry(registry).store(rec.model, None, {"source": "test"}, 0)
-    zport = free_udp_port()
-    stack = Stack(daemon_args=("--log-level", "warning", "--learned-models", "apply",
-                               "--registry", str(registry),
-                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
-                  sim_args=("--case", "1", "--seed", "0")).start()
+    stack, zport = _registry_stack(registry)
     gcs = GroundClient(stack.ground_addr)
     watch = _BusWatch(zport)
     try:
@@ -380,8 +387,6 @@ def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
         assert watch.wait(lambda: len(watch.diag) > 20, 30), stack.logs()
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.1, 20, settle_s=0.5)
         assert ok, (last, stack.logs())
-        print("first diagnostics (t_us, model_version):", watch.diag[:3], "last:",
-              watch.diag[-1], "learner events:", watch.events[:5])
         # flown from the first step on: the identified version, or a newer one the
         # learner adapted from it; never physics alone
         assert watch.diag[0][1] == stored.version, watch.diag[:5]
@@ -404,11 +409,7 @@ def test_daemon_kill_9_while_learning_then_restart_flies_the_last_good_model(tmp
     from dfav_fc.core.registry import ModelRegistry
 
     registry = tmp_path / "registry"
-    args = ("--log-level", "warning", "--learned-models", "apply", "--registry",
-            str(registry))
-    zport = free_udp_port()
-    stack = Stack(daemon_args=(*args, "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
-                  sim_args=("--case", "1", "--seed", "0")).start()
+    stack, _ = _registry_stack(registry)
     gcs = GroundClient(stack.ground_addr)
     try:
         gcs.heartbeat()
@@ -428,9 +429,7 @@ def test_daemon_kill_9_while_learning_then_restart_flies_the_last_good_model(tmp
     assert rec is not None and rec.version >= 1
     assert not list(registry.glob("*.corrupt")), list(registry.iterdir())
 
-    zport = free_udp_port()
-    stack = Stack(daemon_args=(*args, "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
-                  sim_args=("--case", "1", "--seed", "0")).start()
+    stack, zport = _registry_stack(registry)
     gcs = GroundClient(stack.ground_addr)
     watch = _BusWatch(zport)
     try:
