@@ -84,6 +84,7 @@ os.environ["MAVLINK20"] = "1"
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from dfav_fc.adapters.mavlink_link import open_udp  # noqa: E402
 from dfav_fc.core.actuator_codec import HIL_FLAG_LOCKSTEP, decode_controls, is_armed  # noqa: E402
 from dfav_fc.core.model import NX  # noqa: E402
 from dfav_fc.core.trim import TrimError, trim_hover  # noqa: E402
@@ -317,14 +318,7 @@ class VirtualVehicle:
     def open(self) -> tuple[str, int]:
         """Bind the UDP socket (port 0 picks a free one); returns the bound address."""
         if self._sock is None:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                s.bind(self.config.bind)
-            except OSError:
-                s.close()
-                raise
-            s.setblocking(False)
-            self._sock = s
+            self._sock = open_udp(self.config.bind)
         return self.address
 
     @property

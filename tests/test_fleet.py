@@ -11,7 +11,6 @@
 import dataclasses
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -19,6 +18,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import free_port, wait_until
 
 from dfav_fc import schema
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig, parse_adopt_from
@@ -30,21 +30,6 @@ from dfav_fc.schema import ModelUpdate
 from sim_bridge.lockstep import make_loop
 
 A, B = "dfav1", "dfav2"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return bool(pred())
 
 
 # --------------------------------------------------------------------------- adoption

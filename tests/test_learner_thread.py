@@ -1,11 +1,11 @@
 """LearnerThread: end-to-end baseline + recovery in the thread, non-blocking offer, errors."""
 
 import threading
-import time
 
 import casadi as ca
 import numpy as np
 import pytest
+from helpers import wait_until
 
 from dfav_fc.core.discrepancy import Measurement
 from dfav_fc.core.library import N_OUT, default_library
@@ -101,15 +101,6 @@ def stream() -> list[Measurement]:
 OPEN_LOOP = {"excluded_terms": (), "envelope_scaling": False}
 
 
-def wait_until(pred, timeout_s: float = 30.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
-
-
 def test_thread_fits_detects_recovers_and_publishes(stream, tmp_path):
     records = []
     reg = ModelRegistry(tmp_path)
@@ -120,7 +111,8 @@ def test_thread_fits_detects_recovers_and_publishes(stream, tmp_path):
     try:
         for m in stream:
             assert learner.offer(m)
-        assert wait_until(lambda: learner.status()["counters"]["processed"] == N_SAMPLES)
+        assert wait_until(lambda: learner.status()["counters"]["processed"] == N_SAMPLES,
+                          30.0)
     finally:
         learner.stop()
     st = learner.status()
@@ -169,12 +161,13 @@ def test_exceptions_are_caught_reported_and_the_thread_survives(stream):
     try:
         bad = Measurement(0, np.zeros(5), np.zeros(4), np.zeros(3), np.zeros(3))
         assert learner.offer(bad)
-        assert wait_until(lambda: learner.status()["counters"]["errors"] == 1)
+        assert wait_until(lambda: learner.status()["counters"]["errors"] == 1, 30.0)
         st = learner.status()
         assert st["alive"] and "ValueError" in st["last_error"]
         for m in stream[:260]:
             learner.offer(m)
-        assert wait_until(lambda: learner.status()["counters"]["processed"] == 261)
+        assert wait_until(lambda: learner.status()["counters"]["processed"] == 261,
+                          30.0)
         st = learner.status()
         assert st["alive"] and st["current_version"] == 1      # baseline published anyway
         assert st["counters"]["callback_errors"] == 1 and "subscriber" in st["last_error"]
@@ -188,7 +181,7 @@ def test_thread_stops_cleanly_after_repeated_errors():
     bad = Measurement(0, np.zeros(5), np.zeros(4), np.zeros(3), np.zeros(3))
     for _ in range(5):
         learner.offer(bad)
-    assert wait_until(lambda: not learner.status()["alive"])
+    assert wait_until(lambda: not learner.status()["alive"], 30.0)
     st = learner.status()
     assert st["counters"]["errors"] == 3 and "3 consecutive errors" in st["stopped_reason"]
     assert learner.offer(bad) in (True, False)         # still non-blocking

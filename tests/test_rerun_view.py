@@ -5,7 +5,6 @@ import collections
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
+from helpers import free_port
 
 from dfav_fc.adapters.rerun_view import RerunSink, make_blueprint, open_recording
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
@@ -167,12 +167,6 @@ def test_blueprint_and_sinks():
         open_recording("dfav_test", spawn=False)              # no sink at all
     with pytest.raises(TypeError):
         RerunSink(None)                                        # type: ignore[arg-type]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_gcs_view_cli_records_the_bus(loop, tmp_path):

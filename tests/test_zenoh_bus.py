@@ -4,7 +4,6 @@ the receiver's filters, and ``dfav-fc learner`` in its own process closing the l
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -13,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import free_port, wait_until
 
 from dfav_fc import schema
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig, BusError, ModelUpdateReceiver
@@ -29,21 +29,6 @@ from sim_bridge.scenario import plant_config
 ROOT = Path(__file__).resolve().parents[1]
 VID = "t1"
 NAMES = default_library(VehicleParams()).names
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return bool(pred())
 
 
 @pytest.fixture()

@@ -138,6 +138,22 @@ class LinkConfig:
             raise ValueError(f"{self.name}: signing link id 0..255")
 
 
+
+def open_udp(bind: tuple[str, int], rcvbuf_bytes: int | None = None) -> socket.socket:
+    """A non-blocking UDP socket bound to ``bind`` (port 0: a free one); the receive buffer
+    enlarged when asked (a smaller one the OS grants still works)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    if rcvbuf_bytes:
+        with contextlib.suppress(OSError):
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+    try:
+        s.bind(bind)
+    except OSError:
+        s.close()
+        raise
+    s.setblocking(False)
+    return s
+
 class MavlinkLink:
     """A bound UDP socket speaking MAVLink 2 (see the module docstring)."""
 
@@ -162,16 +178,7 @@ class MavlinkLink:
     # ------------------------------------------------------------------ socket
     def open(self) -> tuple[str, int]:
         if self._sock is None:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            with contextlib.suppress(OSError):   # a smaller buffer still works
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.config.rcvbuf_bytes)
-            try:
-                s.bind(self.config.bind)
-            except OSError:
-                s.close()
-                raise
-            s.setblocking(False)
-            self._sock = s
+            self._sock = open_udp(self.config.bind, self.config.rcvbuf_bytes)
         return self.address
 
     @property
