@@ -38,8 +38,6 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from dfav_fc.adapters.clock import VehicleClock, WallClock
 from dfav_fc.adapters.mavlink_link import (
     LinkConfig,
@@ -51,25 +49,16 @@ from dfav_fc.adapters.mavlink_link import (
     parse_addresses,
 )
 from dfav_fc.core.actuator_codec import (
-    FAN_CHANNEL,
+    HIL_FLAG_HOLD,
     HIL_FLAG_LOCKSTEP,
     N_CONTROLS,
-    encode_controls,
     encode_mode,
 )
-from dfav_fc.core.estimator import Estimator, EstimatorConfig, StateEstimate
-from dfav_fc.core.modes import (
-    CONTROL,
-    FAILSAFE_TRIM,
-    GROUND_IDLE,
-    OFF,
-    Commander,
-    CommanderConfig,
-    Guidance,
-    VehicleState,
-)
+from dfav_fc.core.estimator import EstimatorConfig
+from dfav_fc.core.modes import CommanderConfig
 from dfav_fc.core.safety import Envelope
 from dfav_fc.ground import GroundConfig, GroundServer, Home, ParamDef, ParamTable, Telemetry
+from dfav_fc.stack import FlightStack, StackConfig
 
 log = logging.getLogger("dfav_fc.daemon")
 
@@ -77,7 +66,6 @@ GROUND_BATCH = 32
 VEHICLE_BATCH = 256
 MAV_COMP_ID_IMU = 200
 CONTROLLER_KINDS = ("nominal", "cfc", "proposed")
-COMPUTE_RING = 20_000      # step times kept for the stats (the newest)
 
 
 class DaemonConfigError(ValueError):
@@ -102,6 +90,9 @@ class DaemonConfig:
     commander: CommanderConfig = field(default_factory=CommanderConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     home: Home = field(default_factory=Home)
+    ground_hold: bool = True            # lockstep: vehicle time holds on the ground
+    apply_models: bool = False          # False: learned models in shadow mode
+    flight_log: str | None = None       # write the stack's flight log here (.npz) at exit
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -126,20 +117,6 @@ class DaemonConfig:
         return int(round(1e6 / self.rate_hz))
 
 
-class ActuatorBoundsError(AssertionError):
-    """An actuator message about to leave the daemon is not finite or not in range."""
-
-
-def check_controls(controls: list[float]) -> None:
-    """The send-path assertion: 16 finite channels, fan in [0, 1], the rest in [-1, 1]."""
-    if len(controls) != N_CONTROLS:
-        raise ActuatorBoundsError(f"{len(controls)} channels")
-    for i, v in enumerate(controls):
-        lo = 0.0 if i == FAN_CHANNEL else -1.0
-        if not (math.isfinite(v) and lo <= v <= 1.0):
-            raise ActuatorBoundsError(f"controls[{i}] = {v}")
-
-
 class Daemon:
     """The daemon; :meth:`open`, :meth:`build_controller`, then :meth:`run` until :meth:`stop`."""
 
@@ -148,8 +125,14 @@ class Daemon:
         self.lockstep = cfg.clock == "lockstep"
         self.wall = WallClock()
         self.vehicle_clock = VehicleClock()
-        self.estimator = Estimator(cfg.estimator)
-        self.commander = Commander(cfg.commander)
+        self.stack = FlightStack(StackConfig(
+            period_us=cfg.period_us, controller=cfg.controller, horizon=cfg.horizon,
+            lockstep=self.lockstep, ground_hold=cfg.ground_hold,
+            idle_fan_fraction=cfg.idle_fan_fraction, commander=cfg.commander,
+            estimator=cfg.estimator, apply_models=cfg.apply_models))
+        self.estimator = self.stack.estimator
+        self.commander = self.stack.commander
+        self.limits, self.trim = self.stack.limits, self.stack.trim
         self.vehicle_link = MavlinkLink(LinkConfig("vehicle", cfg.vehicle_bind, cfg.sysid, 1))
         self.ground_link = MavlinkLink(LinkConfig("ground", cfg.ground_bind, cfg.sysid, 1,
                                                   cfg.signing_key, cfg.signing_link_id))
@@ -158,21 +141,10 @@ class Daemon:
                                                 home=cfg.home),
                                    self.ground_link, self.commander, self.params,
                                    self._telemetry, self.control_now_s, self.wall.now_s)
-        from dfav_fc.core.params import ActuatorLimits
-        from dfav_fc.core.trim import trim_hover
-
-        self.limits = ActuatorLimits()
-        self.trim = trim_hover(cfg.commander.params, self.limits)
-        self.loop = None
         self.bus_link = None   # dfav_fc.bus_link.BusLink when the Zenoh bus is on
         self.counters: Counter[str] = Counter()
-        self.modes: Counter[str] = Counter()
-        self.actions: Counter[str] = Counter()
-        self.fallback_reasons: Counter[str] = Counter()   # why the MPC was not used
         self.rlog = RateLimitedLog(log)
         self._stop = False
-        self._ref_version = -1
-        self._last_cmd: tuple[float, np.ndarray] | None = None
         self._last_answer: mavlink2.MAVLink_message | None = None
         self._last_answer_wall = 0.0
         self._last_trigger_us: int | None = None
@@ -181,14 +153,15 @@ class Daemon:
         self._latest_imu_wall: float | None = None
         self._vehicle_seen_wall: float | None = None
         self._vehicle_silent = False
-        self._est: StateEstimate | None = None
-        self._x_valid: np.ndarray | None = None
-        self._compute_ms = np.zeros(COMPUTE_RING)
-        self._n_compute = 0
-        self._load = 0.0
+        self._held = False                          # the last answer asked for a hold
+        self._hold_armed_wall: float | None = None  # armed idle while held, since (wall)
         self._ch_min = [math.inf] * N_CONTROLS
         self._ch_max = [-math.inf] * N_CONTROLS
         self._next_tick_wall = 0.0
+
+    @property
+    def loop(self):
+        return self.stack.loop
 
     # ------------------------------------------------------------------ set-up
     def open(self) -> None:
@@ -200,21 +173,7 @@ class Daemon:
         self.ground_link.close()
 
     def build_controller(self) -> None:
-        """The same ControlLoop class as every test; the library discrepancy makes the
-        learner's coefficients fit (the first build compiles, later ones load the cache)."""
-        from dfav_fc.core.controller import Controller, ControllerConfig
-        from dfav_fc.core.learned import LibraryDiscrepancy
-        from dfav_fc.core.library import default_library
-        from dfav_fc.core.mpc import MpcConfig
-        from dfav_fc.core.setpoints import HoldReference
-        from dfav_fc.loop import ControlLoop
-
-        params, limits = self.config.commander.params, self.limits
-        ctrl = Controller(ControllerConfig(kind=self.config.controller,
-                                           mpc=MpcConfig(horizon=self.config.horizon)),
-                          params, limits, LibraryDiscrepancy(default_library(params)))
-        self.loop = ControlLoop(ctrl, HoldReference((0.0, 0.0, 0.0), 0.0, params), params,
-                                limits, self.config.period_us * 1e-6)
+        self.stack.build_controller()
 
     def _param_defs(self) -> list[ParamDef]:
         c, cc, env = self.config, self.config.commander, self.config.commander.envelope
@@ -287,15 +246,15 @@ class Daemon:
         return self.vehicle_clock.now_s() if self.lockstep else self.wall.now_s()
 
     def _telemetry(self) -> Telemetry:
-        est = self._est
+        est = self.stack.estimate
         silent = self._vehicle_silent or self._vehicle_seen_wall is None
         imu_ok = est is not None and est.imu_age_s <= self.config.estimator.max_imu_age_s
         pos_ok = est is not None and est.position_age_s <= self.config.estimator.max_position_age_s
         errors = (self.vehicle_link.stats()["rejected_total"]
                   + self.ground_link.stats()["rejected_total"])
-        return Telemetry(int(self.control_now_s() * 1000), self._x_valid,
+        return Telemetry(int(self.control_now_s() * 1000), self.stack.x_valid,
                          bool(est is not None and est.valid), imu_ok and not silent,
-                         pos_ok and not silent, not silent, int(self._load * 1000), errors)
+                         pos_ok and not silent, not silent, int(self.stack.load * 1000), errors)
 
     # ------------------------------------------------------------------ vehicle link
     def _on_vehicle(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
@@ -306,29 +265,17 @@ class Daemon:
             return
         name = msg.get_type()
         wall = time.monotonic()
-        est = self.estimator
         try:
-            if name == "HIGHRES_IMU":
-                t_us = int(msg.time_usec)
-                ok = est.on_highres_imu(t_us, (msg.xacc, msg.yacc, msg.zacc),
-                                        (msg.xgyro, msg.ygyro, msg.zgyro),
-                                        (msg.xmag, msg.ymag, msg.zmag))
-                if ok:
+            if name in ("HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"):
+                if self.stack.on_vehicle_message(msg):
                     self._vehicle_seen(wall)
-                    self._latest_imu_us, self._latest_imu_wall = t_us, wall
-                    if self.bus_link is not None and self._last_cmd is not None:
-                        self._learner_sample(t_us, msg)
-                if self.lockstep and t_us % self.config.period_us == 0:
-                    self._on_trigger(t_us, wall)
-            elif name == "LOCAL_POSITION_NED":
-                if est.on_local_position_ned(int(msg.time_boot_ms) * 1000,
-                                             (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)):
-                    self._vehicle_seen(wall)
-            elif name == "ATTITUDE_QUATERNION":
-                if est.on_attitude_quaternion(int(msg.time_boot_ms) * 1000,
-                                              (msg.q1, msg.q2, msg.q3, msg.q4),
-                                              (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
-                    self._vehicle_seen(wall)
+                    if name == "HIGHRES_IMU":
+                        self._latest_imu_us, self._latest_imu_wall = int(msg.time_usec), wall
+                elif self._held:
+                    self._vehicle_seen(wall)     # a held step re-sent: the link is alive
+                if name == "HIGHRES_IMU" and self.lockstep and \
+                        int(msg.time_usec) % self.config.period_us == 0:
+                    self._on_trigger(int(msg.time_usec), wall)
             elif name == "HEARTBEAT":
                 self.counters["vehicle_heartbeats"] += 1
             else:
@@ -337,17 +284,6 @@ class Daemon:
             self.counters["vehicle_handler_errors"] += 1
             self.rlog("vehicle_handler", f"error handling {name}: {type(exc).__name__}: {exc}",
                       logging.ERROR)
-
-    def _learner_sample(self, t_us: int, msg: mavlink2.MAVLink_message) -> None:
-        """The discrepancy data of Eq. 12 at the IMU rate, with the commanded input."""
-        est = self.estimator.estimate(t_us)
-        if not est.valid or self.loop is None:
-            return
-        from dfav_fc.core.discrepancy import Measurement
-        self.bus_link.on_sample(Measurement(
-            t_us, est.x, np.asarray(self.loop.u_applied, dtype=float),
-            np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float),
-            np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=float)))
 
     def _vehicle_seen(self, wall: float) -> None:
         self._vehicle_seen_wall = wall
@@ -358,6 +294,10 @@ class Daemon:
     def _on_trigger(self, t_us: int, wall: float) -> None:
         last = self._last_trigger_us
         max_jump_us = int(self.config.estimator.max_stamp_jump_s * 1e6)
+        if last is not None and t_us == last and self._held:
+            self.counters["held_steps"] += 1       # the vehicle re-sent a held step
+            self._control_step(t_us, t_us)
+            return
         if last is not None and t_us == last:
             self.counters["trigger_duplicates"] += 1
             if self._last_answer is not None and wall - self._last_answer_wall > 0.1:
@@ -385,94 +325,49 @@ class Daemon:
             self.counters["vehicle_restarts"] += 1
             self.ground.statustext("critical", "vehicle time went back (vehicle restarted): "
                                                "state reset, disarmed")
-            self.estimator.reset()
-            self.commander.reset()
-            self._ref_version = -1
+            self.stack.reset()
             self._last_trigger_us = None
             self._back_trigger = None
 
     # ------------------------------------------------------------------ control
     def _control_step(self, stamp_us: int, query_us: int) -> None:
-        t0 = time.perf_counter()
         now = self.control_now_s()
-        est = self.estimator.estimate(query_us)
-        self._est = est
-        if est.valid:
-            self._x_valid = est.x.copy()
-        c = self.commander
-        c.update_state(now, VehicleState.from_x(est.x, est.valid))
-        c.tick(now)
-        g = c.guidance(now)
-        omega, delta, armed = self._command_for(g, now, est)
-        self._send_actuators(stamp_us, omega, delta, armed)
+        cmd = self.stack.step(now, query_us)
+        hold = cmd.hold and self.lockstep
+        if hold:
+            self._idle_disarm_while_held(now, time.monotonic())
+        self._send_actuators(stamp_us, cmd, hold)
+        self._held = hold
+        if cmd.out is not None and self.bus_link is not None:
+            self.bus_link.after_step(now, cmd.estimate.x, cmd.out)
         self.ground.publish_events()
-        dt_ms = (time.perf_counter() - t0) * 1e3
-        # Fixed-size ring of the newest step times: constant memory however long it runs.
-        self._compute_ms[self._n_compute % COMPUTE_RING] = dt_ms
-        self._n_compute += 1
-        self._load += 0.05 * (dt_ms * 1e-3 / (self.config.period_us * 1e-6) - self._load)
         self.counters["control_steps"] += 1
 
-    def _command_for(self, g: Guidance, now: float, est: StateEstimate
-                     ) -> tuple[float, np.ndarray, bool]:
-        self.actions[g.action] += 1
-        zero = np.zeros(4)
-        if g.action == OFF:
-            self._last_cmd = None
-            return 0.0, zero, False
-        if g.action == FAILSAFE_TRIM:
-            return float(self.trim.omega_r_rad_s), zero, True
-        if g.action == GROUND_IDLE:
-            self._last_cmd = None
-            return self.config.idle_fan_fraction * float(self.trim.omega_r_rad_s), zero, True
-        if g.action == CONTROL and self.loop is not None:
-            try:
-                if g.reference_version != self._ref_version:
-                    self.loop.set_reference(g.reference)
-                    self._ref_version = g.reference_version
-                else:
-                    self.loop.reference = g.reference
-                if self.bus_link is not None:
-                    self.bus_link.before_step(now)
-                out = self.loop.step(now, est.x)
-                if self.bus_link is not None:
-                    self.bus_link.after_step(now, est.x, out)
-                self.modes[out.action.mode] += 1
-                if out.action.reason:
-                    self.fallback_reasons[out.action.reason] += 1
-                cmd = (float(out.omega_r_rad_s), np.asarray(out.delta_rad, dtype=float))
-                if math.isfinite(cmd[0]) and np.all(np.isfinite(cmd[1])):
-                    self._last_cmd = cmd
-                    return cmd[0], cmd[1], True
-                self.counters["control_non_finite"] += 1
-            except Exception as exc:   # the controller must never stop the daemon
-                self.counters["control_errors"] += 1
-                self.rlog("control", f"control step failed, holding the last command: "
-                                     f"{type(exc).__name__}: {exc}", logging.ERROR)
-        # HOLD_LAST (state briefly missing) or a failed step: repeat the last good command.
-        if self._last_cmd is not None:
-            return self._last_cmd[0], self._last_cmd[1], True
-        return float(self.trim.omega_r_rad_s), zero, True
+    def _idle_disarm_while_held(self, now: float, wall: float) -> None:
+        """Held vehicle time does not pass, so the idle auto-disarm counts wall time."""
+        c = self.commander
+        if not c.armed:
+            self._hold_armed_wall = None
+            return
+        if self._hold_armed_wall is None:
+            self._hold_armed_wall = wall
+        elif wall - self._hold_armed_wall >= c.config.idle_disarm_s:
+            c.disarm(now)
+            self.ground.statustext("info", f"auto-disarm: idle on the ground for "
+                                           f"{c.config.idle_disarm_s:g} s (held vehicle time)")
+            self._hold_armed_wall = None
 
-    def _send_actuators(self, stamp_us: int, omega: float, delta: np.ndarray,
-                        armed: bool) -> None:
-        try:
-            controls = encode_controls(omega, delta, self.limits) if armed else [0.0] * N_CONTROLS
-            check_controls(controls)
-        except (ValueError, ActuatorBoundsError) as exc:
+    def _send_actuators(self, stamp_us: int, cmd, hold: bool = False) -> None:
+        n_bad = self.stack.counters["actuator_bounds_violations"]
+        controls, armed = self.stack.actuator_controls(cmd)
+        if self.stack.counters["actuator_bounds_violations"] != n_bad:
             self.counters["actuator_bounds_violations"] += 1
-            self.rlog("bounds", f"actuator command refused in the send path ({exc}); "
-                                f"sending the last good one", logging.ERROR)
-            if self._last_cmd is not None and armed:
-                controls = encode_controls(self._last_cmd[0], self._last_cmd[1], self.limits)
-            else:
-                controls, armed = [0.0] * N_CONTROLS, False
         for i, v in enumerate(controls):
             self._ch_min[i] = min(self._ch_min[i], v)
             self._ch_max[i] = max(self._ch_max[i], v)
         msg = self.vehicle_link.mav.hil_actuator_controls_encode(
             int(stamp_us) & 0xFFFFFFFFFFFFFFFF, controls, encode_mode(armed),
-            HIL_FLAG_LOCKSTEP if self.lockstep else 0)
+            (HIL_FLAG_LOCKSTEP | (HIL_FLAG_HOLD if hold else 0)) if self.lockstep else 0)
         self.vehicle_link.send(msg, [self.config.vehicle_addr])
         self._last_answer, self._last_answer_wall = msg, time.monotonic()
         self.counters["actuator_messages"] += 1
@@ -550,8 +445,6 @@ class Daemon:
         return 0
 
     def stats(self) -> dict:
-        ms = self._compute_ms[:min(self._n_compute, COMPUTE_RING)] if self._n_compute \
-            else np.zeros(1)
         used = [i for i in range(N_CONTROLS) if math.isfinite(self._ch_min[i])]
         return {
             "clock": self.config.clock,
@@ -561,14 +454,8 @@ class Daemon:
             "actuator_bounds_violations": self.counters.get("actuator_bounds_violations", 0),
             "actuator_channel_min": [self._ch_min[i] for i in used],
             "actuator_channel_max": [self._ch_max[i] for i in used],
-            "step_compute_ms_median": round(float(np.median(ms)), 3),
-            "step_compute_ms_p99": round(float(np.percentile(ms, 99)), 3),
-            "armed": self.commander.armed, "mode": self.commander.mode.value,
-            "guidance_actions": dict(self.actions), "controller_modes": dict(self.modes),
-            "fallback_reasons": dict(self.fallback_reasons),
-            "commander": dict(self.commander.counters),
-            "counters": dict(self.counters),
-            "estimator": self.estimator.stats(),
+            **self.stack.stats(),
+            "counters": {**dict(self.counters), **dict(self.stack.counters)},
             "vehicle_link": self.vehicle_link.stats(),
             "ground_link": self.ground_link.stats(),
             "ground": self.ground.stats(),
@@ -717,6 +604,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--learned-models", choices=("shadow", "apply"), default="shadow",
                    help="shadow (default): learn and publish, fly on physics; apply: the "
                         "controller takes the learned models (watchdog-guarded)")
+    p.add_argument("--flight-log", default=None, metavar="FILE.npz",
+                   help="write the stack's flight log (per control step) here at exit")
     p.add_argument("--registry", default=None, metavar="DIR",
                    help="persist accepted models here; a restart resumes the last good one")
     add_bus_arguments(p, role="hub")
@@ -743,7 +632,9 @@ def main(args: argparse.Namespace) -> int:
         level = getattr(logging, str(opts["log_level"]).upper(), None)
         if not isinstance(level, int):
             raise DaemonConfigError(f"unknown log_level {opts['log_level']!r}")
-        cfg = build_config(opts)
+        cfg = dataclasses.replace(
+            build_config(opts), apply_models=getattr(args, "learned_models", "") == "apply",
+            flight_log=getattr(args, "flight_log", None))
     except DaemonConfigError as exc:
         print(f"dfav-fc run: {exc}", file=sys.stderr)
         return 2
@@ -763,8 +654,11 @@ def main(args: argparse.Namespace) -> int:
     try:
         t0 = time.monotonic()
         daemon.build_controller()
+        learner = _attach_learner(daemon, args)
         if not getattr(args, "no_bus", False):
-            _attach_bus(daemon, args)
+            _attach_bus(daemon, args, learner)
+        if learner is not None:
+            learner.start()     # after the bus registered its publisher
         print(f"dfav-fc run: ready in {time.monotonic() - t0:.1f} s; {daemon.summary()}",
               flush=True)
         code = daemon.run()
@@ -777,12 +671,35 @@ def main(args: argparse.Namespace) -> int:
             print(f"dfav-fc bus: {json.dumps(daemon.bus_link.status(), default=str)}",
                   flush=True)
             daemon.bus_link.close()
+        daemon.stack.close()
+        if cfg.flight_log:
+            with contextlib.suppress(OSError):
+                daemon.stack.flight_log.save(cfg.flight_log)
         daemon.close()
     return code
 
 
-def _attach_bus(daemon: Daemon, args: argparse.Namespace) -> None:
-    """Zenoh telemetry + model updates (+ the built-in learner); the daemon flies without."""
+def _attach_learner(daemon: Daemon, args: argparse.Namespace):
+    """The built-in learner thread, handing its models to the stack in-process."""
+    from pathlib import Path
+
+    from dfav_fc.core.registry import ModelRegistry
+    from dfav_fc.learner import STACK_LEARNER, LearnerThread
+
+    if getattr(args, "learner", "builtin") != "builtin" or not daemon.stack.wants_learner:
+        return None
+    registry_dir = getattr(args, "registry", None)
+    registry = ModelRegistry(Path(registry_dir)) if registry_dir else None
+    ctrl = daemon.loop.controller
+    learner = LearnerThread(daemon.config.commander.params, STACK_LEARNER, registry=registry,
+                            library=ctrl.problem.discrepancy.library)
+    # Resumed from the registry: the controller starts on it (when models are applied).
+    daemon.stack.attach_learner(learner, initial=learner.current)
+    return learner
+
+
+def _attach_bus(daemon: Daemon, args: argparse.Namespace, learner=None) -> None:
+    """Zenoh telemetry, a copy of the learner's models, external models; flies without."""
     from dfav_fc import schema
     from dfav_fc.adapters.zenoh_bus import Bus, bus_config_from_args
     from dfav_fc.bus_link import BusLink
@@ -794,11 +711,8 @@ def _attach_bus(daemon: Daemon, args: argparse.Namespace) -> None:
         log.warning("Zenoh bus unavailable (%s: %s): flying without telemetry and learning",
                     type(exc).__name__, exc)
         return
-    daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.loop.controller,
-                              daemon.config.commander.params, learner=args.learner,
-                              registry_dir=args.registry,
-                              apply_models=getattr(args, "learned_models", "") == "apply",
-                              adopt_from=getattr(args, "adopt_from", ()))
+    daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.stack, learner_mode=args.learner,
+                              learner=learner, adopt_from=getattr(args, "adopt_from", ()))
 
 
 if __name__ == "__main__":   # python -m dfav_fc.daemon [flags]

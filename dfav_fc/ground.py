@@ -632,8 +632,9 @@ class GroundServer:
             return Decision(DENIED, f"DFAV_FLY_TRAJECTORY: unknown form {p[1]:g} "
                                     f"(0 printed, 1 feasible)")
         duration = p[2] if math.isfinite(p[2]) and p[2] > 0 else DEFAULT_TRAJECTORY_DURATION_S
+        alt = p[3] if math.isfinite(p[3]) and p[3] > 0 else None   # take-off from the ground
         traj = make_trajectory(name, form, duration)
-        return self.commander.fly_trajectory(self.control_now_s(), traj, duration)
+        return self.commander.fly_trajectory(self.control_now_s(), traj, duration, alt)
 
     def _request_message(self, msg_id: float, addr: tuple[str, int]
                          ) -> tuple[Decision, Callable[[], None] | None]:

@@ -28,6 +28,7 @@ import collections
 import dataclasses
 import queue
 import threading
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -125,6 +126,12 @@ class LearnerConfig:
             raise ValueError("tier_margin must be in [0, 1)")
 
 
+# The learner as the flight stack runs it (daemon, demo, study): a first baseline after 4 s
+# of flight at 100 Hz, recovery windows of 1.5 s (shorter windows chased the gusts: see
+# docs/learner.md). ``LearnerConfig()``'s own defaults are the paper's longer windows.
+STACK_LEARNER = LearnerConfig(baseline_samples=400, recovery_samples=150)
+
+
 def default_instability(library: Library, params: VehicleParams) -> InstabilityFn:
     """max Re eig of d(f_nom + discrepancy)/dx at the sample: the model's own error growth."""
     dyn = augmented_dynamics(library)
@@ -184,6 +191,12 @@ class LearnerThread:
         self._buffer = DiscrepancyBuffer(self.library.n_features, cfg.buffer)
         self._stop = threading.Event()
         self._lock = threading.Lock()   # guards the counters and status fields
+        # Hand-off watermark: samples are numbered as they are queued; ``_done`` counts
+        # those the thread has finished (callbacks included), so a caller can wait until
+        # every sample up to a vehicle time has had its effect (dfav_fc.handoff).
+        self._done = threading.Condition(threading.Lock())
+        self._n_queued = 0
+        self._n_done = 0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._counters = dict.fromkeys(
             ("offered", "dropped_queue_full", "processed", "errors", "callback_errors",
@@ -195,6 +208,7 @@ class LearnerThread:
         self._stopped_reason: str | None = None
         self._consecutive_errors = 0
         self.current: ModelRecord | None = None
+        self.measurement_t_us: int | None = None
         # (t_us, library row, measured discrepancy) of the newest accepted sample: any
         # model's one-step prediction error is target - row @ coef (for monitoring; read
         # without the lock, one tuple assignment is atomic).
@@ -225,17 +239,46 @@ class LearnerThread:
         with self._lock:
             self._callbacks.append(fn)
 
-    def offer(self, sample: Measurement) -> bool:
-        """Enqueue without blocking; False (and counted) when the queue is full."""
-        try:
-            self._queue.put_nowait(sample)
+    def offer(self, sample: Measurement, block_s: float = 0.0) -> bool:
+        """Enqueue (waiting at most ``block_s``); False (and counted) when the queue is full.
+
+        The control loop passes 0 (never wait). A lockstep hand-off may wait a bounded
+        time, since a dropped sample would make the flight depend on the machine's load.
+        """
+        try:   # one producer (the control loop): queue order is numbering order
+            if block_s > 0:
+                self._queue.put(sample, timeout=block_s)
+            else:
+                self._queue.put_nowait(sample)
         except queue.Full:
             with self._lock:
                 self._counters["offered"] += 1
                 self._counters["dropped_queue_full"] += 1
             return False
+        with self._done:
+            self._n_queued += 1
         with self._lock:
             self._counters["offered"] += 1
+        return True
+
+    @property
+    def samples_queued(self) -> int:
+        """How many samples were queued so far (the number of the newest one)."""
+        return self._n_queued
+
+    def wait_processed(self, n: int, timeout_s: float) -> bool:
+        """Wait until the first ``n`` queued samples are processed (their updates published).
+
+        False when ``timeout_s`` passed first, or the thread is not running (then nothing
+        will process them: waiting longer cannot help).
+        """
+        deadline = time.monotonic() + timeout_s
+        with self._done:
+            while self._n_done < n:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self._thread.is_alive():
+                    return False
+                self._done.wait(min(0.05, remaining))
         return True
 
     def start(self) -> LearnerThread:
@@ -290,14 +333,25 @@ class LearnerThread:
                 if self._consecutive_errors >= cfg.max_consecutive_errors:
                     with self._lock:
                         self._stopped_reason = f"{self._consecutive_errors} consecutive errors"
+                    self._mark_done()
                     return
+            self._mark_done()
         with self._lock:
             self._stopped_reason = self._stopped_reason or "stopped"
+
+    def _mark_done(self) -> None:
+        with self._done:
+            self._n_done += 1
+            self._done.notify_all()
 
     def process(self, m: Measurement) -> None:
         """One sample, synchronously (the thread's body; also usable without a thread)."""
         with self._lock:
             self._counters["processed"] += 1
+        # The newest measurement this learner has seen: a model published while processing
+        # it was fitted on data up to here (its own data time, created_t_us, lags by the
+        # angular-acceleration filter). The deterministic hand-off schedules from this.
+        self.measurement_t_us = int(m.t_us)
         ds = self._estimator.update(m)
         if ds is None:
             return

@@ -103,9 +103,12 @@ class Demo:
             vid = f"dfav{i + 1}"
             sim_port, fc_port, gnd_port = _free_port(), _free_port(), _free_port()
             run = VehicleRun(vid, i + 1, gnd_port, trajectory=self.trajectory_of(i))
+            for f in (self.out / f"flight-{vid}.npz", self.out / f"truth-{vid}.npz"):
+                f.unlink(missing_ok=True)     # written anew by the processes at exit
             self._spawn(f"sim-{vid}", [py, "-m", "sim_bridge.cli", "run", "--clock", "lockstep",
                                        "--case", str(a.case), "--seed", str(a.seed + i),
                                        "--fault-time", str(a.fault_time), "--start", "ground",
+                                       "--truth-log", str(self.out / f"truth-{vid}.npz"),
                                        "--bind", f"127.0.0.1:{sim_port}",
                                        "--peer", f"127.0.0.1:{fc_port}"])
             # The first daemon hosts the loopback hub; the others listen on their own port
@@ -118,6 +121,7 @@ class Demo:
                                       "--vehicle", f"127.0.0.1:{sim_port}",
                                       "--ground-bind", f"127.0.0.1:{gnd_port}",
                                       "--vehicle-id", vid, "--learned-models", "apply",
+                                      "--flight-log", str(self.out / f"flight-{vid}.npz"),
                                       *(zen if i == 0 else role)])
             self.runs.append(run)
         cfg = BusConfig(mode="peer", listen=(),
@@ -194,7 +198,8 @@ class Demo:
                                f"{out.stderr.strip() or out.stdout.strip()}")
 
     def fly_one(self, run: VehicleRun) -> None:
-        """Arm, take off, fly the trajectory and land over one ground link, in this process.
+        """Arm, fly the trajectory from the ground (take-off included) and land over one
+        ground link, in this process.
 
         One link, not one ``dfav-gcs`` process per step: with several lockstep vehicles
         sharing the CPUs, a process start between arm and take-off can outlast the idle
@@ -216,14 +221,15 @@ class Demo:
         try:
             link = g.Link(ns)
             link.connect()
+            # In lockstep the vehicle's time holds while it is on the ground: arming and the
+            # one fly command (take-off included) meet it at one vehicle time, so the whole
+            # flight, wind and fault included, is the same on every run.
             step = "arm"
             g.cmd_arm(link, ns)
-            step = "takeoff"
-            g.cmd_takeoff(link, ns)
             step = f"fly {run.trajectory}"
             n_texts = len(link.texts)
             link.command(g.MAV_CMD_DFAV_FLY_TRAJECTORY, ids[run.trajectory], forms[a.form],
-                         a.duration)
+                         a.duration, a.altitude)
             # Wall time: lockstep vehicles sharing the CPUs can fly slower than real time.
             deadline = time.monotonic() + a.duration * 20 + 60
             while not any("finished" in t.lower() for t in link.texts[n_texts:]):
@@ -264,32 +270,46 @@ class Demo:
             raise RuntimeError("; ".join(errors))
 
     # ------------------------------------------------------------------ summary
+    def _logs(self, run: VehicleRun) -> tuple[dict, dict]:
+        def load(name: str) -> dict:
+            path = self.out / f"{name}-{run.vid}.npz"
+            if not path.exists():
+                return {}
+            with np.load(path) as z:
+                return {k: z[k] for k in z.files}
+        return load("flight"), load("truth")
+
     def summary(self) -> dict:
+        """From the daemon's flight log and the vehicle's true states (complete, in vehicle
+        time: the same on every run), plus the learner's events seen on the bus."""
+        from ground_tools.metrics import flight_tracking
+
         out = {"case": self.args.case, "controller": self.args.controller,
                "trajectory": f"{self.args.trajectory} ({self.args.form})",
                "recording": str(getattr(self, "recording", None)), "vehicles": []}
         with self.lock:
             for run in self.runs:
-                pairs = [(p, run.reference[t]) for t, p in run.state if t in run.reference]
-                err = (np.abs(np.array([p for p, _ in pairs]) - np.array([r for _, r in pairs]))
-                       if pairs else np.zeros((0, 3)))
-                comp = np.array([d[2] for d in run.diag]) if run.diag else np.zeros(0)
+                flight, truth = self._logs(run)
+                tr = flight_tracking(flight, truth)
+                comp = np.asarray(flight.get("compute_ms", np.zeros(0)), dtype=float)
+                modes = np.asarray(flight.get("mode", np.zeros(0)))
                 div = [e for e in run.events if e[0] == "divergence"]
                 out["vehicles"].append({
                     "vehicle_id": run.vid,
                     "trajectory": run.trajectory,
                     "foreign_messages": run.foreign,
-                    "samples": len(pairs),
-                    "mae_m": ({k: float(v) for k, v in zip(("north", "east", "down"),
-                                                           err.mean(axis=0), strict=True)}
-                              if len(err) else {}),
+                    "samples": tr["samples"],
+                    "mae_m": tr["mae_m"],
+                    "mae_mean_m": tr.get("mae_mean_m"),
                     "fault_detected_at_s": (div[0][3] / 1e6 if div and div[0][3] else None),
                     "divergences": len(div),
-                    "model_updates_accepted": len(run.models),
+                    "model_updates_accepted": tr["model_changes"],
+                    "model_versions_flown": tr["versions"],
+                    "models_published": len(run.models),
                     "compute_median_ms": float(np.median(comp)) if comp.size else None,
                     "compute_p99_ms": float(np.percentile(comp, 99)) if comp.size else None,
-                    "modes": {m: sum(1 for d in run.diag if d[1] == m)
-                              for m in sorted({d[1] for d in run.diag})},
+                    "modes": {str(m): int(np.count_nonzero(modes == m))
+                              for m in sorted(set(modes.tolist()))},
                 })
         return out
 
@@ -300,7 +320,7 @@ def _print(s: dict) -> None:
         mae = ", ".join(f"{k} {val * 100:.1f} cm" for k, val in v["mae_m"].items())
         print(f"  {v['vehicle_id']}: position MAE {mae or 'n/a'} over {v['samples']} samples")
         print(f"    fault detected at: {v['fault_detected_at_s']} s; divergences "
-              f"{v['divergences']}; model updates accepted: {v['model_updates_accepted']}")
+              f"{v['divergences']}; model updates flown: {v['model_updates_accepted']}")
         if v["compute_median_ms"] is not None:
             print(f"    time per control action: median {v['compute_median_ms']:.2f} ms, "
                   f"p99 {v['compute_p99_ms']:.2f} ms; modes {v['modes']}")

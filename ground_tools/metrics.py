@@ -99,3 +99,36 @@ def mae_per_axis(x: npt.ArrayLike, x_ref: npt.ArrayLike,
         m = np.asarray(mask, dtype=bool)
         errs = {k: v[m] for k, v in errs.items()}
     return {k: float(mae(v)) for k, v in errs.items()}
+
+
+def flight_tracking(flight: dict, truth: dict, commander_mode: str = "trajectory") -> dict:
+    """Position tracking of a recorded flight: the stack's log joined with the true states.
+
+    ``flight`` is the stack's flight log (``dfav_fc.stack.FlightLog.arrays()``: t_us,
+    x_ref, commander_mode, model_version, ...), ``truth`` the vehicle's (t_us, x) at every
+    step. Steps in ``commander_mode`` whose time the vehicle recorded are compared;
+    returns per-axis MAE (m), the number of samples and the applied model versions.
+    """
+    t_f = np.asarray(flight.get("t_us", []), dtype=np.int64)
+    t_v = np.asarray(truth.get("t_us", []), dtype=np.int64)
+    modes = np.asarray(flight.get("commander_mode", []))
+    sel = np.flatnonzero(modes == commander_mode) if len(modes) else np.zeros(0, dtype=int)
+    index = {int(t): i for i, t in enumerate(t_v)}
+    pairs = [(i, index[int(t_f[i])]) for i in sel if int(t_f[i]) in index]
+    # Model changes up to the end of the tracked phase (what follows, e.g. the landing,
+    # starts when the ground says so: not part of the flight's defined timeline).
+    versions = np.asarray(flight.get("model_version", []), dtype=np.int64)
+    if sel.size:
+        versions = versions[:sel[-1] + 1]
+    changes = int(np.count_nonzero(np.diff(versions))) if versions.size > 1 else 0
+    if not pairs:
+        return {"samples": 0, "mae_m": {}, "model_changes": changes,
+                "versions": sorted({int(v) for v in versions})}
+    fi, vi = (np.array(c) for c in zip(*pairs, strict=True))
+    err = np.asarray(truth["x"])[vi, 0:3] - np.asarray(flight["x_ref"])[fi, 0:3]
+    per_axis = mae(err)
+    return {"samples": len(pairs),
+            "mae_m": {k: float(v) for k, v in zip(("north", "east", "down"), per_axis,
+                                                  strict=True)},
+            "mae_mean_m": float(np.mean(per_axis)),
+            "model_changes": changes, "versions": sorted({int(v) for v in versions})}

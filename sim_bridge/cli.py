@@ -225,6 +225,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             raise RunConfigError(f"unknown log_level {opts['log_level']!r}")
         vc, pc, sc = build_run_configs(opts)
         vehicle = VirtualVehicle(vc, pc, sc)
+        if getattr(args, "truth_log", None):
+            vehicle.truth = []
     except (RunConfigError, ValueError) as exc:
         print(f"dfav-sim run: {exc}", file=sys.stderr)
         return 2
@@ -247,6 +249,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         vehicle.close()
+        if vehicle.truth is not None:
+            vehicle.save_truth(args.truth_log)
     print(f"dfav-sim stats: {json.dumps(vehicle.stats(), sort_keys=True)}", flush=True)
     return code
 
@@ -254,6 +258,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _add_run_arguments(r: argparse.ArgumentParser) -> None:
     r.add_argument("--config", metavar="TOML", default=None,
                    help="scenario file; its keys mirror these flags (the command line wins)")
+    r.add_argument("--truth-log", metavar="FILE.npz", default=None,
+                   help="lockstep: write the true state at every step here at exit")
     for k, (kind, default, text) in RUN_OPTIONS.items():
         flag = "--" + k.replace("_", "-")
         help_text = f"{text} (default: {default})"

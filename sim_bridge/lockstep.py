@@ -169,14 +169,14 @@ def attach_learner(loop: ControlLoop, config=None, synchronous: bool = True,
     adapts from it instead of waiting for its own baseline.
     """
     from dfav_fc.core.library import flatten_coefficients
+    from dfav_fc.core.model_gate import ModelGate
     from dfav_fc.learner import LearnerConfig, LearnerThread
-    from dfav_fc.model_sink import ControllerModelSink
 
     library = loop.controller.problem.discrepancy.library
     if initial is not None:
         loop.controller.set_coefficients(flatten_coefficients(initial.model.coef),
                                          initial.version)
-    sink = ControllerModelSink(loop.controller, library.names)
+    sink = ModelGate(loop.controller, library.names)
     learner = LearnerThread(loop.params, config or LearnerConfig(baseline_samples=400,
                                                                  recovery_samples=60),
                             registry=registry, on_update=[sink.offer_record], library=library)

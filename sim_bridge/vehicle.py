@@ -85,7 +85,12 @@ import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from dfav_fc.adapters.mavlink_link import open_udp  # noqa: E402
-from dfav_fc.core.actuator_codec import HIL_FLAG_LOCKSTEP, decode_controls, is_armed  # noqa: E402
+from dfav_fc.core.actuator_codec import (  # noqa: E402
+    HIL_FLAG_HOLD,
+    HIL_FLAG_LOCKSTEP,
+    decode_controls,
+    is_armed,
+)
 from dfav_fc.core.model import NX  # noqa: E402
 from dfav_fc.core.trim import TrimError, trim_hover  # noqa: E402
 from sim_bridge.plant import ActuatorCommand, Plant, PlantConfig, PlantInputError  # noqa: E402
@@ -141,6 +146,7 @@ class VehicleConfig:
     control_period_s: float = 0.05   # lockstep period
     watchdog_timeout_s: float = 2.0  # wall time
     resend_interval_s: float = 0.5   # wall time between re-sent triggers while waiting
+    hold_interval_s: float = 0.02    # wall time between held steps (controller asks to hold)
     realtime_step_s: float = 0.01    # largest plant step of the realtime clock
     start: str = "hover"             # 'hover': trim at hover_z_ned_m; 'ground': fan off at z=0
     hover_z_ned_m: float = -50.0
@@ -256,6 +262,9 @@ class VirtualVehicle:
         self.peer: tuple[str, int] | None = cfg.peer
         self._peer_learned = False
         self.exit_reason = ""
+        # (t_us, true state) at the start of every lockstep step, when asked for
+        # (``record_truth``): what a flight's tracking error is measured against.
+        self.truth: list[tuple[int, np.ndarray]] | None = None
         self._reset_run_state()
 
     # ----------------------------------------------------------------- set-up
@@ -288,6 +297,7 @@ class VirtualVehicle:
         self._parse_reasons: Counter[str] = Counter()
         self._n = Counter()   # scalar counters
         self._trigger_us: int | None = None
+        self._hold = False
         self._last_imu_us = 0
         self._answered = True
         self._ever_answered = False
@@ -327,6 +337,12 @@ class VirtualVehicle:
             raise RuntimeError("vehicle socket not open")
         host, port = self._sock.getsockname()[:2]
         return (host, port)
+
+    def save_truth(self, path: str) -> None:
+        """The recorded true states as .npz (t_us, x)."""
+        rows = self.truth or []
+        np.savez_compressed(path, t_us=np.array([t for t, _ in rows], dtype=np.int64),
+                            x=np.array([x for _, x in rows]).reshape(len(rows), -1))
 
     def close(self) -> None:
         if self._sock is not None:
@@ -387,6 +403,7 @@ class VirtualVehicle:
                 "stalls": n.get("stalls", 0),
                 "stalled": self._stalled,
                 "trigger_resends": n.get("resends", 0),
+                "held_steps": n.get("held_steps", 0),
                 "plant_errors": n.get("plant_errors", 0),
                 "realtime_overruns": n.get("overruns", 0),
                 "realtime_max_lag_s": round(self._max_lag_s, 4),
@@ -546,6 +563,7 @@ class VirtualVehicle:
                 return
             if not int(m.flags) & HIL_FLAG_LOCKSTEP:
                 self._count("no_lockstep_flag")
+            self._hold = bool(int(m.flags) & HIL_FLAG_HOLD)
         # Any answer (even a rejected one) means the controller is alive and took the step.
         self._answered = True
         self._ever_answered = True
@@ -657,6 +675,17 @@ class VirtualVehicle:
                         _fmt_addr(self.peer), t_trigger, time.monotonic() - self._stall_since)
         return True
 
+    def _held_step(self) -> None:
+        """Answer with HIL_FLAG_HOLD: no time passes; the same trigger set goes out again
+        after ``hold_interval_s`` (wall), so the controller's next step sees the same time."""
+        self._hold = False
+        self._poll(self.config.hold_interval_s)
+        for name in (LOCAL_POSITION_NED, ATTITUDE_QUATERNION, HIGHRES_IMU):
+            msg = self._last_sent.get(name)
+            if msg is not None:
+                self._send(msg)
+        self._count("held_steps")
+
     def _run_lockstep(self) -> bool:
         max_tick = self._max_tick()
         self._send_due()            # samples at t = 0, the IMU last: the first trigger
@@ -667,6 +696,11 @@ class VirtualVehicle:
                 return True
             if not self._wait_for_answer():
                 return True
+            if self._hold:       # the controller holds vehicle time (on the ground)
+                self._held_step()
+                continue
+            if self.truth is not None:
+                self.truth.append((self.sim_time_us, self.plant.x.copy()))
             end = self._tick + self._period_ticks
             while self._tick < end:
                 if not self._advance_to(self._next_event_tick(end)):

@@ -54,7 +54,9 @@ def assert_clean_lockstep(stack: Stack, daemon: dict, vehicle: dict, min_steps: 
     assert vehicle["stale"] == 0 and vehicle["duplicate"] == 0, vehicle
     assert vehicle["stalls"] == 0, logs
     assert vehicle["no_lockstep_flag"] == 0
-    assert 0 <= vehicle["actuators_accepted"] - vehicle["lockstep_steps"] <= 1
+    # Every accepted answer either advanced one step or held vehicle time on the ground.
+    stepped_or_held = vehicle["lockstep_steps"] + vehicle["held_steps"]
+    assert 0 <= vehicle["actuators_accepted"] - stepped_or_held <= 1
     assert daemon["actuator_bounds_violations"] == 0
     assert stack.tap is not None and stack.tap.actuator_violations == []
     assert stack.daemon_returncode == 0, logs

@@ -329,13 +329,13 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
 
 
 def test_receiver_hands_over_to_the_watchdog_sink(buses, loop):
-    """With the daemon's ControllerModelSink, bus updates go through its watchdog path."""
-    from dfav_fc.model_sink import ControllerModelSink
+    """With the daemon's ModelGate, bus updates go through its watchdog path."""
+    from dfav_fc.core.model_gate import ModelGate
 
     hub, spoke = buses
     ctrl = loop.controller
     ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
-    sink = ControllerModelSink(ctrl, NAMES)
+    sink = ModelGate(ctrl, NAMES)
     rx = ModelUpdateReceiver(hub, ctrl, sink=sink)
     hub.announce("controller")
     assert spoke.wait_for_role("controller")

@@ -502,7 +502,7 @@ class ModelUpdateReceiver:
     Everything the receiver needs from the controller (coefficient count, expected library
     names, current version) is read once in the constructor, on the caller's thread.
 
-    With ``sink`` (a ``dfav_fc.model_sink.ControllerModelSink``: the watchdog that rolls a
+    With ``sink`` (a ``dfav_fc.core.model_gate.ModelGate``: the watchdog that rolls a
     badly flying model back), accepted updates are handed to ``sink.offer`` instead of
     being kept here, and the control loop calls ``sink.apply_pending(t_s)`` and
     ``sink.monitor(...)`` as for the in-process learner; updates the sink refuses are
@@ -514,7 +514,9 @@ class ModelUpdateReceiver:
                  output_names: Sequence[str] | None = None, n_coef: int | None = None,
                  current_version: int | None = None, max_abs_coef: float = 1e4,
                  fetch_latest_s: float | None = None, sink: Any = None,
-                 adopt_from: str | Sequence[str] | None = None) -> None:
+                 adopt_from: str | Sequence[str] | None = None, own: bool = True) -> None:
+        """``own=False``: only the ``adopt_from`` vehicles' models (the built-in learner
+        hands ours over in-process; the bus copy must not come back)."""
         from dfav_fc.core.library import OUTPUT_NAMES
 
         if vehicle_id is None:
@@ -551,12 +553,13 @@ class ModelUpdateReceiver:
         self._sub = None
         self._adopt_subs: list[Subscription] = []
         if bus is not None:
-            self._sub = bus.subscribe("model", self.offer, self.vehicle_id,
-                                      on_error=self._on_error)
+            if own:
+                self._sub = bus.subscribe("model", self.offer, self.vehicle_id,
+                                          on_error=self._on_error)
             for other in self.adopt_from:
                 self._adopt_subs.append(bus.subscribe("model", self._offer_adopted, other,
                                                       on_error=self._on_adopted_error))
-            if fetch_latest_s:
+            if fetch_latest_s and own:
                 for msg in bus.query_latest("model", self.vehicle_id, fetch_latest_s):
                     self.offer(msg)   # type: ignore[arg-type]
 

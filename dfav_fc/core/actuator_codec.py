@@ -12,7 +12,8 @@ Channels of ``HIL_ACTUATOR_CONTROLS.controls`` (16 floats):
 
 ``mode`` carries MAVLink's ``MAV_MODE_FLAG`` bits; only ``MAV_MODE_FLAG_SAFETY_ARMED`` (128)
 matters here: disarmed means fan 0 and vanes 0 whatever the channels say. ``flags`` carries
-``HIL_FLAG_LOCKSTEP`` (1) when the sender runs in lockstep with the simulator.
+``HIL_FLAG_LOCKSTEP`` (1) when the sender runs in lockstep with the simulator;
+``HIL_FLAG_HOLD`` (2, dfav's) asks a lockstep vehicle to hold its time for this step.
 
 MAVLink transports float32; the decoder therefore tolerates values up to ``RANGE_TOL`` beyond
 the nominal range (float32 rounding of an exact limit) and clips them.
@@ -32,6 +33,10 @@ FAN_CHANNEL = 0
 VANE_CHANNELS = (1, 2, 3, 4)
 
 HIL_FLAG_LOCKSTEP = 1                 # HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
+# dfav's own bit (unused by MAVLink): "hold vehicle time". The answered step is not
+# integrated; the vehicle re-sends the same trigger and waits again (lockstep ground hold,
+# dfav_fc.stack). A vehicle that does not know it simply steps: nothing breaks.
+HIL_FLAG_HOLD = 2
 MAV_MODE_FLAG_SAFETY_ARMED = 128      # bit of HIL_ACTUATOR_CONTROLS.mode
 MAV_MODE_FLAG_HIL_ENABLED = 32
 
@@ -98,3 +103,17 @@ def decode_controls(controls: Sequence[float], limits: ActuatorLimits | None = N
     omega = min(max(fan, 0.0), 1.0) * limits.omega_r_max_rad_s
     d1, d2, d3, d4 = (min(max(c[ch], -1.0), 1.0) * limits.delta_max_rad for ch in VANE_CHANNELS)
     return omega, (d1, d2, d3, d4)
+
+
+class ActuatorBoundsError(ValueError):
+    """An actuator message about to leave the flight stack is not finite or not in range."""
+
+
+def check_controls(controls: list[float]) -> None:
+    """The send-path assertion: 16 finite channels, fan in [0, 1], the rest in [-1, 1]."""
+    if len(controls) != N_CONTROLS:
+        raise ActuatorBoundsError(f"{len(controls)} channels")
+    for i, v in enumerate(controls):
+        lo = 0.0 if i == FAN_CHANNEL else -1.0
+        if not (math.isfinite(v) and lo <= v <= 1.0):
+            raise ActuatorBoundsError(f"controls[{i}] = {v}")

@@ -312,6 +312,7 @@ class Commander:
         self._failsafe_s: float | None = None
         self._landed_since_s: float | None = None
         self._takeoff: tuple[np.ndarray, float, float] | None = None  # target, t0, duration
+        self._after_takeoff: tuple[Trajectory, float] | None = None    # fly after take-off
         self._goto_target: np.ndarray | None = None
         self._traj: _Trajectory | None = None
 
@@ -542,6 +543,7 @@ class Commander:
         self._traj = None
         self._hold_target = None
         self._takeoff = (target, now_s, ramp.duration_s)
+        self._after_takeoff = None
         self._set_ref(ramp)
         self._event("info", f"takeoff to {alt:.1f} m")
         return Decision(ACCEPTED)
@@ -594,10 +596,23 @@ class Commander:
         self._set_ref(ramp)
         return Decision(ACCEPTED)
 
-    def fly_trajectory(self, now_s: float, traj: Trajectory, duration_s: float) -> Decision:
+    def fly_trajectory(self, now_s: float, traj: Trajectory, duration_s: float,
+                       takeoff_alt_m: float | None = None) -> Decision:
+        """Fly ``traj`` from here. Armed on the ground: take off first (to
+        ``takeoff_alt_m`` above home, default MIS_TAKEOFF_ALT above here), then fly it from
+        the take-off point: one command, so the whole flight follows in vehicle time."""
         cfg = self.config
         if not self.armed:
             return Decision(DENIED, "trajectory refused: not armed")
+        if self._ground_idle() and self.mode != Mode.FAILSAFE:
+            if not (math.isfinite(duration_s) and 0 < duration_s <= 600):
+                return Decision(DENIED, f"trajectory refused: duration {duration_s} s not in "
+                                        "(0, 600]")
+            d = self.takeoff(now_s, takeoff_alt_m)
+            if d.accepted:
+                self._after_takeoff = (traj, duration_s)
+                self._event("info", f"trajectory {traj.name} follows the take-off")
+            return d
         if not self._state_valid:
             return Decision(TEMPORARILY_REJECTED, "trajectory refused: no vehicle state")
         if self.mode == Mode.FAILSAFE:
@@ -665,9 +680,14 @@ class Commander:
             target, t0, dur = self._takeoff
             err = float(np.linalg.norm(self._pos() - target))
             if now_s - t0 >= dur and (err < cfg.arrive_radius_m or now_s - t0 > dur + 5.0):
+                queued, self._after_takeoff = self._after_takeoff, None
                 self._enter_hold(now_s, target)
                 self._event("info", f"takeoff complete at {-(target[2] - cfg.ground_z_ned_m):.1f}"
                                     " m: holding")
+                if queued is not None:
+                    d = self.fly_trajectory(now_s, *queued)
+                    if not d.accepted:
+                        self._event("warning", d.reason)
         if self.mode == Mode.LAND and self._landed_since_s is not None and \
                 now_s - self._landed_since_s >= cfg.land_disarm_s:
             self._disarm(now_s, "landed: disarmed")

@@ -1,7 +1,9 @@
-"""Hand learned models to a controller between control steps (never during a solve).
+"""The one model gate: every learned model reaches the controller through it.
 
-The learner (a thread, another process over Zenoh, or inline in the lockstep harness) calls
-``offer``; the control loop calls ``apply_pending`` at the top of its period. Only the
+Pure (no threads, no clock): the flight stack's hand-off (``dfav_fc.handoff``) calls
+``offer`` and ``apply_pending`` on the control thread, between two control steps (never
+during a solve), whatever the model's source: the built-in learner thread, an external
+learner over Zenoh, the lockstep harness, a registry resume or a fleet's model. Only the
 newest pending model is kept; models with the wrong features or shape, non-finite values
 or a version not newer than the current one are refused and counted.
 
@@ -15,7 +17,6 @@ since is refused from then on, and updates pause for ``cooldown_s``.
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,13 +33,12 @@ class WatchdogConfig:
     cooldown_s: float = 2.0
 
 
-class ControllerModelSink:
+class ModelGate:
     def __init__(self, controller: Controller, feature_names: tuple[str, ...],
                  watchdog: WatchdogConfig | None = WatchdogConfig()) -> None:
         self.controller = controller
         self.feature_names = tuple(feature_names)
         self.watchdog = watchdog
-        self._lock = threading.Lock()
         self._pending: tuple[int, np.ndarray] | None = None
         self.counters = {"offered": 0, "applied": 0, "refused_features": 0,
                          "refused_stale": 0, "refused_values": 0, "refused_bad": 0,
@@ -56,33 +56,32 @@ class ControllerModelSink:
 
     def offer(self, version: int, feature_names: tuple[str, ...], coef: np.ndarray) -> bool:
         """Queue a model (n_features, 6) for the next control step; False if refused."""
-        with self._lock:
-            self.counters["offered"] += 1
-            if tuple(feature_names) != self.feature_names:
-                self.counters["refused_features"] += 1
-                self.last_refusal = "feature names differ from the controller's library"
-                return False
-            if version in self._bad_versions:
-                self.counters["refused_bad"] += 1
-                self.last_refusal = f"version {version} was rolled back"
-                return False
-            newest = self._pending[0] if self._pending else self.controller.model_version
-            if version <= newest:
-                self.counters["refused_stale"] += 1
-                self.last_refusal = f"stale version {version} <= {newest}"
-                return False
-            try:
-                flat = flatten_coefficients(np.asarray(coef, dtype=float))
-            except ValueError as exc:
-                self.counters["refused_values"] += 1
-                self.last_refusal = str(exc)
-                return False
-            if flat.size != self.controller.n_coef or not np.all(np.isfinite(flat)):
-                self.counters["refused_values"] += 1
-                self.last_refusal = "wrong size or non-finite coefficients"
-                return False
-            self._pending = (int(version), flat)
-            return True
+        self.counters["offered"] += 1
+        if tuple(feature_names) != self.feature_names:
+            self.counters["refused_features"] += 1
+            self.last_refusal = "feature names differ from the controller's library"
+            return False
+        if version in self._bad_versions:
+            self.counters["refused_bad"] += 1
+            self.last_refusal = f"version {version} was rolled back"
+            return False
+        newest = self._pending[0] if self._pending else self.controller.model_version
+        if version <= newest:
+            self.counters["refused_stale"] += 1
+            self.last_refusal = f"stale version {version} <= {newest}"
+            return False
+        try:
+            flat = flatten_coefficients(np.asarray(coef, dtype=float))
+        except ValueError as exc:
+            self.counters["refused_values"] += 1
+            self.last_refusal = str(exc)
+            return False
+        if flat.size != self.controller.n_coef or not np.all(np.isfinite(flat)):
+            self.counters["refused_values"] += 1
+            self.last_refusal = "wrong size or non-finite coefficients"
+            return False
+        self._pending = (int(version), flat)
+        return True
 
     def offer_record(self, record) -> bool:
         """Callback form for ``LearnerThread`` (receives a ``ModelRecord``)."""
@@ -93,8 +92,7 @@ class ControllerModelSink:
         t = self._t if t_s is None else t_s
         if t < self._pause_until:
             return None
-        with self._lock:
-            pending, self._pending = self._pending, None
+        pending, self._pending = self._pending, None
         if pending is None:
             return None
         self.controller.set_coefficients(pending[1], pending[0])
@@ -127,7 +125,6 @@ class ControllerModelSink:
                                      f"position error {position_error_m:.2f} m"))
             self._applied_at = None
             self._pause_until = t_s + wd.cooldown_s
-            with self._lock:
-                self._pending = None
+            self._pending = None
             return True
         return False

@@ -1,0 +1,356 @@
+"""The flight stack: sensor messages in, actuator commands out, the one place the core meets.
+
+It holds the estimator, the commander, the control loop (Algorithm 1), the one model gate
+with its deterministic hand-off, and the built-in learner's sample feed. It has no sockets
+and no clock of its own: time comes in with every call. The daemon (``dfav_fc.daemon``)
+drives it from its MAVLink links and the wall or vehicle clock; the in-process harness
+(``sim_bridge.harness``) drives it with the virtual vehicle's own sensor messages, so the
+study, the demo and the daemon fly the same system.
+
+Lockstep ground hold: in lockstep, while the vehicle is on the ground and not taking off
+(disarmed, or armed at ground idle), :meth:`FlightStack.holding` is true and the daemon
+asks the vehicle to hold its time (``HIL_FLAG_HOLD``). Every ground command of a flight
+that starts on the ground therefore meets the vehicle at one defined vehicle time, and the
+flight from the take-off on (wind, faults, learner) is the same on every run.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dfav_fc.core.discrepancy import Measurement
+from dfav_fc.core.estimator import Estimator, EstimatorConfig, StateEstimate
+from dfav_fc.core.model_gate import ModelGate
+from dfav_fc.core.modes import (
+    CONTROL,
+    FAILSAFE_TRIM,
+    GROUND_IDLE,
+    OFF,
+    Commander,
+    CommanderConfig,
+    Guidance,
+    VehicleState,
+)
+from dfav_fc.handoff import HandoffConfig, ModelHandoff
+from dfav_fc.loop import LoopOutput
+
+log = logging.getLogger("dfav_fc.stack")
+COMPUTE_RING = 20_000      # step times kept for the stats (the newest)
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    period_us: int = 50_000
+    controller: str = "proposed"
+    horizon: int = 20
+    lockstep: bool = True
+    ground_hold: bool = True            # lockstep: vehicle time holds on the ground
+    idle_fan_fraction: float = 0.4      # ground idle: this fraction of the hover fan speed
+    commander: CommanderConfig = field(default_factory=CommanderConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    handoff_budget_s: float = 0.1
+    apply_models: bool = True           # False: shadow mode (learn, check, never fly)
+
+    def __post_init__(self) -> None:
+        if not 10_000 <= self.period_us <= 100_000:
+            raise ValueError(f"control period must be 10..100 ms, got {self.period_us} us")
+        if not (0.0 < self.idle_fan_fraction < 1.0):
+            raise ValueError("idle_fan_fraction must be in (0, 1)")
+
+
+@dataclass(frozen=True)
+class StackCommand:
+    """What the vehicle gets for one step (fan speed rad/s, vane angles rad, armed)."""
+
+    omega_r_rad_s: float
+    delta_rad: np.ndarray
+    armed: bool
+    hold: bool
+    out: LoopOutput | None
+    estimate: StateEstimate
+
+
+class FlightLog:
+    """Per control step while the controller flies: the stack's own record of a flight."""
+
+    FIELDS = ("t_us", "x_est", "x_ref", "u", "mode", "commander_mode", "model_version",
+              "compute_ms")
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list] = {k: [] for k in self.FIELDS}
+
+    def append(self, **row) -> None:
+        for k in self.FIELDS:
+            self.rows[k].append(row[k])
+
+    def __len__(self) -> int:
+        return len(self.rows["t_us"])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {}
+        for k, v in self.rows.items():
+            out[k] = np.asarray(v) if v else np.zeros((0,))
+        return out
+
+    def save(self, path: str) -> None:
+        np.savez_compressed(path, **self.arrays())
+
+
+class FlightStack:
+    """Estimator + commander + control loop + model gate + learner hand-off."""
+
+    def __init__(self, config: StackConfig) -> None:
+        from dfav_fc.core.params import ActuatorLimits
+        from dfav_fc.core.trim import trim_hover
+
+        self.config = cfg = config
+        self.estimator = Estimator(cfg.estimator)
+        self.commander = Commander(cfg.commander)
+        self.limits = ActuatorLimits()
+        self.trim = trim_hover(cfg.commander.params, self.limits)
+        self.loop = None
+        self.gate: ModelGate | None = None
+        self.handoff: ModelHandoff | None = None
+        self.learner = None
+        self.flight_log = FlightLog()
+        self.modes: Counter[str] = Counter()
+        self.actions: Counter[str] = Counter()
+        self.fallback_reasons: Counter[str] = Counter()   # why the MPC was not used
+        self.counters: Counter[str] = Counter()
+        self.observers: list = []          # after_step(t_s, x, out): telemetry, no control
+        self.sample_sinks: list = []       # Measurement -> None: e.g. an external learner
+        self._ref_version = -1
+        self._last_cmd: tuple[float, np.ndarray] | None = None
+        self._est: StateEstimate | None = None
+        self.x_valid: np.ndarray | None = None
+        self._compute_ms = np.zeros(COMPUTE_RING)
+        self._n_compute = 0
+        self.load = 0.0
+        self._t_last = 0.0
+
+    # ------------------------------------------------------------------ set-up
+    def build_controller(self) -> None:
+        """The same ControlLoop class as every test; the library discrepancy makes the
+        learner's coefficients fit (the first build compiles, later ones load the cache)."""
+        from dfav_fc.core.controller import Controller, ControllerConfig
+        from dfav_fc.core.learned import LibraryDiscrepancy
+        from dfav_fc.core.library import default_library
+        from dfav_fc.core.mpc import MpcConfig
+        from dfav_fc.core.setpoints import HoldReference
+        from dfav_fc.loop import ControlLoop
+
+        cfg = self.config
+        params, limits = cfg.commander.params, self.limits
+        ctrl = Controller(ControllerConfig(kind=cfg.controller,
+                                           mpc=MpcConfig(horizon=cfg.horizon)),
+                          params, limits, LibraryDiscrepancy(default_library(params)))
+        self.loop = ControlLoop(ctrl, HoldReference((0.0, 0.0, 0.0), 0.0, params), params,
+                                limits, cfg.period_us * 1e-6)
+        self.gate = ModelGate(ctrl, ctrl.problem.discrepancy.library.names)
+        self.handoff = ModelHandoff(self.gate, HandoffConfig(budget_s=cfg.handoff_budget_s,
+                                                             lockstep=cfg.lockstep))
+
+    def attach_learner(self, learner, initial=None) -> None:
+        """The built-in learner: samples from this stack, models through the hand-off.
+
+        ``initial`` (a ``ModelRecord``: identified baseline, registry resume) flies from
+        the first step when models are applied."""
+        self.learner = learner
+        self.handoff.attach_learner(learner)
+        if initial is not None and self.config.apply_models:
+            self.handoff.offer_record(initial)
+
+    @property
+    def wants_learner(self) -> bool:
+        return self.config.controller == "proposed"
+
+    def close(self) -> None:
+        if self.learner is not None:
+            self.learner.stop()
+
+    # ------------------------------------------------------------------ sensors
+    def on_vehicle_message(self, msg) -> bool:
+        """A decoded vehicle-link message (pymavlink fields); True if its data was taken.
+
+        The daemon passes what arrives on its UDP link, the harness what the virtual
+        vehicle sends: the same messages, the same code."""
+        name = msg.get_type()
+        if name == "HIGHRES_IMU":
+            return self.on_imu(int(msg.time_usec), (msg.xacc, msg.yacc, msg.zacc),
+                               (msg.xgyro, msg.ygyro, msg.zgyro), (msg.xmag, msg.ymag, msg.zmag))
+        if name == "LOCAL_POSITION_NED":
+            return self.on_local_position(int(msg.time_boot_ms) * 1000, (msg.x, msg.y, msg.z),
+                                          (msg.vx, msg.vy, msg.vz))
+        if name == "ATTITUDE_QUATERNION":
+            return self.on_attitude(int(msg.time_boot_ms) * 1000,
+                                    (msg.q1, msg.q2, msg.q3, msg.q4),
+                                    (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+        return False
+
+    def on_imu(self, t_us: int, acc_frd_m_s2, gyro_frd_rad_s, mag_frd_gauss) -> bool:
+        ok = self.estimator.on_highres_imu(t_us, acc_frd_m_s2, gyro_frd_rad_s, mag_frd_gauss)
+        if ok and self._last_cmd is not None and (self.learner is not None
+                                                  or self.sample_sinks):
+            self._learner_sample(t_us, acc_frd_m_s2, gyro_frd_rad_s)
+        return ok
+
+    def on_local_position(self, t_us: int, pos_ned_m, vel_ned_m_s) -> bool:
+        return self.estimator.on_local_position_ned(t_us, pos_ned_m, vel_ned_m_s)
+
+    def on_attitude(self, t_us: int, q_wxyz, rates_frd_rad_s) -> bool:
+        return self.estimator.on_attitude_quaternion(t_us, q_wxyz, rates_frd_rad_s)
+
+    def _learner_sample(self, t_us: int, acc, gyro) -> None:
+        """The discrepancy data of Eq. 12 at the IMU rate, with the commanded input."""
+        est = self.estimator.estimate(t_us)
+        if not est.valid or self.loop is None:
+            return
+        m = Measurement(t_us, est.x, np.asarray(self.loop.u_applied, dtype=float),
+                        np.asarray(acc, dtype=float), np.asarray(gyro, dtype=float))
+        if self.learner is not None:
+            self.handoff.on_sample(m)
+        for sink in self.sample_sinks:
+            sink(m)
+
+    # ------------------------------------------------------------------ control
+    def holding(self) -> bool:
+        """Lockstep ground hold (module docstring): on the ground, not taking off."""
+        c = self.commander
+        return (self.config.lockstep and self.config.ground_hold
+                and c.landed_state == "on_ground"
+                and c.guidance(self._t_last).action in (OFF, GROUND_IDLE))
+
+    def step(self, now_s: float, query_us: int) -> StackCommand:
+        """One control period at ``now_s`` with the state estimated for ``query_us``."""
+        t0 = time.perf_counter()
+        self._t_last = now_s
+        est = self.estimator.estimate(query_us)
+        self._est = est
+        if est.valid:
+            self.x_valid = est.x.copy()
+        c = self.commander
+        c.update_state(now_s, VehicleState.from_x(est.x, est.valid))
+        c.tick(now_s)
+        g = c.guidance(now_s)
+        omega, delta, armed, out = self._command_for(g, now_s, est)
+        dt_ms = (time.perf_counter() - t0) * 1e3
+        if out is not None:
+            self.flight_log.append(
+                t_us=int(round(now_s * 1e6)), x_est=est.x.copy(), x_ref=out.x_ref.copy(),
+                u=out.u_achieved.copy(), mode=out.action.mode,
+                commander_mode=c.mode.value, model_version=self.loop.controller.model_version,
+                compute_ms=dt_ms)
+        # Fixed-size ring of the newest step times: constant memory however long it runs.
+        self._compute_ms[self._n_compute % COMPUTE_RING] = dt_ms
+        self._n_compute += 1
+        self.load += 0.05 * (dt_ms * 1e-3 / (self.config.period_us * 1e-6) - self.load)
+        self.counters["control_steps"] += 1
+        return StackCommand(omega, delta, armed, self.holding(), out, est)
+
+    def _command_for(self, g: Guidance, now: float, est: StateEstimate
+                     ) -> tuple[float, np.ndarray, bool, LoopOutput | None]:
+        self.actions[g.action] += 1
+        zero = np.zeros(4)
+        if g.action == OFF:
+            self._last_cmd = None
+            return 0.0, zero, False, None
+        if g.action == FAILSAFE_TRIM:
+            return float(self.trim.omega_r_rad_s), zero, True, None
+        if g.action == GROUND_IDLE:
+            self._last_cmd = None
+            return (self.config.idle_fan_fraction * float(self.trim.omega_r_rad_s), zero,
+                    True, None)
+        if g.action == CONTROL and self.loop is not None:
+            try:
+                if g.reference_version != self._ref_version:
+                    self.loop.set_reference(g.reference)
+                    self._ref_version = g.reference_version
+                else:
+                    self.loop.reference = g.reference
+                if self.config.apply_models:   # shadow mode: learned, never flown
+                    self.handoff.before_step(now)
+                out = self.loop.step(now, est.x)
+                err = float(np.linalg.norm(np.asarray(est.x)[0:3] - out.x_ref[0:3]))
+                self.gate.monitor(now, err)
+                for obs in self.observers:
+                    obs(now, est.x, out)
+                self.modes[out.action.mode] += 1
+                if out.action.reason:
+                    self.fallback_reasons[out.action.reason] += 1
+                cmd = (float(out.omega_r_rad_s), np.asarray(out.delta_rad, dtype=float))
+                if math.isfinite(cmd[0]) and np.all(np.isfinite(cmd[1])):
+                    self._last_cmd = cmd
+                    return cmd[0], cmd[1], True, out
+                self.counters["control_non_finite"] += 1
+            except Exception as exc:   # the controller must never stop the stack
+                self.counters["control_errors"] += 1
+                log.error("control step failed, holding the last command: %s: %s",
+                          type(exc).__name__, exc)
+        # HOLD_LAST (state briefly missing) or a failed step: repeat the last good command.
+        if self._last_cmd is not None:
+            return self._last_cmd[0], self._last_cmd[1], True, None
+        return float(self.trim.omega_r_rad_s), zero, True, None
+
+    def actuator_controls(self, cmd: StackCommand) -> tuple[list[float], bool]:
+        """HIL_ACTUATOR_CONTROLS channels for ``cmd``, checked in the send path.
+
+        16 finite channels, fan in [0, 1], the rest in [-1, 1], zero when disarmed; a
+        violation (a bug) is counted and replaced by the last good command (or off)."""
+        from dfav_fc.core.actuator_codec import N_CONTROLS, check_controls, encode_controls
+
+        armed = cmd.armed
+        try:
+            controls = (encode_controls(cmd.omega_r_rad_s, cmd.delta_rad, self.limits)
+                        if armed else [0.0] * N_CONTROLS)
+            check_controls(controls)
+        except ValueError as exc:
+            self.counters["actuator_bounds_violations"] += 1
+            log.error("actuator command refused in the send path (%s); sending the last "
+                      "good one", exc)
+            last = self._last_cmd
+            if last is not None and armed:
+                controls = encode_controls(last[0], last[1], self.limits)
+            else:
+                controls, armed = [0.0] * N_CONTROLS, False
+        return controls, armed
+
+    def reset(self) -> None:
+        """The vehicle restarted: state and modes start over (the controller stays)."""
+        self.estimator.reset()
+        self.commander.reset()
+        self._ref_version = -1
+
+    # ------------------------------------------------------------------ reporting
+    @property
+    def last_command(self) -> tuple[float, np.ndarray] | None:
+        """The last good (fan rad/s, vanes rad) the controller produced, for fallbacks."""
+        return self._last_cmd
+
+    @property
+    def estimate(self) -> StateEstimate | None:
+        return self._est
+
+    def compute_ms(self) -> np.ndarray:
+        n = min(self._n_compute, COMPUTE_RING)
+        return self._compute_ms[:n] if n else np.zeros(1)
+
+    def stats(self) -> dict:
+        ms = self.compute_ms()
+        return {
+            "step_compute_ms_median": round(float(np.median(ms)), 3),
+            "step_compute_ms_p99": round(float(np.percentile(ms, 99)), 3),
+            "armed": self.commander.armed, "mode": self.commander.mode.value,
+            "guidance_actions": dict(self.actions), "controller_modes": dict(self.modes),
+            "fallback_reasons": dict(self.fallback_reasons),
+            "commander": dict(self.commander.counters),
+            "estimator": self.estimator.stats(),
+            "model_gate": None if self.gate is None else dict(self.gate.counters),
+            "handoff": None if self.handoff is None else self.handoff.status(),
+            "model_version": None if self.loop is None else self.loop.controller.model_version,
+        }
