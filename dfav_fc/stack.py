@@ -49,6 +49,7 @@ class StackConfig:
     period_us: int = 50_000
     controller: str = "proposed"
     horizon: int = 20
+    solver: str = "sqp"                 # "sqp" (SQP-RTI + HPIPM) | "ipopt" (the reference)
     lockstep: bool = True
     ground_hold: bool = True            # lockstep: vehicle time holds on the ground
     idle_fan_fraction: float = 0.4      # ground idle: this fraction of the hover fan speed
@@ -148,7 +149,8 @@ class FlightStack:
         cfg = self.config
         params, limits = cfg.commander.params, self.limits
         ctrl = Controller(ControllerConfig(kind=cfg.controller,
-                                           mpc=MpcConfig(horizon=cfg.horizon)),
+                                           mpc=MpcConfig(horizon=cfg.horizon,
+                                                         solver=cfg.solver)),
                           params, limits, LibraryDiscrepancy(default_library(params)))
         self.loop = ControlLoop(ctrl, HoldReference((0.0, 0.0, 0.0), 0.0, params), params,
                                 limits, cfg.period_us * 1e-6)
@@ -226,16 +228,21 @@ class FlightStack:
                 and c.landed_state == "on_ground"
                 and c.guidance(self._t_last).action in (OFF, GROUND_IDLE))
 
-    def step(self, now_s: float, query_us: int) -> StackCommand:
-        """One control period at ``now_s`` with the state estimated for ``query_us``."""
-        t0 = time.perf_counter()
+    def observe(self, now_s: float, query_us: int) -> StateEstimate:
+        """The state estimate for ``query_us``, handed to the commander (no control)."""
         self._t_last = now_s
         est = self.estimator.estimate(query_us)
         self._est = est
         if est.valid:
             self.x_valid = est.x.copy()
+        self.commander.update_state(now_s, VehicleState.from_x(est.x, est.valid))
+        return est
+
+    def step(self, now_s: float, query_us: int) -> StackCommand:
+        """One control period at ``now_s`` with the state estimated for ``query_us``."""
+        t0 = time.perf_counter()
+        est = self.observe(now_s, query_us)
         c = self.commander
-        c.update_state(now_s, VehicleState.from_x(est.x, est.valid))
         c.tick(now_s)
         g = c.guidance(now_s)
         omega, delta, armed, out = self._command_for(g, now_s, est)

@@ -193,39 +193,83 @@ def identified_baseline(seed: int, uncertainty: float, duration_s: float
                                  config=IdentificationConfig(duration_s=duration_s))
 
 
+def study_stack(spec: RunSpec, params):
+    """The flight stack of one run, as the daemon builds it, with a study envelope: the
+    printed forms break the product's speed and altitude limits, and the study flies them
+    (the paper does) instead of having the commander refuse them."""
+    from dfav_fc.core.modes import CommanderConfig
+    from dfav_fc.core.safety import Envelope
+    from dfav_fc.stack import FlightStack, StackConfig
+
+    env = Envelope(max_horizontal_m=1e5, max_altitude_m=1e4, min_altitude_m=-1e4,
+                   max_speed_m_s=100.0)
+    cc = CommanderConfig(envelope=env, params=params)
+    stack = FlightStack(StackConfig(controller=spec.controller, horizon=spec.horizon,
+                                    solver=spec.solver, lockstep=True, ground_hold=False,
+                                    commander=cc, apply_models=True))
+    stack.build_controller()
+    return stack
+
+
 def run_one(spec: RunSpec) -> dict[str, Any]:
-    """Fly one run; never raises for a lost vehicle (the result says so)."""
+    """Fly one run through the shipped flight stack (virtual vehicle's sensors, estimator,
+    commander, learner thread behind the hand-off); never raises for a lost vehicle."""
     from dfav_fc.core.params import VehicleParams
-    from sim_bridge.lockstep import attach_learner, make_loop, run_lockstep
+    from dfav_fc.core.reference import make_trajectory
+    from dfav_fc.learner import STACK_LEARNER, LearnerThread
+    from sim_bridge import harness
     from sim_bridge.plant import PlantInputError
     from sim_bridge.scenario import plant_config
+    from sim_bridge.sensors import SensorConfig
     from sim_bridge.wind import Wind
 
     wall0 = time.perf_counter()
     params = VehicleParams()
     ref = make_reference(spec.trajectory, spec.form, spec.duration_s, params)
-    cfg = _controller_config(spec.controller, spec.horizon, spec.solver)
-    loop = make_loop(spec.controller, ref, params, config=cfg)
+    stack = study_stack(spec, params)
+    loop = stack.loop
     pcfg = plant_config(spec.case, seed=spec.seed, uncertainty=spec.uncertainty,
                         fault_time_s=spec.fault_time_s)
+    x0 = initial_state(spec.trajectory, spec.form, ref)
+    if x0 is None:
+        x0 = np.asarray(ref.window(0.0, 1, loop.period_s).x_ref[0], dtype=float).copy()
+    vehicle = harness.study_vehicle(pcfg, x0, SensorConfig(seed=spec.seed))
     rec: dict[str, list] = {k: [] for k in ("t", "x", "x_ref", "x_target", "mode",
                                             "compute_ms", "solve_ms", "iterations",
                                             "model_version")}
-    learner_s = [0.0]
-    il, preflight = None, None
-    if spec.controller == "proposed":
+    learner, preflight = None, None
+    if stack.wants_learner:
         initial = None
         if spec.preflight_s > 0:
             initial, preflight = identified_baseline(spec.seed, spec.uncertainty,
                                                      spec.preflight_s)
-        il = attach_learner(loop, initial=initial)
+        library = loop.controller.problem.discrepancy.library
+        learner = LearnerThread(params, STACK_LEARNER, library=library)
+        if initial is not None:
+            # Identified on ideal states: recalibrate the detector on the stack's sensors,
+            # as the daemon does for a registry model.
+            learner.adopt(initial, calibrate=True)
+        stack.attach_learner(learner, initial=initial)
+        learner.start()
+    base = VARIANTS[spec.trajectory][0] if spec.trajectory in VARIANTS else spec.trajectory
+    overrides = VARIANTS[spec.trajectory][1] if spec.trajectory in VARIANTS else {}
+    traj = make_trajectory(base, spec.form, duration_s=spec.duration_s, **overrides)
 
-    def record(m, out) -> None:
-        if il is not None:
-            il.step_hook(m, out)
+    def start(st, t_s: float) -> None:
+        for what, d in (("arm", st.commander.arm(t_s)),
+                        ("trajectory", st.commander.fly_trajectory(t_s, traj,
+                                                                   spec.duration_s))):
+            if not d.accepted:
+                raise RuntimeError(f"{what} refused: {d.reason}")
+
+    def record(t_s: float, cmd, x_true: np.ndarray) -> None:
+        out = cmd.out
+        if out is None:
+            raise VehicleLost(f"the stack did not control at t={t_s:.2f} s "
+                              f"({stack.commander.mode.value})")
         a = out.action
         rec["t"].append(out.t_s)
-        rec["x"].append(np.asarray(m.x, float).copy())
+        rec["x"].append(x_true)
         rec["x_ref"].append(np.asarray(out.x_ref, float).copy())
         rec["x_target"].append(np.asarray(a.x_target, float).copy())
         rec["mode"].append(str(a.mode))
@@ -233,30 +277,24 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         rec["solve_ms"].append(a.solve_time_s * 1e3)
         rec["iterations"].append(int(a.iterations))
         rec["model_version"].append(int(loop.controller.model_version))
-        err = float(np.linalg.norm(m.x[0:3] - out.x_ref[0:3]))
+        err = float(np.linalg.norm(x_true[0:3] - out.x_ref[0:3]))
         if not math.isfinite(err) or err > spec.diverge_m:
             raise VehicleLost(f"position error {err:.1f} m > {spec.diverge_m:g} m "
                               f"at t={out.t_s:.2f} s")
 
-    kwargs: dict[str, Any] = {}
-    if il is not None:
-        def on_measurement(m) -> None:
-            t0 = time.perf_counter()
-            il.on_measurement(m)
-            learner_s[0] += time.perf_counter() - t0
-
-        kwargs = {"measurement_rate_hz": 100, "on_measurement": on_measurement,
-                  "before_step": il.before_step}
     status, reason, tb, log = "ok", "", "", None
     try:
-        log = run_lockstep(loop, pcfg, spec.duration_s, step_hook=record,
-                           x0=initial_state(spec.trajectory, spec.form, ref), **kwargs)
+        log = harness.fly(stack, vehicle, spec.duration_s, on_step=record,
+                          before_first_step=start)
     except VehicleLost as exc:
         status, reason = "diverged", str(exc)
     except (FloatingPointError, PlantInputError, ValueError, ArithmeticError) as exc:
         status, reason = "diverged", f"{type(exc).__name__}: {exc}"
     except Exception as exc:  # noqa: BLE001 - a harness error must not end the campaign
         status, reason, tb = "error", f"{type(exc).__name__}: {exc}", traceback.format_exc()
+    finally:
+        if learner is not None:
+            learner.stop()
 
     n = len(rec["t"])
     t = np.asarray(rec["t"], float)
@@ -300,18 +338,19 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         "learner": None,
         "trace": None,
     }
-    if il is not None:
-        st = il.learner.status()
+    if learner is not None:
+        st = learner.status()
+        gate = stack.gate
         applied = mv > mv[0] if mv.size else mv > 0      # an update over the start model
         result["learner"] = {
-            "applied": int(il.sink.counters["applied"]),
-            "rollbacks": int(il.sink.counters["rollbacks"]),
-            "sink_counters": dict(il.sink.counters),
-            "events": [list(e) for e in il.sink.events][:50],
+            "applied": int(gate.counters["applied"]),
+            "rollbacks": int(gate.counters["rollbacks"]),
+            "sink_counters": dict(gate.counters),
+            "handoff": stack.handoff.status(),
+            "events": [list(e) for e in gate.events][:50],
             "first_model_t_s": float(t[np.argmax(applied)]) if applied.any() else None,
             "counters": st.get("counters", {}),
             "last_gate_reason": st.get("last_gate_reason"),
-            "learner_ms_total": learner_s[0] * 1e3,
             "preflight": None if preflight is None else {
                 k: preflight[k] for k in ("duration_s", "gate", "max_speed_m_s",
                                           "active_terms")},
