@@ -260,6 +260,13 @@ class FlightStack:
         self.counters["control_steps"] += 1
         return StackCommand(omega, delta, armed, self.holding(), out, est)
 
+    def take_models(self, now_s: float) -> int | None:
+        """Models due at ``now_s`` through the hand-off and the gate (top of a period);
+        in shadow mode nothing is flown (learned, checked, published only)."""
+        if not self.config.apply_models or self.handoff is None:
+            return None
+        return self.handoff.before_step(now_s)
+
     def _command_for(self, g: Guidance, now: float, est: StateEstimate
                      ) -> tuple[float, np.ndarray, bool, LoopOutput | None]:
         self.actions[g.action] += 1
@@ -280,8 +287,7 @@ class FlightStack:
                     self._ref_version = g.reference_version
                 else:
                     self.loop.reference = g.reference
-                if self.config.apply_models:   # shadow mode: learned, never flown
-                    self.handoff.before_step(now)
+                self.take_models(now)
                 out = self.loop.step(now, est.x)
                 err = float(np.linalg.norm(np.asarray(est.x)[0:3] - out.x_ref[0:3]))
                 self.gate.monitor(now, err)

@@ -20,14 +20,11 @@ import numpy as np
 import pytest
 from helpers import free_port, wait_until
 
-from dfav_fc import schema
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig, parse_adopt_from
 from dfav_fc.bus_link import BusLink
 from dfav_fc.core.library import OUTPUT_NAMES
-from dfav_fc.core.params import VehicleParams
-from dfav_fc.core.setpoints import HoldReference
 from dfav_fc.schema import ModelUpdate
-from sim_bridge.lockstep import make_loop
+from dfav_fc.stack import FlightStack, StackConfig
 
 A, B = "dfav1", "dfav2"
 
@@ -35,11 +32,15 @@ A, B = "dfav1", "dfav2"
 # --------------------------------------------------------------------------- adoption
 
 
-@pytest.fixture(scope="module")
-def loops():
-    """Two controllers (vehicle A's and vehicle B's), built once for the module."""
-    return [make_loop("proposed", HoldReference((0.0, 0.0, -50.0)), VehicleParams())
-            for _ in range(2)]
+@pytest.fixture()
+def stacks():
+    """Two flight stacks (vehicle A's and vehicle B's) with learned models applied."""
+    out = []
+    for _ in range(2):
+        st = FlightStack(StackConfig(controller="proposed", apply_models=True))
+        st.build_controller()
+        out.append(st)
+    return out
 
 
 @pytest.fixture()
@@ -64,11 +65,10 @@ def model_for(vid: str, controller, version: int) -> ModelUpdate:
                               {"score": 0.5})
 
 
-def link_for(bus, controller, adopt_from=None) -> BusLink:
-    # learner='off': the receiver + watchdog sink + telemetry, exactly as the daemon wires
-    # them with --learned-models apply
-    return BusLink(bus, bus.vehicle_id, controller, VehicleParams(), learner="off",
-                   adopt_from=adopt_from, apply_models=True)
+def link_for(bus, stack, adopt_from=None) -> BusLink:
+    # learner='off': the receiver into the stack's hand-off and gate, and telemetry, exactly
+    # as the daemon wires them with --learned-models apply
+    return BusLink(bus, bus.vehicle_id, stack, learner_mode="off", adopt_from=adopt_from)
 
 
 def test_parse_adopt_from():
@@ -93,30 +93,30 @@ def test_daemon_flag_parses_adopt_from():
         p.parse_args(["--adopt-from", "no/slash"])
 
 
-def test_configured_vehicle_adopts_a_foreign_model_through_the_gate(fleet_bus, loops):
+def test_configured_vehicle_adopts_a_foreign_model_through_the_gate(fleet_bus, stacks):
     bus_a, bus_b = fleet_bus
-    ctrl_b = loops[1].controller
-    link = link_for(bus_b, ctrl_b, adopt_from=A)        # dfav-fc run --adopt-from dfav1
+    ctrl_b = stacks[1].loop.controller
+    link = link_for(bus_b, stacks[1], adopt_from=A)        # dfav-fc run --adopt-from dfav1
     try:
         assert link.rx.adopt_from == (A,)
         assert bus_a.wait_for_role("controller", B)
         v = ctrl_b.model_version + 1
-        msg = model_for(A, loops[0].controller, v)
+        msg = model_for(A, stacks[0].loop.controller, v)
         assert bus_a.publish("model", msg)                # on dfav/dfav1/model
         assert wait_until(lambda: link.rx.counters()["accepted"] == 1)
         assert ctrl_b.model_version == v - 1              # applied only between steps
-        link.before_step(1.0)
+        stacks[1].take_models(1.0)
         assert ctrl_b.model_version == v                  # B now flies A's model
-        assert link.sink.counters["applied"] == 1
+        assert stacks[1].gate.counters["applied"] == 1
         c = link.rx.counters()
         assert c["adopted"] == 1 and c["foreign_vehicle"] == 0
 
         # Same gate as an own update: a replay is stale, a tampered one fails its checksum,
         # a non-finite / out-of-bound one is refused.
         assert bus_a.publish("model", msg)
-        bad = dataclasses.replace(model_for(A, loops[0].controller, v + 1), checksum="0" * 64)
+        bad = dataclasses.replace(model_for(A, stacks[0].loop.controller, v + 1), checksum="0" * 64)
         assert bus_a.publish("model", bad)
-        huge = model_for(A, loops[0].controller, v + 2)
+        huge = model_for(A, stacks[0].loop.controller, v + 2)
         coef = huge.coef
         coef[0, 0] = 1e9
         huge = ModelUpdate.create(huge.t_us, A, huge.version, None, huge.feature_names,
@@ -126,11 +126,11 @@ def test_configured_vehicle_adopts_a_foreign_model_through_the_gate(fleet_bus, l
         c = link.rx.counters()
         assert c["stale"] == 1 and c["bad_checksum"] == 1 and c["out_of_bounds"] == 1
         assert c["accepted"] == 1
-        link.before_step(1.05)
+        stacks[1].take_models(1.05)
         assert ctrl_b.model_version == v
 
         # Vehicles not listed stay foreign, even with a valid update.
-        assert link.rx.offer(model_for("dfav3", loops[0].controller, v + 3)) == \
+        assert link.rx.offer(model_for("dfav3", stacks[0].loop.controller, v + 3)) == \
             "foreign_vehicle"
         assert link.status()["receiver"]["foreign_vehicle"] == 1
         assert link.status()["adopt_from"] == [A]
@@ -138,26 +138,26 @@ def test_configured_vehicle_adopts_a_foreign_model_through_the_gate(fleet_bus, l
         link.close()
 
 
-def test_wildcard_adopts_any_vehicle_and_own_updates_count_once(fleet_bus, loops):
+def test_wildcard_adopts_any_vehicle_and_own_updates_count_once(fleet_bus, stacks):
     bus_a, bus_b = fleet_bus
-    ctrl_b = loops[1].controller
-    link = link_for(bus_b, ctrl_b, adopt_from="*")
+    ctrl_b = stacks[1].loop.controller
+    link = link_for(bus_b, stacks[1], adopt_from="*")
     try:
         assert bus_a.wait_for_role("controller", B)
         v = ctrl_b.model_version + 1
-        assert bus_a.publish("model", model_for("dfav7", loops[0].controller, v))
+        assert bus_a.publish("model", model_for("dfav7", stacks[0].loop.controller, v))
         assert wait_until(lambda: link.rx.counters()["accepted"] == 1)
-        link.before_step(2.0)
+        stacks[1].take_models(2.0)
         assert ctrl_b.model_version == v
-        # B's own update arrives on dfav/dfav2/model, which '*' also matches: counted once.
-        assert bus_a.publish("model", model_for(B, loops[0].controller, v + 1))
-        assert wait_until(lambda: link.rx.counters()["accepted"] == 2)
-        time.sleep(0.3)
+        # B's own key, which '*' also matches, is not B's learner's path (its built-in
+        # learner hands over in-process): a model there is not taken.
+        assert bus_a.publish("model", model_for(B, stacks[0].loop.controller, v + 1))
+        time.sleep(0.5)
         c = link.rx.counters()
-        assert c["received"] == 2 and c["adopted"] == 1 and c["stale"] == 0
-        link.before_step(2.05)
-        assert ctrl_b.model_version == v + 1
-        # A malformed payload on B's own key is seen by both subscriptions, counted once.
+        assert c["received"] == 1 and c["adopted"] == 1 and c["stale"] == 0
+        stacks[1].take_models(2.05)
+        assert ctrl_b.model_version == v
+        # A malformed payload on B's own key is counted once.
         bus_a.put_raw("model", b"not json", vehicle_id=B)
         assert wait_until(lambda: link.rx.counters()["decode_errors"] >= 1)
         time.sleep(0.3)
@@ -166,30 +166,24 @@ def test_wildcard_adopts_any_vehicle_and_own_updates_count_once(fleet_bus, loops
         link.close()
 
 
-def test_without_the_option_foreign_updates_are_refused_and_counted(fleet_bus, loops):
+def test_without_the_option_no_model_is_taken_from_the_bus(fleet_bus, stacks):
+    """Default (built-in or no learner, no --adopt-from): the daemon takes no model from
+    the bus at all, neither another vehicle's nor one pushed onto its own key."""
     bus_a, bus_b = fleet_bus
-    ctrl_b = loops[1].controller
-    link = link_for(bus_b, ctrl_b)                      # default: adopt from no one
+    ctrl_b = stacks[1].loop.controller
+    link = link_for(bus_b, stacks[1])                   # default: adopt from no one
     try:
-        assert link.rx.adopt_from == ()
+        assert link.rx is None
         assert bus_a.wait_for_role("controller", B)
         before = ctrl_b.model_version
-        v = before + 1
-        msg = model_for(A, loops[0].controller, v)
-        # A's update on A's key: B does not even listen there.
+        msg = model_for(A, stacks[0].loop.controller, before + 1)
         assert bus_a.publish("model", msg)
-        # A's update pushed onto B's key: refused (payload names another vehicle).
-        bus_a.put_raw("model", schema.encode(msg), vehicle_id=B)
-        assert wait_until(lambda: link.rx.counters()["foreign_vehicle"] == 1)
-        # Handed over in process (e.g. a learner for another vehicle): refused too.
-        assert link.rx.offer(msg) == "foreign_vehicle"
-        time.sleep(0.3)
-        c = link.rx.counters()
-        assert c["foreign_vehicle"] == 2 and c["received"] == 2
-        assert c["accepted"] == c["adopted"] == 0
-        link.before_step(3.0)
+        own = model_for(B, stacks[0].loop.controller, before + 2)
+        assert bus_a.publish("model", own)               # forged onto B's own key
+        time.sleep(0.5)
+        stacks[1].take_models(3.0)
         assert ctrl_b.model_version == before            # never applied
-        assert link.sink.counters["offered"] == 0
+        assert stacks[1].gate.counters["offered"] == 0
     finally:
         link.close()
 
@@ -228,7 +222,7 @@ def test_three_vehicles_fly_concurrently_on_separate_topics(tmp_path):
     assert [vehicles[v]["trajectory"] for v in vehicles] == \
         ["helix", "takeoff_bank_turn", "helix"]
     for vid, v in vehicles.items():
-        assert v["samples"] > 200, vid
+        assert v["samples"] >= 160, vid             # the whole 8 s trajectory at 20 Hz
         assert max(v["mae_m"].values()) < 0.25, (vid, v["mae_m"])   # its own trajectory
         assert v["foreign_messages"] == 0, vid        # its topics carried only its own id
         assert v["compute_median_ms"] is not None, vid

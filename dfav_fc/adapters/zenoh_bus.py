@@ -582,7 +582,8 @@ class ModelUpdateReceiver:
             self.offer(msg)
 
     def _on_adopted_error(self, k: str, exc: SchemaError) -> None:
-        if k != key(self.vehicle_id, "model"):     # own key: counted by the own subscription
+        # Own key: counted by the own subscription, when there is one.
+        if k != key(self.vehicle_id, "model") or self._sub is None:
             self._on_error(k, exc)
 
     def _count(self, name: str, reason: str | None = None) -> None:
