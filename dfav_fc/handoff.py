@@ -38,7 +38,7 @@ class HandoffConfig:
     budget_s: float = 0.1          # vehicle time from a model's newest sample to its use
     lockstep: bool = True          # wait for the learner (lockstep) or apply when ready
     max_wait_s: float = 60.0       # wall-time bound of one lockstep wait (a hung learner)
-    offer_block_s: float = 5.0     # lockstep: wall time a full learner queue may block
+    offer_block_s: float = 1.0     # lockstep: wall time a full learner queue may block
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.budget_s) and 0.0 <= self.budget_s <= 5.0):

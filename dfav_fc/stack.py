@@ -134,6 +134,7 @@ class FlightStack:
         self._n_compute = 0
         self.load = 0.0
         self._t_last = 0.0
+        self._last_sample_us = -1
 
     # ------------------------------------------------------------------ set-up
     def build_controller(self) -> None:
@@ -210,9 +211,18 @@ class FlightStack:
 
     def _learner_sample(self, t_us: int, acc, gyro) -> None:
         """The discrepancy data of Eq. 12 at the IMU rate, with the commanded input."""
+        # Only samples in step with vehicle time reach the learner: in order, and (lockstep)
+        # not beyond the current control period. A hostile or broken stamp must not flood
+        # the learner, whose hand-off the lockstep step waits for.
+        period = self.config.period_us
+        if t_us <= self._last_sample_us or (
+                self.config.lockstep and t_us > int(round(self._t_last * 1e6)) + period):
+            self.counters["learner_samples_out_of_step"] += 1
+            return
         est = self.estimator.estimate(t_us)
         if not est.valid or self.loop is None:
             return
+        self._last_sample_us = t_us
         m = Measurement(t_us, est.x, np.asarray(self.loop.u_applied, dtype=float),
                         np.asarray(acc, dtype=float), np.asarray(gyro, dtype=float))
         if self.learner is not None:
@@ -224,7 +234,9 @@ class FlightStack:
     def holding(self) -> bool:
         """Lockstep ground hold (module docstring): on the ground, not taking off."""
         c = self.commander
-        return (self.config.lockstep and self.config.ground_hold
+        # ``landed`` needs a valid state near the ground: a vehicle disarmed in the air (a
+        # restart, a failsafe) is never held; its time passes.
+        return (self.config.lockstep and self.config.ground_hold and c.landed
                 and c.landed_state == "on_ground"
                 and c.guidance(self._t_last).action in (OFF, GROUND_IDLE))
 
@@ -338,6 +350,7 @@ class FlightStack:
         self.estimator.reset()
         self.commander.reset()
         self._ref_version = -1
+        self._last_sample_us = -1
 
     # ------------------------------------------------------------------ reporting
     @property

@@ -403,8 +403,11 @@ def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
             assert stack.daemon.poll() is None, stack.logs()
         fuzz_wall_s = time.monotonic() - t0
         # the loop keeps going after the flood
+        # (a condition, not a rate: in lockstep the step may wait for the learner's fit)
         n_mid = len(stack.tap.answer_ns)
-        gcs.wait_for(lambda m: False, 2.0)
+        deadline = time.monotonic() + 60.0
+        while len(stack.tap.answer_ns) <= n_mid + 10 and time.monotonic() < deadline:
+            gcs.wait_for(lambda m: False, 0.5)
         n_after = len(stack.tap.answer_ns)
         assert stack.daemon.poll() is None, stack.logs()
         hb = heartbeat_mode(gcs)
