@@ -1346,9 +1346,12 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
               "* The proposed controller learns online from physics alone (`--preflight 0`): "
               "it flies as nominal MPC until its first baseline (400 samples at 100 Hz, "
               "~4 s)."),
-             "* In-process lockstep harness (`sim_bridge/lockstep.py`): true plant RK4 at "
-             "500 Hz, control loop at 20 Hz; the proposed controller's learner runs inline "
-             "(synchronous) at 100 Hz with its watchdog.",
+             "* The shipped flight stack (`dfav_fc/stack.py`) in the in-process lockstep "
+             "harness (`sim_bridge/harness.py`): the virtual vehicle's own MAVLink sensor "
+             "messages (noise, rates, timestamps of `dfav-sim run`; true plant RK4 at 500 Hz) "
+             "into the estimator and commander, control at 20 Hz; the proposed controller's "
+             "learner runs in its background thread behind the deterministic hand-off "
+             "(`dfav_fc/handoff.py`), with the gate's watchdog. The MAE is of the true state.",
              "* MAE (Eq. 67) over the whole flight, per axis: xi_x north, xi_y east, xi_z "
              "down (m); theta pitch and alpha = atan2(w_b, u_b) of the ground velocity in "
              "body axes (deg), both against the attitude the controller is asked to hold "
@@ -1360,8 +1363,8 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
              "mean ± std (sample std, 0 for one seed) is over the seeds that kept the "
              "vehicle and `lost k/n` counts the others (CSV: `n_seeds` = seeds in the "
              "statistics, `diverged` = seeds lost).",
-             "* Every run starts on the reference state with the hover trim on the actuators "
-             "(`run_lockstep`'s default), except the printed SLF, which starts 1 m below its "
+             "* Every run starts on the reference state with the true plant's hover trim on "
+             "the actuators, armed, the trajectory started at t = 0 by the commander, except the printed SLF, which starts 1 m below its "
              "40 m reference as in the paper (xi_z(0) = 39 m). In SLF that attitude is the "
              "flat theta = 0 while level flight needs ~14-18 deg nose-down, so the first "
              "~0.5 s of the theta/alpha errors "
