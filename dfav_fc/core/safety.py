@@ -76,6 +76,14 @@ def check_position(pos_ned_m: tuple[float, float, float], env: Envelope) -> str:
     return ""
 
 
+def fence_excess_m(pos_ned_m: tuple[float, float, float], env: Envelope) -> float:
+    """How far (m) the position is beyond the fence's sides or ceiling; negative = inside by
+    that much. The floor does not count: at or below it the vehicle is on the ground."""
+    n, e, d = (float(c) for c in pos_ned_m)
+    return max(abs(n) - env.max_horizontal_m, abs(e) - env.max_horizontal_m,
+               -d - env.max_altitude_m)
+
+
 def check_setpoint(sp: OffboardSetpoint, env: Envelope) -> str:
     """'' if the setpoint may be flown, else the reason."""
     if sp.pos_ned_m is None and sp.vel_ned_m_s is None:
