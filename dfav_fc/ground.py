@@ -5,8 +5,13 @@ the pure commander (:mod:`dfav_fc.core.modes`) and :mod:`dfav_fc.core.safety`; t
 only translates MAVLink into those calls and the results back (COMMAND_ACK, STATUSTEXT,
 PARAM_VALUE, ...), and publishes telemetry. ``docs/interfaces.md`` is the reference.
 
-* Identity: sysid configurable, compid 1 (MAV_COMP_ID_AUTOPILOT1), MAV_AUTOPILOT_GENERIC,
-  PX4 custom modes (``main_mode << 16 | sub_mode << 24``) so MAVSDK and QGC name the modes.
+* Identity: sysid configurable, compid 1 (MAV_COMP_ID_AUTOPILOT1), MAV_AUTOPILOT_PX4 with
+  PX4's custom modes (``main_mode << 16 | sub_mode << 24``): ground stations decode these mode
+  numbers only for a PX4 autopilot, so QGC, MAVProxy and MAVSDK name the modes (HOLD is PX4's
+  AUTO_LOITER, shown "Hold"/"LOITER"). What they then ask of a PX4 vehicle (AUTOPILOT_VERSION,
+  PROTOCOL_VERSION, the parameter list) is answered; see docs/interfaces.md.
+* Health: SYS_STATUS bits with hysteresis (:mod:`dfav_fc.core.health`), so ground stations do
+  not announce a flip on every sample.
 * Peers: whoever sends us a valid (and, with a key, validly signed) message is answered and
   gets telemetry until silent for ``peer_timeout_s``; ``ground_out`` addresses always get it.
 * Commands: COMMAND_LONG and COMMAND_INT always get a COMMAND_ACK; every refusal also gets a
@@ -27,7 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dfav_fc.adapters.mavlink_extra import MAVLINK_MSG_ID_PROTOCOL_VERSION, protocol_version
 from dfav_fc.adapters.mavlink_link import MavlinkLink, RateLimitedLog, mavlink2
+from dfav_fc.core.health import Debounced, FenceHealth, HealthConfig
 from dfav_fc.core.modes import (
     ACCEPTED,
     DENIED,
@@ -38,7 +45,7 @@ from dfav_fc.core.modes import (
     Mode,
 )
 from dfav_fc.core.reference import make_trajectory
-from dfav_fc.core.safety import OffboardSetpoint, check_position
+from dfav_fc.core.safety import OffboardSetpoint
 
 log = logging.getLogger("dfav_fc.ground")
 
@@ -141,7 +148,9 @@ STREAM_IDS = {mavlink2.MAVLINK_MSG_ID_HEARTBEAT: "HEARTBEAT",
               mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
               mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "GLOBAL_POSITION_INT",
               mavlink2.MAVLINK_MSG_ID_HOME_POSITION: "HOME_POSITION"}
-ONE_SHOT_IDS = {mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: "AUTOPILOT_VERSION"}
+ONE_SHOT_IDS = {mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: "AUTOPILOT_VERSION",
+                MAVLINK_MSG_ID_PROTOCOL_VERSION: "PROTOCOL_VERSION"}
+HEALTH_SAMPLE_S = 0.05   # how often (wall) the health bits are sampled
 
 
 # ------------------------------------------------------------------ geodesy (flat earth)
@@ -243,6 +252,8 @@ class GroundConfig:
     sysid: int = 1
     compid: int = mavlink2.MAV_COMP_ID_AUTOPILOT1
     mav_type: int = mavlink2.MAV_TYPE_GENERIC
+    autopilot: int = mavlink2.MAV_AUTOPILOT_PX4
+    health: HealthConfig = field(default_factory=HealthConfig)
     ground_out: tuple[tuple[str, int], ...] = ()
     home: Home = field(default_factory=Home)
     peer_timeout_s: float = 5.0
@@ -288,6 +299,12 @@ class GroundServer:
         self._last_text: dict[tuple[int, str], float] = {}
         self._statustext_id = 0
         self._last_cmd: dict[tuple[str, int], tuple[tuple, int, float]] = {}
+        hc = config.health
+        self._imu_health = Debounced(hc.sensor_hold_s, False)
+        self._position_health = Debounced(hc.sensor_hold_s, False)
+        self._link_health = Debounced(hc.sensor_hold_s, False)
+        self._fence_health = FenceHealth(commander.config.envelope, hc)
+        self._next_health_s = 0.0
 
     # ------------------------------------------------------------------ peers
     def recipients(self) -> list[tuple[str, int]]:
@@ -372,25 +389,42 @@ class GroundServer:
             status = mavlink2.MAV_STATE_ACTIVE
         else:
             status = mavlink2.MAV_STATE_STANDBY
-        return self.link.mav.heartbeat_encode(self.config.mav_type, mavlink2.MAV_AUTOPILOT_GENERIC,
+        return self.link.mav.heartbeat_encode(self.config.mav_type, self.config.autopilot,
                                               base, px4_custom_mode(main, sub), status)
+
+    def update_health(self, tel: Telemetry) -> None:
+        """Sample the raw health checks into the debounced bits (wall time for data flow,
+        control time for the fence: the vehicle moves in control time)."""
+        wall = self.wall_now_s()
+        self._link_health.update(wall, tel.vehicle_link_ok)
+        self._imu_health.update(wall, tel.imu_ok)
+        self._position_health.update(wall, tel.position_ok)
+        self._fence_health.envelope = self.commander.config.envelope
+        pos = None if tel.x is None else tuple(float(v) for v in tel.x[0:3])
+        self._fence_health.update(tel.time_boot_ms * 1e-3, pos)
+
+    def health_changes(self) -> dict[str, int]:
+        return {"vehicle_link": self._link_health.changes, "imu": self._imu_health.changes,
+                "position": self._position_health.changes,
+                "geofence": self._fence_health.changes}
 
     def _build(self, name: str, tel: Telemetry) -> mavlink2.MAVLink_message | None:
         mav, x = self.link.mav, tel.x
         if name == "HEARTBEAT":
             return self._heartbeat()
         if name == "SYS_STATUS":
+            self.update_health(tel)
             health = CONTROLLERS | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG \
                 | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-            if tel.imu_ok:
+            if self._imu_health.value:
                 health |= (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO
                            | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL)
-            if tel.position_ok:
+            if self._position_health.value:
                 health |= mavlink2.MAV_SYS_STATUS_SENSOR_VISION_POSITION
-            if not tel.vehicle_link_ok:
+            if not self._link_health.value:
                 health &= ~(SENSORS | CONTROLLERS)
             fence = mavlink2.MAV_SYS_STATUS_GEOFENCE
-            if x is None or not check_position(tuple(x[0:3]), self.commander.config.envelope):
+            if self._fence_health.healthy:
                 health |= fence
             enabled = SENSORS | fence | (CONTROLLERS if self.commander.armed else 0)
             return mav.sys_status_encode(SENSORS | CONTROLLERS | fence, enabled, health,
@@ -406,6 +440,9 @@ class GroundServer:
                                             int(round(h.alt_amsl_m * 1000)), 0.0, 0.0,
                                             float(h.ground_z_ned_m), [1.0, 0.0, 0.0, 0.0],
                                             0.0, 0.0, 0.0, int(tel.time_boot_ms) * 1000)
+        if name == "PROTOCOL_VERSION":
+            # MAVLink 2 (200), also understands 1 (100); QGC falls back to MAVLink 1 without it
+            return protocol_version()
         if name == "AUTOPILOT_VERSION":
             return mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0,
                                                 [0] * 8, [0] * 8, [0] * 8, 0, 0,
@@ -437,6 +474,10 @@ class GroundServer:
         self._expire_peers(now)
         self.publish_events()
         tel: Telemetry | None = None
+        if now >= self._next_health_s:
+            self._next_health_s = now + HEALTH_SAMPLE_S
+            tel = self.telemetry()
+            self.update_health(tel)
         for name, interval in self._intervals_s.items():
             if not math.isfinite(interval) or now < self._next_due[name]:
                 continue
@@ -551,6 +592,8 @@ class GroundServer:
             return self._request_message(float(mavlink2.MAVLINK_MSG_ID_HOME_POSITION), addr)
         if command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._request_message(float(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION), addr)
+        if command == mavlink2.MAV_CMD_REQUEST_PROTOCOL_VERSION:
+            return self._request_message(float(MAVLINK_MSG_ID_PROTOCOL_VERSION), addr)
         return Decision(UNSUPPORTED, f"command {command} is not supported"), None
 
     def _set_mode(self, base: float, main: float, sub: float) -> Decision:
@@ -720,16 +763,19 @@ class GroundServer:
         pos = (msg.x, msg.y, msg.z) if parts["pos"] else None
         vel = (msg.vx, msg.vy, msg.vz) if parts["vel"] else None
         acc = (msg.afx, msg.afy, msg.afz) if parts["acc"] else None
-        if frame == mavlink2.MAV_FRAME_BODY_NED and pos is None and acc is None:
-            st = self.commander.state
-            yaw = 0.0 if st is None else st.yaw_rad
-            if not all(math.isfinite(v) for v in vel):   # type: ignore[union-attr]
-                return "velocity not finite"
-            c, s = math.cos(yaw), math.sin(yaw)
-            vel = (c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2])  # type: ignore
+        if frame == mavlink2.MAV_FRAME_BODY_NED and acc is None:
+            # MAVLink: BODY_NED positions are LOCAL_NED, velocities body-fixed (rotated by the
+            # current yaw). MAVProxy's `position` and `velocity` commands send this frame.
+            if vel is not None:
+                st = self.commander.state
+                yaw = 0.0 if st is None else st.yaw_rad
+                if not all(math.isfinite(v) for v in vel):
+                    return "velocity not finite"
+                c, s = math.cos(yaw), math.sin(yaw)
+                vel = (c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2])
         elif frame != mavlink2.MAV_FRAME_LOCAL_NED:
-            return (f"frame {frame} is not supported (MAV_FRAME_LOCAL_NED; BODY_NED for "
-                    f"velocity only)")
+            return (f"frame {frame} is not supported (MAV_FRAME_LOCAL_NED; BODY_NED without "
+                    f"acceleration)")
         yaw_rad = None if mask & TM_YAW else float(msg.yaw)
         yaw_rate = None if (mask & TM_YAW_RATE or yaw_rad is not None) else float(msg.yaw_rate)
         return OffboardSetpoint(pos, vel, acc, yaw_rad, yaw_rate)
@@ -892,7 +938,8 @@ class GroundServer:
     def stats(self) -> dict:
         return {"peers": [f"{a[0]}:{a[1]}" for a in self.peers],
                 "ground_out": [f"{a[0]}:{a[1]}" for a in self.config.ground_out],
-                "counters": dict(self.counters), "command_results": dict(self.results)}
+                "counters": dict(self.counters), "command_results": dict(self.results),
+                "health_changes": self.health_changes()}
 
 
 def wall_clock() -> Callable[[], float]:

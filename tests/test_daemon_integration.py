@@ -92,7 +92,7 @@ def test_pymavlink_flight_takeoff_goto_offboard_trajectory_land():
     try:
         gcs.heartbeat()
         hb = heartbeat_mode(gcs, 10)
-        assert hb.autopilot == m2.MAV_AUTOPILOT_GENERIC
+        assert hb.autopilot == m2.MAV_AUTOPILOT_PX4
         assert hb.custom_mode == px4_custom_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
         arm_and_take_off(gcs, 2.5)
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.2, 20, settle_s=0.3)

@@ -189,7 +189,7 @@ def test_heartbeat_identity_and_telemetry_streams(h):
     assert {"HEARTBEAT", "SYS_STATUS", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
             "EXTENDED_SYS_STATE", "HOME_POSITION"} <= types
     hb = next(m for m in msgs if m.get_type() == "HEARTBEAT")
-    assert hb.autopilot == m2.MAV_AUTOPILOT_GENERIC and hb.get_srcComponent() == 1
+    assert hb.autopilot == m2.MAV_AUTOPILOT_PX4 and hb.get_srcComponent() == 1
     assert hb.custom_mode == px4_custom_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
     assert hb.base_mode & m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     gp = next(m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT")
@@ -396,3 +396,72 @@ def test_daemon_config_from_toml_and_flags(tmp_path):
         resolve_options(p.parse_args(["--config", str(toml)]))
     with pytest.raises(DaemonConfigError, match="rate"):
         build_config(resolve_options(p.parse_args(["--rate", "300"])))
+
+
+def test_px4_identity_answers_protocol_version_and_body_ned_positions(h):
+    """What a ground station asks of a PX4 autopilot: PROTOCOL_VERSION (QGC falls back to
+    MAVLink 1 without it), and MAVProxy's `position` command (frame BODY_NED)."""
+    h.hover()
+    c = h.client
+    c.send(c.command_encode(m2.MAV_CMD_REQUEST_MESSAGE, 300))          # PROTOCOL_VERSION
+    c.send(c.command_encode(m2.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1))
+    msgs = h.pump(0.2)
+    assert acks(msgs, 512) == [0] and acks(msgs, 519) == [0]
+    pv = [m for m in msgs if m.get_type() == "PROTOCOL_VERSION"]
+    assert len(pv) == 2 and pv[0].max_version == 200 and pv[0].min_version == 100
+    body_pos = c.mav.set_position_target_local_ned_encode(
+        0, 1, 1, m2.MAV_FRAME_BODY_NED, 3576, 1.0, 2.0, -4.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    c.send(body_pos)
+    h.pump(0.05)
+    assert h.commander._setpoint.pos_ned_m == pytest.approx((1.0, 2.0, -4.0))
+    assert h.commander._setpoint.yaw_rad is None
+    c.send(c.mav.set_position_target_local_ned_encode(
+        0, 1, 1, m2.MAV_FRAME_BODY_NED, 0x0000, 1, 2, -4, 0, 0, 0, 0, 0, 0, 0, 0))  # + accel
+    h.pump(0.05)
+    assert any("frame 8 is not supported" in t for t in c.statustexts)
+
+
+def _fence_bit(msgs: list) -> list[bool]:
+    return [bool(m.onboard_control_sensors_health & m2.MAV_SYS_STATUS_GEOFENCE)
+            for m in msgs if m.get_type() == "SYS_STATUS"]
+
+
+def test_sys_status_geofence_bit_ignores_the_ground_and_needs_time_beyond_the_fence(h):
+    h.client.heartbeat()
+    rng = np.random.default_rng(0)
+    seen: list[bool] = []
+    for _ in range(30):                              # on the ground, altitude noise +-5 mm
+        h.x[:3] = (0.0, 0.0, float(rng.normal(0.0, 0.005)))
+        h.t += 0.05
+        h.client.send(h.client.command_encode(m2.MAV_CMD_REQUEST_MESSAGE,
+                                              m2.MAVLINK_MSG_ID_SYS_STATUS))
+        seen += _fence_bit(h.pump(0.03))
+    assert seen and all(seen)
+    h.x[:3] = (501.0, 0.0, -5.0)                      # 1 m beyond the 500 m fence
+    seen = []
+    for _ in range(40):                              # 2 s of control time
+        h.t += 0.05
+        h.client.send(h.client.command_encode(m2.MAV_CMD_REQUEST_MESSAGE,
+                                              m2.MAVLINK_MSG_ID_SYS_STATUS))
+        seen += _fence_bit(h.pump(0.03))
+    assert seen[0] and not seen[-1]
+    assert sum(a != b for a, b in zip(seen, seen[1:], strict=False)) == 1    # one change
+    assert h.server.health_changes()["geofence"] == 1
+
+
+def test_protocol_version_message_matches_mavgen_crc_and_round_trips():
+    from pymavlink.generator.mavcrc import x25crc
+
+    from dfav_fc.adapters.mavlink_extra import MAVLink_protocol_version_message, protocol_version
+
+    crc = x25crc(b"PROTOCOL_VERSION ")
+    cls = MAVLink_protocol_version_message
+    for typ, name, n in zip(cls.fieldtypes, cls.ordered_fieldnames, cls.array_lengths,
+                            strict=True):
+        crc.accumulate_str(f"{typ} {name} ")
+        if n:
+            crc.accumulate([n])
+    assert cls.crc_extra == (crc.crc & 0xFF) ^ (crc.crc >> 8)
+    mav = m2.MAVLink(None, 1, 1)
+    back = m2.MAVLink(None, 255, 190).decode(bytearray(protocol_version().pack(mav)))
+    assert back.get_type() == "PROTOCOL_VERSION" and (back.version, back.max_version) == (200, 200)
