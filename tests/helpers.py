@@ -19,3 +19,86 @@ def wait_until(pred, timeout_s: float = 10.0) -> bool:
             return True
         time.sleep(0.01)
     return bool(pred())
+
+
+class MavproxySession:
+    """MAVProxy headless (no console, no map), driven through its stdin; every output
+    line is kept (``lines``) and can be waited for."""
+
+    def __init__(self, master: str, workdir, modules: str = "param,arm,wp,link",
+                 extra: tuple[str, ...] = ()) -> None:
+        import queue
+        import subprocess
+        import sys
+        import threading
+
+        self.lines: list[str] = []
+        self._q: queue.Queue[str] = queue.Queue()
+        self._pos = 0
+        self.proc = subprocess.Popen(
+            [sys.executable, mavproxy_exe(), f"--master={master}",
+             f"--state-basedir={workdir}", f"--default-modules={modules}", *extra],
+            cwd=workdir, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True, bufsize=1)
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self._q.put(line.rstrip())
+
+    def _drain(self, timeout_s: float) -> None:
+        import queue
+        try:
+            self.lines.append(self._q.get(timeout=timeout_s))
+            while True:
+                self.lines.append(self._q.get_nowait())
+        except queue.Empty:
+            pass
+
+    def say(self, cmd: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(cmd + "\n")
+        self.proc.stdin.flush()
+
+    def wait(self, fragment: str, timeout_s: float, regex: bool = False) -> str | None:
+        """The first line after the previous match that contains ``fragment`` (or matches it
+        as a regular expression), or None."""
+        import re
+        t_end = time.monotonic() + timeout_s
+        while True:
+            for i in range(self._pos, len(self.lines)):
+                if (re.search(fragment, self.lines[i]) if regex else fragment in self.lines[i]):
+                    self._pos = i + 1
+                    return self.lines[i]
+            if time.monotonic() >= t_end:
+                return None
+            self._drain(0.1)
+
+    def tail(self, n: int = 40) -> str:
+        """The last lines, without the echo of repeated commands (MAVProxy's `position`)."""
+        return "\n".join([ln for ln in self.lines if not ln.startswith("x:")][-n:])
+
+    def collect(self, seconds: float) -> None:
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            self._drain(0.1)
+
+    def close(self) -> None:
+        import subprocess
+        if self.proc.poll() is None:       # MAVProxy's "exit" can hang on its threads
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def mavproxy_exe() -> str | None:
+    """mavproxy.py of this venv, else the one on PATH, else None."""
+    import shutil
+    import sys
+    from pathlib import Path
+    local = Path(sys.executable).with_name("mavproxy.py")
+    return str(local) if local.exists() else shutil.which("mavproxy.py")
