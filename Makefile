@@ -44,10 +44,15 @@ clean:
 FUZZ_MINUTES ?= 10
 SOAK_SECONDS ?= 600
 
-.PHONY: fuzz soak
+.PHONY: fuzz soak fence-idle
 
 fuzz: $(STAMP)
 	$(BIN)/python -m ground_tools.fuzz --minutes $(FUZZ_MINUTES)
 
 soak: $(STAMP)
 	$(BIN)/python -m ground_tools.soak --duration $(SOAK_SECONDS)
+
+# MAVProxy against a realtime stack for 60 s of wall time on the ground: no fence message
+# (CI runs the same check in lockstep, 60 s of vehicle time).
+fence-idle: $(STAMP)
+	DFAV_FENCE_IDLE_REALTIME=1 $(BIN)/python -m pytest -q tests/test_mavproxy_fence.py -k idle
