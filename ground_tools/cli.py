@@ -14,13 +14,14 @@ from dfav_fc.lazy_cli import add_command, run, wants
 # name -> (module, help)
 _GCS = "ground_tools.gcs_commands"
 COMMANDS = {
-    "status": (_GCS, "show the vehicle's state"),
+    "status": (_GCS, "show the vehicle's state (--watch: live view at 2 Hz)"),
     "arm": (_GCS, "arm the vehicle"),
     "disarm": (_GCS, "disarm the vehicle"),
     "takeoff": (_GCS, "take off (to --alt above home)"),
     "goto": (_GCS, "fly to a local NED position and hold there"),
     "fly": (_GCS, "fly a named trajectory with the MPC's full preview"),
     "land": (_GCS, "land"),
+    "params": (_GCS, "list, get or set parameters (with units)"),
     "view": ("ground_tools.viewer", "live Rerun view of the Zenoh bus, or record it to .rrd"),
     "demo": ("ground_tools.demo", "the whole system on loopback: fly, summarise, record"),
     "eval": ("ground_tools.evaluation", "reproduce the paper's study: Table 2, Figs. 5-9"),

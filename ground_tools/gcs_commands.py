@@ -1,4 +1,4 @@
-"""``dfav-gcs status|arm|disarm|takeoff|goto|fly|land``: ground-station scripts over MAVLink.
+"""``dfav-gcs status|arm|disarm|takeoff|goto|fly|land|params``: ground-station scripts over MAVLink.
 
 Each command connects to the daemon's ground link (default ``udpout:127.0.0.1:14580``),
 waits for its HEARTBEAT, does one job and exits: 0 on success, 3 when no vehicle answers,
@@ -67,8 +67,15 @@ class Link:
         t = msg.get_type()
         self.last[t] = msg
         if t == "STATUSTEXT":
-            self.texts.append(msg.text)
+            if getattr(msg, "id", 0) and getattr(msg, "chunk_seq", 0) > 0 and self.texts:
+                self.texts[-1] += msg.text      # a long text's next 50-byte chunk
+            else:
+                self.texts.append(msg.text)
         return msg
+
+    def drain(self, seconds: float) -> None:
+        """Take in whatever arrives for ``seconds`` (e.g. the chunks of a reason)."""
+        self.wait_for("", seconds)
 
     def wait_for(self, kind: str, timeout: float, cond=lambda m: True):
         end = time.monotonic() + timeout
@@ -122,6 +129,9 @@ def _progress(text: str, json_out: bool) -> None:
 
 
 def cmd_status(link: Link, args: argparse.Namespace) -> dict:
+    if args.watch:
+        from ground_tools.gcs_watch import watch
+        return watch(link, args)
     hb = link.last["HEARTBEAT"]
     pos = link.position()
     st = link.wait_for("SYS_STATUS", 2.0)
@@ -245,7 +255,108 @@ def cmd_land(link: Link, args: argparse.Namespace) -> dict:
 
 
 def add_arguments_status(p):
+    from dfav_fc.adapters.zenoh_bus import add_bus_arguments
     add_common(p)
+    p.add_argument("--watch", action="store_true",
+                   help="live view at 2 Hz (mode, armed, position, speed, health, controller "
+                        "mode and model version from the Zenoh bus) until Ctrl-C")
+    p.add_argument("--count", type=int, default=0, help="with --watch: stop after N frames")
+    p.add_argument("--vehicle-id", default="dfav1", help="with --watch: the bus's vehicle id")
+    p.add_argument("--no-bus", action="store_true", help="with --watch: MAVLink only")
+    add_bus_arguments(p)
+
+
+def param_units() -> dict[str, tuple[str, str]]:
+    """name -> (unit, meaning), read from the daemon's parameter table as it is (its
+    defaults; units and meanings do not depend on the configuration). MAVLink carries no
+    units."""
+    import types
+
+    from dfav_fc.daemon import Daemon, DaemonConfig
+    defs = Daemon._param_defs(types.SimpleNamespace(config=DaemonConfig()))  # type: ignore
+    return {d.name: (d.unit, d.doc + (" (read-only)" if d.read_only else "")) for d in defs}
+
+
+def _param_row(m, units: dict[str, tuple[str, str]]) -> dict:
+    unit, doc = units.get(m.param_id, ("", ""))
+    return {"name": m.param_id, "value": float(m.param_value), "unit": unit, "meaning": doc}
+
+
+def _print_params(rows: list[dict], json_out: bool) -> None:
+    if json_out:
+        return
+    for r in rows:
+        print(f"{r['name']:<17s} {r['value']:>12g} {r['unit']:<8s} {r['meaning']}")
+
+
+def cmd_params(link: Link, args: argparse.Namespace) -> dict:
+    units = param_units()
+    ts = args.target_system
+    if args.action == "list":
+        got: dict[int, object] = {}
+        count = 0
+        for _attempt in range(3):
+            if not got:
+                link.conn.mav.param_request_list_send(ts, 1)
+            else:                       # what was lost, by index
+                for i in [i for i in range(count) if i not in got][:20]:
+                    link.conn.mav.param_request_read_send(ts, 1, b"", i)
+            while True:
+                m = link.wait_for("PARAM_VALUE", args.timeout)
+                if m is None:
+                    break
+                count = m.param_count
+                got[m.param_index] = m
+                if len(got) >= count:
+                    break
+            if count and len(got) >= count:
+                break
+        if not count or len(got) < count:
+            raise GcsError(EXIT_UNREACHABLE, f"got {len(got)} of {count} parameters")
+        rows = [_param_row(got[i], units) for i in sorted(got)]
+        _print_params(rows, args.json)
+        return {"count": count, "params": rows} if args.json else {"count": count}
+    name = args.name
+    if name is None:
+        raise GcsError(EXIT_REFUSED, f"params {args.action} needs a NAME")
+    if args.action == "get":
+        for _attempt in range(3):
+            link.conn.mav.param_request_read_send(ts, 1, name.encode("ascii"), -1)
+            m = link.wait_for("PARAM_VALUE", args.timeout / 3, lambda m: m.param_id == name)
+            if m is not None:
+                row = _param_row(m, units)
+                _print_params([row], args.json)
+                return row if args.json else {"name": name, "value": row["value"]}
+        raise GcsError(EXIT_REFUSED, f"no parameter {name} (no PARAM_VALUE; "
+                                     f"{'; '.join(link.texts) or 'no reason given'})")
+    if args.value is None:
+        raise GcsError(EXIT_REFUSED, "params set needs NAME VALUE")
+    n_texts = len(link.texts)
+    for _attempt in range(3):
+        link.conn.mav.param_set_send(ts, 1, name.encode("ascii"), args.value,
+                                     mav.MAV_PARAM_TYPE_REAL32)
+        m = link.wait_for("PARAM_VALUE", args.timeout / 3, lambda m: m.param_id == name)
+        if m is not None:
+            break
+    else:
+        link.drain(0.3)
+        why = "; ".join(link.texts[n_texts:]) or "no PARAM_VALUE"
+        raise GcsError(EXIT_REFUSED, f"set {name} refused: {why}")
+    if not math.isclose(m.param_value, args.value, rel_tol=1e-6, abs_tol=1e-6):
+        link.drain(0.3)
+        why = "; ".join(t for t in link.texts[n_texts:] if "PARAM_SET" in t) or \
+            "value unchanged"
+        raise GcsError(EXIT_REFUSED, f"set {name} refused: {why} (still {m.param_value:g})")
+    row = _param_row(m, units)
+    _print_params([row], args.json)
+    return row if args.json else {"name": name, "value": row["value"]}
+
+
+def add_arguments_params(p):
+    add_common(p)
+    p.add_argument("action", choices=("list", "get", "set"))
+    p.add_argument("name", nargs="?", default=None, help="parameter name (get, set)")
+    p.add_argument("value", nargs="?", type=float, default=None, help="new value (set)")
 
 
 def add_arguments_arm(p):
@@ -287,7 +398,7 @@ def add_arguments_land(p):
 
 HANDLERS = {"status": cmd_status, "arm": cmd_arm,
             "disarm": lambda link, a: cmd_arm(link, a, arm=False), "takeoff": cmd_takeoff,
-            "goto": cmd_goto, "fly": cmd_fly, "land": cmd_land}
+            "goto": cmd_goto, "fly": cmd_fly, "land": cmd_land, "params": cmd_params}
 
 
 def main(args: argparse.Namespace) -> int:

@@ -6,8 +6,9 @@ import sys
 
 import pytest
 
-COMMANDS = [["status"], ["arm"], ["disarm"], ["takeoff", "--alt", "3"],
-            ["goto", "1", "2", "-3"], ["fly", "helix"], ["land"]]
+COMMANDS = [["status"], ["status", "--watch", "--no-bus"], ["params", "list"], ["arm"],
+            ["disarm"], ["takeoff", "--alt", "3"], ["goto", "1", "2", "-3"], ["fly", "helix"],
+            ["land"]]
 
 
 def free_udp_port() -> int:
