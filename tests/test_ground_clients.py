@@ -11,15 +11,13 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import queue
-import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
+from helpers import MavproxySession, mavproxy_exe
 
 from ground_tools.bench_link import Stack, free_udp_port
 
@@ -117,69 +115,24 @@ def test_mavsdk_connects_arms_flies_offboard_and_disarms():
 
 
 # ---------------------------------------------------------------------- MAVProxy
-def _mavproxy() -> str | None:
-    local = Path(sys.executable).with_name("mavproxy.py")
-    return str(local) if local.exists() else shutil.which("mavproxy.py")
-
-
-class _Lines:
-    def __init__(self, stream) -> None:
-        self.q: queue.Queue[str] = queue.Queue()
-        self.all: list[str] = []
-        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
-
-    def _pump(self, stream) -> None:
-        for line in stream:
-            self.q.put(line.rstrip())
-
-    def wait(self, fragment: str, timeout_s: float) -> str | None:
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            try:
-                line = self.q.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            self.all.append(line)
-            if fragment in line:
-                return line
-        return None
-
-
 def test_mavproxy_headless_sees_heartbeat_params_and_arms_disarms(tmp_path):
-    exe = _mavproxy()
-    if exe is None:
+    if mavproxy_exe() is None:
         pytest.skip("MAVProxy (mavproxy.py) not installed")
     stack = Stack().start()
-    proc = subprocess.Popen([sys.executable, exe, f"--master=udpout:127.0.0.1:{stack.ground_port}",
-                             f"--state-basedir={tmp_path}", "--default-modules=param,arm,wp,link"],
-                            cwd=tmp_path, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, bufsize=1)
-    lines = _Lines(proc.stdout)
-
-    def say(cmd: str) -> None:
-        assert proc.stdin is not None
-        proc.stdin.write(cmd + "\n")
-        proc.stdin.flush()
-
+    mp = MavproxySession(f"udpout:127.0.0.1:{stack.ground_port}", tmp_path)
     try:
-        assert lines.wait("online system 1", 60), lines.all
-        assert lines.wait("Received 23 parameters", 30), lines.all
-        say("param set COM_DISARM_PRFLT 60")      # so only our disarm ends the ground idle
+        assert mp.wait("online system 1", 60), mp.tail()
+        assert mp.wait("Received 23 parameters", 30), mp.tail()
+        mp.say("param set COM_DISARM_PRFLT 60")      # so only our disarm ends the ground idle
         time.sleep(0.5)
-        say("arm throttle")
-        assert lines.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), lines.all
-        assert lines.wait("ARMED", 20), lines.all
-        say("disarm")
-        assert lines.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), lines.all
-        assert lines.wait("DISARMED", 20), lines.all
+        mp.say("arm throttle")
+        assert mp.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), mp.tail()
+        assert mp.wait(r"(^|\s)ARMED$", 20, regex=True), mp.tail()
+        mp.say("disarm")
+        assert mp.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), mp.tail()
+        assert mp.wait("DISARMED", 20), mp.tail()
     finally:
-        if proc.poll() is None:       # MAVProxy's "exit" can hang on its threads
-            proc.terminate()
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        mp.close()
         daemon, vehicle = stack.stop()
     g = daemon["ground"]
     assert g["counters"]["param_set_accepted"] == 1
