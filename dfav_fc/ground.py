@@ -635,11 +635,13 @@ class GroundServer:
             return Decision(DENIED, f"takeoff refused: {alt}")
         amsl = frame is None or frame in (mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_FRAME_GLOBAL_INT)
         floor_m = self.commander.config.takeoff_alt_m
-        if amsl and alt is not None and alt < floor_m:
-            # PX4's rule: an AMSL target below home + MIS_TAKEOFF_ALT climbs MIS_TAKEOFF_ALT
-            # instead (MAVProxy's `takeoff 3` sends 3 m in this AMSL field)
-            self.statustext("warning", f"takeoff altitude {z:g} m AMSL is below home + "
-                                       f"MIS_TAKEOFF_ALT: using MIS_TAKEOFF_ALT {floor_m:g} m")
+        if amsl and alt is not None and alt < 0:
+            # An AMSL target below home (the ground) was meant relative: MAVProxy's `takeoff 3`
+            # sends 3 m in this AMSL field. Like PX4 (which raises any target below home +
+            # MIS_TAKEOFF_ALT), climb MIS_TAKEOFF_ALT; targets above home are flown as asked.
+            self.statustext("warning", f"takeoff altitude {z:g} m AMSL is below home "
+                                       f"({self.config.home.alt_amsl_m:g} m): using "
+                                       f"MIS_TAKEOFF_ALT {floor_m:g} m")
             alt = floor_m
         # None: the commander climbs MIS_TAKEOFF_ALT above the current altitude
         return self.commander.takeoff(self.control_now_s(), alt)

@@ -91,7 +91,7 @@ def test_mavsdk_connects_arms_flies_offboard_and_disarms():
         # MAVSDK's native library and event loop run in a process of their own: state left
         # in this test process by other tests (Zenoh sessions) made the flight fail.
         root = str(Path(__file__).parents[1])
-        code = (f"import asyncio, json, sys; sys.path.insert(0, {root!r}); "
+        code = (f"import asyncio, json, sys; sys.path[:0] = [{root!r}, {root + '/tests'!r}]; "
                 "from tests.test_ground_clients import _mavsdk_flight; "
                 f"r = asyncio.run(asyncio.wait_for(_mavsdk_flight({udpin}, "
                 f"{stack.ground_port}), 150)); "

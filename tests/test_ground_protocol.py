@@ -465,3 +465,16 @@ def test_protocol_version_message_matches_mavgen_crc_and_round_trips():
     mav = m2.MAVLink(None, 1, 1)
     back = m2.MAVLink(None, 255, 190).decode(bytearray(protocol_version().pack(mav)))
     assert back.get_type() == "PROTOCOL_VERSION" and (back.version, back.max_version) == (200, 200)
+
+
+def test_takeoff_amsl_below_home_climbs_mis_takeoff_alt_above_home_as_asked(h):
+    h.x[:] = 0.0                                     # on the ground at home
+    h.hover()
+    c = h.client
+    c.send(c.command_encode(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    c.send(c.command_encode(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0))   # MAVProxy's
+    msgs = h.pump(0.2)
+    assert acks(msgs, 22) == [0] and h.commander._takeoff[0][2] == pytest.approx(-2.5)
+    assert any("below home" in t and "MIS_TAKEOFF_ALT 2.5" in t for t in c.statustexts)
+    c.send(c.command_encode(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 488.0 + 2.0))
+    assert acks(h.pump(0.2), 22) == [0] and h.commander._takeoff[0][2] == pytest.approx(-2.0)
