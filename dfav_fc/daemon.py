@@ -762,9 +762,14 @@ def main(args: argparse.Namespace) -> int:
             previous[sig] = signal.signal(sig, lambda *_: daemon.stop())
     try:
         t0 = time.monotonic()
-        daemon.build_controller()
-        if not getattr(args, "no_bus", False):
-            _attach_bus(daemon, args)
+        try:
+            daemon.build_controller()
+            if not getattr(args, "no_bus", False):
+                _attach_bus(daemon, args)
+        except Exception as exc:   # noqa: BLE001 - start-up failed: say why and exit
+            print(f"dfav-fc run: start-up failed: {type(exc).__name__}: {exc}",
+                  file=sys.stderr, flush=True)
+            return 1
         print(f"dfav-fc run: ready in {time.monotonic() - t0:.1f} s; {daemon.summary()}",
               flush=True)
         code = daemon.run()
@@ -794,11 +799,17 @@ def _attach_bus(daemon: Daemon, args: argparse.Namespace) -> None:
         log.warning("Zenoh bus unavailable (%s: %s): flying without telemetry and learning",
                     type(exc).__name__, exc)
         return
-    daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.loop.controller,
-                              daemon.config.commander.params, learner=args.learner,
-                              registry_dir=args.registry,
-                              apply_models=getattr(args, "learned_models", "") == "apply",
-                              adopt_from=getattr(args, "adopt_from", ()))
+    try:
+        daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.loop.controller,
+                                  daemon.config.commander.params, learner=args.learner,
+                                  registry_dir=args.registry,
+                                  apply_models=getattr(args, "learned_models", "") == "apply",
+                                  adopt_from=getattr(args, "adopt_from", ()))
+    except BaseException:
+        # The session's threads would keep a process that failed to start alive.
+        with contextlib.suppress(Exception):
+            bus.close()
+        raise
 
 
 if __name__ == "__main__":   # python -m dfav_fc.daemon [flags]

@@ -18,10 +18,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 os.environ["MAVLINK20"] = "1"
+
+from helpers import seed_registry as _seed_registry  # noqa: E402
 
 from ground_tools.bench_link import (  # noqa: E402
     REPO,
@@ -124,21 +125,6 @@ def _bus_status(stack: Stack) -> dict:
     """The daemon's ``dfav-fc bus:`` exit line as a dict."""
     line = next(ln for ln in stack.daemon_out.splitlines() if ln.startswith("dfav-fc bus: "))
     return json.loads(line[len("dfav-fc bus: "):])
-
-
-def _seed_registry(path: Path, versions: int) -> None:
-    """Versions 1..n of a (zero) model with the learner's library, as if learned before."""
-    from dfav_fc.core.library import N_OUT, default_library
-    from dfav_fc.core.params import VehicleParams
-    from dfav_fc.core.registry import ModelRegistry
-    from dfav_fc.core.sindy import SparseModel
-
-    names = tuple(default_library(VehicleParams()).names)
-    reg = ModelRegistry(path)
-    for v in range(versions):
-        m = SparseModel(np.zeros((len(names), N_OUT)), names, (0.05,) * N_OUT,
-                        np.ones(len(names)), np.ones(N_OUT), np.full(N_OUT, 0.1), 100)
-        reg.store(m, v or None, {"seeded": True}, 1000 * v)
 
 
 def _start_learner(port: int, registry: Path, log: Path,

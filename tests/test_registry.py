@@ -228,3 +228,89 @@ def test_sigkill_during_write_loop_leaves_a_loadable_intact_model(tmp_path):
         last_version = rec.version
     parents = [ModelRegistry(tmp_path).load(v).parent_version for v in reg.versions()]
     assert all(p is None or p < v for p, v in zip(parents, reg.versions(), strict=True))
+
+
+def _record(reg: ModelRegistry, version: int) -> dict:
+    return json.loads(reg._file(version).read_text())
+
+
+BAD_RECORDS = {
+    # name: (what is written to model_v000002.json, as text)
+    "json_list": lambda raw: "[]",
+    "json_number": lambda raw: "3.5",
+    "json_string": lambda raw: '"model"',
+    "truncated": lambda raw: json.dumps(raw)[:57],
+    "nan_coefficient": lambda raw: json.dumps(
+        {**raw, "model": {**raw["model"], "coef": [[float("nan")] * 6] * 3}}),
+    "infinite_noise": lambda raw: json.dumps(
+        {**raw, "model": {**raw["model"], "noise_rms": ["Infinity"] * 6}}).replace(
+        '"Infinity"', "Infinity"),
+    "missing_model": lambda raw: json.dumps({k: v for k, v in raw.items() if k != "model"}),
+    "model_is_list": lambda raw: json.dumps({**raw, "model": []}),
+    "missing_coef": lambda raw: json.dumps(
+        {**raw, "model": {k: v for k, v in raw["model"].items() if k != "coef"}}),
+    "coef_wrong_shape": lambda raw: json.dumps(
+        {**raw, "model": {**raw["model"], "coef": [[0.0] * 6] * 2}}),
+    "names_not_strings": lambda raw: json.dumps(
+        {**raw, "model": {**raw["model"], "feature_names": [1, 2, 3]}}),
+    "created_t_us_string": lambda raw: json.dumps({**raw, "created_t_us": "yesterday"}),
+    "created_t_us_float": lambda raw: json.dumps({**raw, "created_t_us": 1e400}).replace(
+        "Infinity", "1e400"),
+    "created_t_us_bool": lambda raw: json.dumps({**raw, "created_t_us": True}),
+    "created_t_us_negative": lambda raw: json.dumps({**raw, "created_t_us": -5}),
+    "missing_created_t_us": lambda raw: json.dumps(
+        {k: v for k, v in raw.items() if k != "created_t_us"}),
+    "version_string": lambda raw: json.dumps({**raw, "version": "2"}),
+    "parent_not_older": lambda raw: json.dumps({**raw, "parent_version": 7}),
+    "parent_string": lambda raw: json.dumps({**raw, "parent_version": "one"}),
+    "metrics_list": lambda raw: json.dumps({**raw, "metrics": [1, 2]}),
+    "checksum_number": lambda raw: json.dumps({**raw, "checksum": 12}),
+    "not_utf8": lambda raw: "\udcff",
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_RECORDS))
+def test_any_bad_record_is_quarantined_and_the_last_intact_model_loads(tmp_path, holdout,
+                                                                       case, caplog):
+    _, _, truth = holdout
+    reg = ModelRegistry(tmp_path)
+    reg.store(model(truth), None, {}, 1)
+    reg.store(model(truth * 2), 1, {}, 2)
+    text = BAD_RECORDS[case](_record(reg, 2))
+    path = tmp_path / "model_v000002.json"
+    if case == "not_utf8":
+        path.write_bytes(b"\xff\xfe{")
+    else:
+        path.write_text(text)
+    with pytest.raises(RegistryError):
+        reg.load(2)
+    caplog.set_level("WARNING", logger="dfav_fc.registry")
+    rec = ModelRegistry(tmp_path).load_latest()
+    assert rec is not None and rec.version == 1
+    np.testing.assert_array_equal(rec.model.coef, truth)
+    assert (tmp_path / "model_v000002.json.corrupt").exists() and not path.exists()
+    lines = [r.getMessage() for r in caplog.records if "quarantined" in r.getMessage()]
+    assert len(lines) == 1 and "model_v000002.json" in lines[0], lines
+
+
+@pytest.mark.parametrize("pointer", ["[]", '{"version": "x"}', '{"version": 1e999}',
+                                     '{"version": true}', "null", '{"version": -3}'])
+def test_a_bad_latest_pointer_is_quarantined_and_the_scan_finds_the_newest(tmp_path,
+                                                                          holdout, pointer):
+    _, _, truth = holdout
+    reg = ModelRegistry(tmp_path)
+    reg.store(model(truth), None, {}, 1)
+    reg.store(model(truth * 2), 1, {}, 2)
+    (tmp_path / "latest.json").write_text(pointer)
+    rec = ModelRegistry(tmp_path).load_latest()
+    assert rec is not None and rec.version == 2
+    assert (tmp_path / "latest.json.corrupt").exists()
+
+
+def test_only_corrupt_records_leave_physics(tmp_path, holdout):
+    _, _, truth = holdout
+    reg = ModelRegistry(tmp_path)
+    reg.store(model(truth), None, {}, 1)
+    reg._file(1).write_text("[]")
+    fresh = ModelRegistry(tmp_path)
+    assert fresh.load_latest() is None and fresh.quarantined == ["model_v000001.json.corrupt"]

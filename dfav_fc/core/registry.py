@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import math
 import os
 import re
@@ -35,6 +36,7 @@ from dfav_fc.core.sindy import SparseModel
 FORMAT = "dfav-sparse-model/1"
 LATEST = "latest.json"
 _VERSION_RE = re.compile(r"^model_v(\d{6,})\.json")
+log = logging.getLogger("dfav_fc.registry")
 
 
 # --------------------------------------------------------------------------- gate
@@ -318,31 +320,38 @@ class ModelRegistry:
         return ModelRecord(version, parent_version, int(t_us), model, dict(metrics), checksum)
 
     def load(self, version: int) -> ModelRecord:
-        """Read and verify one version; raises RegistryError if it cannot be trusted."""
+        """Read and verify one version; raises RegistryError if it cannot be trusted.
+
+        Anything on disk may be wrong (a hand edit, bit rot, another program's file), so
+        every failure of parsing or checking, whatever its exception type, is a
+        RegistryError: the caller quarantines the file and never crashes on it.
+        """
         path = self._file(version)
         try:
             raw = json.loads(path.read_text(encoding="utf-8"))
-            if raw.get("format") != FORMAT or int(raw["version"]) != version:
-                raise RegistryError(f"{path.name}: wrong format or version")
-            model = SparseModel.from_dict(raw["model"])
+            return _record_from_json(raw, version, path.name)
         except RegistryError:
             raise
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise RegistryError(f"{path.name}: unreadable ({exc})") from exc
-        checksum = model_checksum(model)
-        if checksum != raw.get("checksum"):
-            raise RegistryError(f"{path.name}: checksum mismatch")
-        parent = raw.get("parent_version")
-        return ModelRecord(version, None if parent is None else int(parent),
-                           int(raw["created_t_us"]), model, raw.get("metrics") or {}, checksum)
+        except Exception as exc:   # noqa: BLE001 - any bad content is untrusted, not fatal
+            raise RegistryError(f"{path.name}: unreadable ({type(exc).__name__}: {exc})"
+                                ) from exc
 
-    def _quarantine(self, version: int) -> None:
-        src = self._file(version)
+    def _quarantine_path(self, src: Path, why: str) -> None:
+        """Move a bad file aside (``*.corrupt``) with one log line saying why."""
         dst = src.with_name(src.name + ".corrupt")
-        with contextlib.suppress(OSError):
+        try:
             os.replace(src, dst)
             _fsync_dir(self.path)
-            self.quarantined.append(dst.name)
+        except OSError as exc:
+            log.error("registry %s: cannot quarantine %s (%s): %s", self.path, src.name, why,
+                      exc)
+            return
+        self.quarantined.append(dst.name)
+        log.warning("registry %s: quarantined %s as %s: %s", self.path, src.name, dst.name,
+                    why)
+
+    def _quarantine(self, version: int, why: str = "") -> None:
+        self._quarantine_path(self._file(version), why or "cannot be trusted")
 
     def load_latest(self) -> ModelRecord | None:
         """The newest intact model: the ``latest`` pointer if it verifies, else a scan.
@@ -351,17 +360,60 @@ class ModelRegistry:
         write are ignored (they never carry a version file's name).
         """
         pointed: int | None = None
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-            ptr = json.loads((self.path / LATEST).read_text(encoding="utf-8"))
-            pointed = int(ptr["version"])
+        latest = self.path / LATEST
+        if latest.exists():
+            try:
+                ptr = json.loads(latest.read_text(encoding="utf-8"))
+                pointed = _strict_int(ptr["version"], "version", minimum=1)
+            except Exception as exc:   # noqa: BLE001 - a bad pointer: scan instead
+                self._quarantine_path(latest, f"bad latest pointer ({type(exc).__name__}: "
+                                              f"{exc}); scanning the versions")
         if pointed is not None and self._file(pointed).exists():
             try:
                 return self.load(pointed)
-            except RegistryError:
-                self._quarantine(pointed)
+            except RegistryError as exc:
+                self._quarantine(pointed, str(exc))
         for version in reversed(self.versions()):
             try:
                 return self.load(version)
-            except RegistryError:
-                self._quarantine(version)
+            except RegistryError as exc:
+                self._quarantine(version, str(exc))
         return None
+
+
+def _strict_int(value: Any, name: str, minimum: int = 0) -> int:
+    """An int field of a record (not a bool, float or string), at least ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise RegistryError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _record_from_json(raw: Any, version: int, name: str) -> ModelRecord:
+    """Check every field of a parsed record; RegistryError (or any exception) if bad."""
+    if not isinstance(raw, dict):
+        raise RegistryError(f"{name}: a record must be a JSON object, got "
+                            f"{type(raw).__name__}")
+    if raw.get("format") != FORMAT or _strict_int(raw.get("version"), "version") != version:
+        raise RegistryError(f"{name}: wrong format or version")
+    if not isinstance(raw.get("model"), dict):
+        raise RegistryError(f"{name}: 'model' must be a JSON object")
+    model = SparseModel.from_dict(raw["model"])
+    arrays = (model.coef, model.column_scale, model.target_scale, model.noise_rms)
+    if not all(np.all(np.isfinite(a)) for a in arrays) or \
+            not all(math.isfinite(v) for v in model.lambdas):
+        raise RegistryError(f"{name}: non-finite coefficients or scales")
+    if not all(isinstance(n, str) for n in model.feature_names + model.output_names):
+        raise RegistryError(f"{name}: feature and output names must be strings")
+    checksum = raw.get("checksum")
+    if not isinstance(checksum, str) or checksum != model_checksum(model):
+        raise RegistryError(f"{name}: checksum mismatch")
+    parent = raw.get("parent_version")
+    if parent is not None:
+        parent = _strict_int(parent, "parent_version", minimum=1)
+        if parent >= version:
+            raise RegistryError(f"{name}: parent_version {parent} not older than {version}")
+    created = _strict_int(raw.get("created_t_us"), "created_t_us")
+    metrics = raw.get("metrics")
+    if metrics is not None and not isinstance(metrics, dict):
+        raise RegistryError(f"{name}: 'metrics' must be a JSON object")
+    return ModelRecord(version, parent, created, model, metrics or {}, checksum)
