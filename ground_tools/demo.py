@@ -28,6 +28,14 @@ import numpy as np
 from dfav_fc import schema
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
 
+DEFAULT_TIMEOUT_S = 600.0   # a 20 s helix takes 1-3 min here; several vehicles take longer
+STOP_GRACE_S = 3.0          # SIGINT to the children, then SIGKILL: all gone within ~5 s
+EXIT_FAILED, EXIT_TIMEOUT, EXIT_INTERRUPTED = 1, 5, 130
+
+
+class DemoTimeout(RuntimeError):
+    """The demo's --timeout ran out."""
+
 
 def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
@@ -57,6 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true",
                    help="short run (CI): 8 s trajectory, fault at 9 s")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
+                   help="give up after this many wall seconds: stop everything, print the "
+                        f"summary, exit {EXIT_TIMEOUT} (default: {DEFAULT_TIMEOUT_S:g})")
 
 
 @dataclass
@@ -85,6 +96,8 @@ class Demo:
         self.runs: list[VehicleRun] = []
         self.lock = threading.Lock()
         self.bus: Bus | None = None
+        self.stopping = threading.Event()   # fly threads end when it is set
+        self.deadline = time.monotonic() + float(getattr(args, "timeout", DEFAULT_TIMEOUT_S))
 
     # ------------------------------------------------------------------ processes
     def _spawn(self, name: str, cmd: list[str]) -> subprocess.Popen:
@@ -166,12 +179,15 @@ class Demo:
         for topic in ("state", "reference", "diagnostics", "learner", "model"):
             self.bus.subscribe(topic, on, vehicle_id=run.vid)
 
-    def stop(self) -> None:
+    def stop(self) -> float:
+        """Stop every child (SIGINT, SIGKILL after ``STOP_GRACE_S``) and the bus; seconds."""
+        t0 = time.monotonic()
+        self.stopping.set()
         for p in self.procs:
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.pid, signal.SIGINT)
-        deadline = time.monotonic() + 10
+        deadline = t0 + STOP_GRACE_S
         for p in self.procs:
             try:
                 p.wait(timeout=max(0.1, deadline - time.monotonic()))
@@ -181,7 +197,11 @@ class Demo:
                 p.wait()
             p._dfav_log.close()  # type: ignore[attr-defined]
         if self.bus is not None:
-            self.bus.close()
+            # A Zenoh close waits for its peers; bounded, so Ctrl-C always ends the demo.
+            closer = threading.Thread(target=self.bus.close, daemon=True)
+            closer.start()
+            closer.join(1.0)
+        return time.monotonic() - t0
 
     # ------------------------------------------------------------------ flight
     def gcs(self, run: VehicleRun, *cmd: str, timeout: float = 120) -> None:
@@ -225,10 +245,13 @@ class Demo:
             link.command(g.MAV_CMD_DFAV_FLY_TRAJECTORY, ids[run.trajectory], forms[a.form],
                          a.duration)
             # Wall time: lockstep vehicles sharing the CPUs can fly slower than real time.
-            deadline = time.monotonic() + a.duration * 20 + 60
+            deadline = min(time.monotonic() + a.duration * 20 + 60, self.deadline)
             while not any("finished" in t.lower() for t in link.texts[n_texts:]):
-                if time.monotonic() > deadline:
+                if time.monotonic() > deadline or self.stopping.is_set():
                     raise g.GcsError(g.EXIT_TIMEOUT, "did not report 'finished' in time")
+                lost = g.flight_lost(link, n_texts)
+                if lost:
+                    raise g.GcsError(g.EXIT_REFUSED, f"vehicle lost: {lost}")
                 link.wait_for("STATUSTEXT", 0.5)      # sends our heartbeat every second
             step = "land"
             g.cmd_land(link, ns)
@@ -249,10 +272,13 @@ class Demo:
                 errors.append(str(exc))
 
         for run in self.runs:
-            t = threading.Thread(target=one, args=(run,))
+            # Daemon threads: a flight stuck in a wait can never keep the demo alive.
+            t = threading.Thread(target=one, args=(run,), daemon=True)
             t.start()
             threads.append(t)
         while any(t.is_alive() for t in threads):
+            if time.monotonic() > self.deadline:
+                raise DemoTimeout(f"--timeout {a.timeout:g} s ran out while flying")
             with self.lock:
                 n = sum(len(r.state) for r in self.runs)
             if not a.json and sys.stderr.isatty():
@@ -307,9 +333,18 @@ def _print(s: dict) -> None:
     print(f"  recording: {s['recording'] or 'shown live in the Rerun viewer'}")
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def main(args: argparse.Namespace) -> int:
     if args.quick:
         args.duration, args.fault_time = 8.0, 9.0
+    if not (args.timeout > 0):
+        print(f"demo: --timeout must be > 0 s, got {args.timeout}", file=sys.stderr)
+        return 2
+    with contextlib.suppress(ValueError):       # SIGTERM ends the demo like Ctrl-C
+        signal.signal(signal.SIGTERM, _interrupt)
     demo = Demo(args)
     code = 0
     try:
@@ -317,13 +352,18 @@ def main(args: argparse.Namespace) -> int:
         demo.fly()
     except KeyboardInterrupt:
         print("demo: interrupted, stopping", file=sys.stderr)
-        code = 130
+        code = EXIT_INTERRUPTED
+    except DemoTimeout as exc:
+        print(f"demo: {exc} (logs in {demo.out})", file=sys.stderr)
+        code = EXIT_TIMEOUT
     except Exception as exc:  # noqa: BLE001 - the user gets the reason and the logs
         print(f"demo: {exc} (logs in {demo.out})", file=sys.stderr)
-        code = 1
+        code = EXIT_FAILED
     finally:
-        demo.stop()
+        stop_s = demo.stop()
+        print(f"demo: stopped {len(demo.procs)} processes in {stop_s:.1f} s", file=sys.stderr)
     s = demo.summary()
+    s["exit_code"] = code
     if args.json:
         print(json.dumps(s, indent=2))
     else:

@@ -28,6 +28,10 @@ RESULTS = {v: k[len("MAV_RESULT_"):] for k, v in vars(mav).items()
            if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 
 
+# STATUSTEXTs of the daemon (dfav_fc/core/modes.py) that end a flight early.
+LOST_TEXTS = ("state lost", "failsafe: ", "auto-disarm", "vehicle restarted", "disarmed")
+
+
 class GcsError(Exception):
     def __init__(self, code: int, message: str) -> None:
         super().__init__(message)
@@ -116,6 +120,17 @@ class Link:
         return self.wait_for("LOCAL_POSITION_NED", timeout)
 
 
+def flight_lost(link: Link, since: int) -> str:
+    """The daemon's STATUSTEXT (after ``since``) saying the flight is over, or ''.
+
+    Every failsafe and every disarm is reported that way (``dfav_fc/core/modes.py``), so a
+    lost vehicle ends the command at once instead of when its wait runs out."""
+    for t in link.texts[since:]:
+        if any(k in t.lower() for k in LOST_TEXTS):
+            return t
+    return ""
+
+
 def _progress(text: str, json_out: bool) -> None:
     if not json_out:
         print(f"\r{text:<72s}", end="", file=sys.stderr, flush=True)
@@ -151,7 +166,11 @@ def cmd_takeoff(link: Link, args: argparse.Namespace) -> dict:
     out = {"takeoff": True, "alt_m": None if math.isnan(alt) else alt}
     if args.wait > 0 and not math.isnan(alt):
         end = time.monotonic() + args.wait
+        n_texts = len(link.texts)
         while time.monotonic() < end:
+            lost = flight_lost(link, n_texts)
+            if lost:
+                raise GcsError(EXIT_REFUSED, f"takeoff: vehicle lost: {lost}")
             pos = link.wait_for("LOCAL_POSITION_NED", 0.5)
             if pos is not None:
                 _progress(f"takeoff: altitude {-pos.z:5.2f} / {alt:g} m", args.json)
@@ -217,6 +236,9 @@ def cmd_fly(link: Link, args: argparse.Namespace) -> dict:
             link.heartbeat()
             next_hb = time.monotonic() + 1.0
         link.recv(0.2)
+        lost = flight_lost(link, n_texts)
+        if lost:
+            raise GcsError(EXIT_REFUSED, f"{args.trajectory}: vehicle lost: {lost}")
         done = [t for t in link.texts[n_texts:] if "finished" in t.lower()]
         pct = [t for t in link.texts[n_texts:] if "%" in t]
         _progress(f"flying {args.trajectory} ({args.form}, {args.duration:g} s): "
