@@ -45,6 +45,7 @@ from dfav_fc.adapters.mavlink_link import (
     LinkConfig,
     MavlinkLink,
     RateLimitedLog,
+    ResolvedAddress,
     load_signing_key,
     mavlink2,
     parse_address,
@@ -154,7 +155,12 @@ class Daemon:
         self.ground_link = MavlinkLink(LinkConfig("ground", cfg.ground_bind, cfg.sysid, 1,
                                                   cfg.signing_key, cfg.signing_link_id))
         self.params = ParamTable(self._param_defs(), self._apply_param)
-        self.ground = GroundServer(GroundConfig(sysid=cfg.sysid, ground_out=cfg.ground_out,
+        # Names resolve here and again on failure; the source check compares resolved IPs.
+        self.vehicle_peer = ResolvedAddress(cfg.vehicle_addr)
+        if self.vehicle_peer.error:
+            log.warning("vehicle link: %s (retrying)", self.vehicle_peer.error)
+        ground_out = tuple(ResolvedAddress(a).resolved or a for a in cfg.ground_out)
+        self.ground = GroundServer(GroundConfig(sysid=cfg.sysid, ground_out=ground_out,
                                                 home=cfg.home),
                                    self.ground_link, self.commander, self.params,
                                    self._telemetry, self.control_now_s, self.wall.now_s)
@@ -299,7 +305,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ vehicle link
     def _on_vehicle(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
-        if addr != self.config.vehicle_addr:
+        if not self.vehicle_peer.matches(addr, time.monotonic()):
             self.counters["vehicle_foreign_source"] += 1
             self.rlog("foreign", f"vehicle link: ignoring {msg.get_type()} from {addr[0]}:"
                                  f"{addr[1]} (not the vehicle {self.config.vehicle_addr})")
@@ -361,7 +367,7 @@ class Daemon:
         if last is not None and t_us == last:
             self.counters["trigger_duplicates"] += 1
             if self._last_answer is not None and wall - self._last_answer_wall > 0.1:
-                self.vehicle_link.send(self._last_answer, [self.config.vehicle_addr])
+                self._send_vehicle(self._last_answer)
                 self._last_answer_wall = wall
                 self.counters["trigger_reanswered"] += 1
             return
@@ -473,11 +479,19 @@ class Daemon:
         msg = self.vehicle_link.mav.hil_actuator_controls_encode(
             int(stamp_us) & 0xFFFFFFFFFFFFFFFF, controls, encode_mode(armed),
             HIL_FLAG_LOCKSTEP if self.lockstep else 0)
-        self.vehicle_link.send(msg, [self.config.vehicle_addr])
+        self._send_vehicle(msg)
         self._last_answer, self._last_answer_wall = msg, time.monotonic()
         self.counters["actuator_messages"] += 1
         if armed:
             self.counters["actuator_messages_armed"] += 1
+
+    def _send_vehicle(self, msg: mavlink2.MAVLink_message) -> None:
+        """To the vehicle's resolved address; a failed send resolves the name again."""
+        now = time.monotonic()
+        dest = self.vehicle_peer.get(now)
+        if dest is None or self.vehicle_link.send(msg, [dest]) == 0:
+            self.counters["vehicle_send_failures"] += 1
+            self.vehicle_peer.refresh(now)
 
     def _realtime_tick(self, wall: float) -> None:
         stamp = self._latest_imu_us if self._latest_imu_us is not None else 0

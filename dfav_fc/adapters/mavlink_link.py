@@ -306,7 +306,11 @@ class MavlinkLink:
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """``"host:port"`` -> ``(host, port)``: the address syntax of every UDP option."""
+    """``"host:port"`` -> ``(host, port)``: the address syntax of every UDP option.
+
+    ``host`` is an IPv4 literal or a name; names are resolved where the address is used
+    (:class:`ResolvedAddress`), not here, so a name that does not resolve yet (a container
+    not started) is not a configuration error."""
     host, sep, port = str(text).strip().rpartition(":")
     if not sep or not host:
         raise ValueError(f"address must be host:port, got {text!r}")
@@ -322,3 +326,59 @@ def parse_address(text: str) -> tuple[str, int]:
 def parse_addresses(text: str) -> tuple[tuple[str, int], ...]:
     """Comma-separated ``host:port`` list (empty text: no addresses)."""
     return tuple(parse_address(t) for t in str(text).split(",") if t.strip())
+
+
+def resolve_address(addr: tuple[str, int]) -> tuple[str, int]:
+    """The IPv4 (host, port) of a name or literal, as recvfrom reports a source; OSError if
+    the name does not resolve."""
+    infos = socket.getaddrinfo(addr[0], addr[1], socket.AF_INET, socket.SOCK_DGRAM)
+    if not infos:
+        raise OSError(f"{addr[0]} has no IPv4 address")
+    host, port = infos[0][4][:2]
+    return str(host), int(port)
+
+
+class ResolvedAddress:
+    """A configured ``host:port``, resolved once at start and again after a failure.
+
+    Datagrams report their source as an IP, so a source check must compare against the
+    resolved address, not the name (``('172.18.0.3', 14560) != ('sim', 14560)``). A failure is
+    a name that did not resolve (retried every ``retry_s``), a send error, or a datagram from
+    another source (the peer may have moved: a container restarted with a new IP); each
+    re-resolves at most every ``retry_s`` (wall time passed in, so this stays testable).
+    """
+
+    def __init__(self, addr: tuple[str, int], retry_s: float = 1.0,
+                 now_s: float | None = None) -> None:
+        self.configured = (str(addr[0]), int(addr[1]))
+        self.retry_s = retry_s
+        self.resolved: tuple[str, int] | None = None
+        self.error = ""
+        self.resolutions = 0
+        self._last_try: float | None = None
+        self.refresh(time.monotonic() if now_s is None else now_s, force=True)
+
+    def refresh(self, now_s: float, force: bool = False) -> tuple[str, int] | None:
+        """Resolve again (unless tried less than ``retry_s`` ago); the resolved address."""
+        if not force and self._last_try is not None and now_s - self._last_try < self.retry_s:
+            return self.resolved
+        self._last_try = now_s
+        try:
+            new = resolve_address(self.configured)
+        except (OSError, UnicodeError) as exc:
+            self.error = f"cannot resolve {self.configured[0]}: {exc}"
+            return self.resolved      # keep the last good one, if any
+        self.error = ""
+        self.resolutions += 1
+        self.resolved = new
+        return new
+
+    def get(self, now_s: float) -> tuple[str, int] | None:
+        """The resolved address; while there is none, a (rate-limited) new try."""
+        return self.resolved if self.resolved is not None else self.refresh(now_s)
+
+    def matches(self, source: tuple[str, int], now_s: float) -> bool:
+        """Whether a datagram's source is this address (re-resolving once on a mismatch)."""
+        if self.resolved is not None and source == self.resolved:
+            return True
+        return self.refresh(now_s) == source
