@@ -43,6 +43,7 @@ from dfav_fc.adapters.mavlink_link import (
     LinkConfig,
     MavlinkLink,
     RateLimitedLog,
+    ResolvedAddress,
     load_signing_key,
     mavlink2,
     parse_address,
@@ -137,7 +138,12 @@ class Daemon:
         self.ground_link = MavlinkLink(LinkConfig("ground", cfg.ground_bind, cfg.sysid, 1,
                                                   cfg.signing_key, cfg.signing_link_id))
         self.params = ParamTable(self._param_defs(), self._apply_param)
-        self.ground = GroundServer(GroundConfig(sysid=cfg.sysid, ground_out=cfg.ground_out,
+        # Names resolve here and again on failure; the source check compares resolved IPs.
+        self.vehicle_peer = ResolvedAddress(cfg.vehicle_addr)
+        if self.vehicle_peer.error:
+            log.warning("vehicle link: %s (retrying)", self.vehicle_peer.error)
+        ground_out = tuple(ResolvedAddress(a).resolved or a for a in cfg.ground_out)
+        self.ground = GroundServer(GroundConfig(sysid=cfg.sysid, ground_out=ground_out,
                                                 home=cfg.home),
                                    self.ground_link, self.commander, self.params,
                                    self._telemetry, self.control_now_s, self.wall.now_s)
@@ -258,7 +264,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ vehicle link
     def _on_vehicle(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
-        if addr != self.config.vehicle_addr:
+        if not self.vehicle_peer.matches(addr, time.monotonic()):
             self.counters["vehicle_foreign_source"] += 1
             self.rlog("foreign", f"vehicle link: ignoring {msg.get_type()} from {addr[0]}:"
                                  f"{addr[1]} (not the vehicle {self.config.vehicle_addr})")
@@ -301,7 +307,7 @@ class Daemon:
         if last is not None and t_us == last:
             self.counters["trigger_duplicates"] += 1
             if self._last_answer is not None and wall - self._last_answer_wall > 0.1:
-                self.vehicle_link.send(self._last_answer, [self.config.vehicle_addr])
+                self._send_vehicle(self._last_answer)
                 self._last_answer_wall = wall
                 self.counters["trigger_reanswered"] += 1
             return
@@ -368,11 +374,19 @@ class Daemon:
         msg = self.vehicle_link.mav.hil_actuator_controls_encode(
             int(stamp_us) & 0xFFFFFFFFFFFFFFFF, controls, encode_mode(armed),
             (HIL_FLAG_LOCKSTEP | (HIL_FLAG_HOLD if hold else 0)) if self.lockstep else 0)
-        self.vehicle_link.send(msg, [self.config.vehicle_addr])
+        self._send_vehicle(msg)
         self._last_answer, self._last_answer_wall = msg, time.monotonic()
         self.counters["actuator_messages"] += 1
         if armed:
             self.counters["actuator_messages_armed"] += 1
+
+    def _send_vehicle(self, msg: mavlink2.MAVLink_message) -> None:
+        """To the vehicle's resolved address; a failed send resolves the name again."""
+        now = time.monotonic()
+        dest = self.vehicle_peer.get(now)
+        if dest is None or self.vehicle_link.send(msg, [dest]) == 0:
+            self.counters["vehicle_send_failures"] += 1
+            self.vehicle_peer.refresh(now)
 
     def _realtime_tick(self, wall: float) -> None:
         stamp = self._latest_imu_us if self._latest_imu_us is not None else 0
@@ -653,12 +667,17 @@ def main(args: argparse.Namespace) -> int:
             previous[sig] = signal.signal(sig, lambda *_: daemon.stop())
     try:
         t0 = time.monotonic()
-        daemon.build_controller()
-        learner = _attach_learner(daemon, args)
-        if not getattr(args, "no_bus", False):
-            _attach_bus(daemon, args, learner)
-        if learner is not None:
-            learner.start()     # after the bus registered its publisher
+        try:
+            daemon.build_controller()
+            learner = _attach_learner(daemon, args)
+            if not getattr(args, "no_bus", False):
+                _attach_bus(daemon, args, learner)
+            if learner is not None:
+                learner.start()     # after the bus registered its publisher
+        except Exception as exc:   # noqa: BLE001 - start-up failed: say why and exit
+            print(f"dfav-fc run: start-up failed: {type(exc).__name__}: {exc}",
+                  file=sys.stderr, flush=True)
+            return 1
         print(f"dfav-fc run: ready in {time.monotonic() - t0:.1f} s; {daemon.summary()}",
               flush=True)
         code = daemon.run()
@@ -711,8 +730,15 @@ def _attach_bus(daemon: Daemon, args: argparse.Namespace, learner=None) -> None:
         log.warning("Zenoh bus unavailable (%s: %s): flying without telemetry and learning",
                     type(exc).__name__, exc)
         return
-    daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.stack, learner_mode=args.learner,
-                              learner=learner, adopt_from=getattr(args, "adopt_from", ()))
+    try:
+        daemon.bus_link = BusLink(bus, args.vehicle_id, daemon.stack,
+                                  learner_mode=args.learner, learner=learner,
+                                  adopt_from=getattr(args, "adopt_from", ()))
+    except BaseException:
+        # The session's threads would keep a process that failed to start alive.
+        with contextlib.suppress(Exception):
+            bus.close()
+        raise
 
 
 if __name__ == "__main__":   # python -m dfav_fc.daemon [flags]

@@ -1364,7 +1364,8 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
              "vehicle and `lost k/n` counts the others (CSV: `n_seeds` = seeds in the "
              "statistics, `diverged` = seeds lost).",
              "* Every run starts on the reference state with the true plant's hover trim on "
-             "the actuators, armed, the trajectory started at t = 0 by the commander, except the printed SLF, which starts 1 m below its "
+             "the actuators, armed, the trajectory started at t = 0 by the commander, "
+             "except the printed SLF, which starts 1 m below its "
              "40 m reference as in the paper (xi_z(0) = 39 m). In SLF that attitude is the "
              "flat theta = 0 while level flight needs ~14-18 deg nose-down, so the first "
              "~0.5 s of the theta/alpha errors "
