@@ -49,6 +49,7 @@ from dfav_fc.adapters.mavlink_link import (
     parse_address,
     parse_addresses,
 )
+from dfav_fc.core import kinds
 from dfav_fc.core.actuator_codec import (
     HIL_FLAG_HOLD,
     HIL_FLAG_LOCKSTEP,
@@ -66,7 +67,6 @@ log = logging.getLogger("dfav_fc.daemon")
 GROUND_BATCH = 32
 VEHICLE_BATCH = 256
 MAV_COMP_ID_IMU = 200
-CONTROLLER_KINDS = ("nominal", "cfc", "proposed")
 
 
 class DaemonConfigError(ValueError):
@@ -102,8 +102,8 @@ class DaemonConfig:
             raise DaemonConfigError(f"rate must be in [10, 100] Hz, got {self.rate_hz}")
         if abs(1e6 / self.rate_hz - round(1e6 / self.rate_hz)) > 1e-6:
             raise DaemonConfigError(f"rate {self.rate_hz} Hz: the period must be whole us")
-        if self.controller not in CONTROLLER_KINDS:
-            raise DaemonConfigError(f"controller must be one of {CONTROLLER_KINDS}")
+        if self.controller not in kinds.NAMES:
+            raise DaemonConfigError(f"controller must be one of {kinds.NAMES}")
         if not 1 <= self.horizon <= 400:
             raise DaemonConfigError(f"horizon must be 1..400 steps, got {self.horizon}")
         if not 1 <= self.sysid <= 255:
@@ -183,10 +183,11 @@ class Daemon:
 
     def _param_defs(self) -> list[ParamDef]:
         c, cc, env = self.config, self.config.commander, self.config.commander.envelope
-        kind = float(CONTROLLER_KINDS.index(c.controller))
+        kind = float(kinds.kind(c.controller).param_index)
         return [
             ParamDef("MAV_SYS_ID", c.sysid, 1, 255, "", "MAVLink system id", True),
-            ParamDef("DFAV_CTRL_KIND", kind, 0, 2, "", "0 nominal, 1 cfc, 2 proposed", True),
+            ParamDef("DFAV_CTRL_KIND", kind, 0, len(kinds.NAMES) - 1, "", kinds.param_doc(),
+                     True),
             ParamDef("DFAV_LOOP_RATE", c.rate_hz, 10, 100, "Hz", "control rate", True),
             ParamDef("DFAV_HORIZON", c.horizon, 1, 400, "steps", "MPC horizon (compiled)", True),
             ParamDef("DFAV_MPC_DT", 0.05, 0.01, 0.2, "s", "MPC step (compiled)", True),
@@ -500,7 +501,7 @@ RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
     "sysid": ("int", 1, "MAVLink system id (component id is 1)"),
     "clock": ("str", "lockstep", "'lockstep' (step on each trigger IMU) or 'realtime'"),
     "rate": ("float", 20.0, "control rate, Hz (10..100; lockstep: = 1 / the vehicle's period)"),
-    "controller": ("str", "proposed", "'proposed' | 'cfc' | 'nominal'"),
+    "controller": ("str", "proposed", " | ".join(f"'{k}'" for k in kinds.NAMES)),
     "horizon": ("int", 20, "MPC horizon, steps"),
     "signing_key_file": ("str", None, "MAVLink 2 signing key for the ground link: 64 hex "
                                       "digits, or a passphrase (sha256)"),
@@ -635,7 +636,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     return fn(text)
                 except ValueError as exc:
                     raise argparse.ArgumentTypeError(str(exc)) from None
-        choices = {"clock": ["lockstep", "realtime"], "controller": list(CONTROLLER_KINDS)}.get(k)
+        choices = {"clock": ["lockstep", "realtime"], "controller": list(kinds.NAMES)}.get(k)
         p.add_argument("--" + k.replace("_", "-"), dest=k, type=conv, default=argparse.SUPPRESS,
                        choices=choices, help=f"{text} (default: {default})")
 

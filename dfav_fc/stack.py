@@ -171,7 +171,9 @@ class FlightStack:
 
     @property
     def wants_learner(self) -> bool:
-        return self.config.controller == "proposed"
+        from dfav_fc.core.kinds import kind
+
+        return kind(self.config.controller).learner
 
     def close(self) -> None:
         if self.learner is not None:

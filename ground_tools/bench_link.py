@@ -44,6 +44,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from dfav_fc.adapters.mavlink_link import signing_timestamp_now  # noqa: E402
+from dfav_fc.core.kinds import NAMES as KIND_NAMES  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 MSG_ID_HIGHRES_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
@@ -549,7 +550,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--duration", type=float, default=10.0,
                    help="wall seconds of armed hover to measure (default 10)")
-    p.add_argument("--controller", default="proposed", choices=["proposed", "cfc", "nominal"])
+    p.add_argument("--controller", default="proposed", choices=list(KIND_NAMES))
 
 
 def main(args: argparse.Namespace) -> int:

@@ -27,6 +27,7 @@ import numpy as np
 
 from dfav_fc import schema
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
+from dfav_fc.core.kinds import NAMES as KIND_NAMES
 
 DEFAULT_TIMEOUT_S = 600.0   # a 20 s helix takes 1-3 min here; several vehicles take longer
 STOP_GRACE_S = 3.0          # SIGINT to the children, then SIGKILL: all gone within ~5 s
@@ -55,7 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "--vehicles); default: --trajectory for every vehicle")
     p.add_argument("--form", default="feasible", choices=["feasible", "printed"])
     p.add_argument("--duration", type=float, default=20.0, help="trajectory length, s")
-    p.add_argument("--controller", default="proposed", choices=["proposed", "cfc", "nominal"])
+    p.add_argument("--controller", default="proposed", choices=list(KIND_NAMES))
     p.add_argument("--vehicles", type=int, default=1, help="vehicle/daemon pairs")
     p.add_argument("--zenoh-port", type=int, default=0,
                    help="loopback port of the Zenoh hub the first daemon hosts (default: a "

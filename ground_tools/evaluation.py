@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from dfav_fc.core.kinds import KINDS
 from ground_tools.metrics import AXES, POSITION_AXES, UNITS, mae, tracking_errors
 
 PAPER_TRAJECTORIES: tuple[str, ...] = ("takeoff_bank_turn", "helix", "straight_level")
@@ -62,9 +63,9 @@ VARIANTS: dict[str, tuple[str, dict[str, float], str]] = {
 TRAJECTORIES: tuple[str, ...] = PAPER_TRAJECTORIES + tuple(VARIANTS)
 FORMS: tuple[str, ...] = ("printed", "feasible")
 CASES: tuple[int, ...] = (1, 2, 3)
-CONTROLLERS: tuple[str, ...] = ("proposed", "cfc", "nominal")
-LABELS = {"proposed": "Proposed", "cfc": "MPC-CFC", "nominal": "Nominal MPC"}
-COLORS = {"proposed": "tab:blue", "cfc": "tab:orange", "nominal": "tab:green"}
+CONTROLLERS: tuple[str, ...] = ("proposed", "cfc", "nominal")     # the paper's study
+LABELS = {k.name: k.label for k in KINDS.values()}
+COLORS = {k.name: k.color for k in KINDS.values()}
 STYLES = {"proposed": {"ls": "-", "lw": 1.6, "zorder": 4},
           "cfc": {"ls": "-", "lw": 1.1, "zorder": 3},
           "nominal": {"ls": (0, (5, 2, 1, 2)), "lw": 1.3, "zorder": 5}}
@@ -264,23 +265,32 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
 
     def record(t_s: float, cmd, x_true: np.ndarray) -> None:
         out = cmd.out
-        if out is None:
-            raise VehicleLost(f"the stack did not control at t={t_s:.2f} s "
-                              f"({stack.commander.mode.value})")
-        a = out.action
-        rec["t"].append(out.t_s)
+        if out is not None:
+            a = out.action
+            x_ref = np.asarray(out.x_ref, float).copy()
+            rec["x_target"].append(np.asarray(a.x_target, float).copy())
+            rec["mode"].append(str(a.mode))
+            rec["compute_ms"].append(a.compute_time_s * 1e3)
+            rec["solve_ms"].append(a.solve_time_s * 1e3)
+            rec["iterations"].append(int(a.iterations))
+        else:
+            # The stack's own fallback flies this step (state lost: the last command, or
+            # the failsafe); the reference goes on, and so does the flight.
+            x_ref = np.asarray(loop.reference.window(t_s, 1, loop.period_s).x_ref[0],
+                               dtype=float)
+            rec["x_target"].append(x_ref.copy())
+            rec["mode"].append("stack_" + str(stack.commander.guidance(t_s).action))
+            rec["compute_ms"].append(0.0)
+            rec["solve_ms"].append(0.0)
+            rec["iterations"].append(0)
+        rec["t"].append(t_s)
         rec["x"].append(x_true)
-        rec["x_ref"].append(np.asarray(out.x_ref, float).copy())
-        rec["x_target"].append(np.asarray(a.x_target, float).copy())
-        rec["mode"].append(str(a.mode))
-        rec["compute_ms"].append(a.compute_time_s * 1e3)
-        rec["solve_ms"].append(a.solve_time_s * 1e3)
-        rec["iterations"].append(int(a.iterations))
+        rec["x_ref"].append(x_ref)
         rec["model_version"].append(int(loop.controller.model_version))
-        err = float(np.linalg.norm(x_true[0:3] - out.x_ref[0:3]))
+        err = float(np.linalg.norm(x_true[0:3] - x_ref[0:3]))
         if not math.isfinite(err) or err > spec.diverge_m:
             raise VehicleLost(f"position error {err:.1f} m > {spec.diverge_m:g} m "
-                              f"at t={out.t_s:.2f} s")
+                              f"at t={t_s:.2f} s")
 
     status, reason, tb, log = "ok", "", "", None
     try:

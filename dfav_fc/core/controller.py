@@ -32,12 +32,12 @@ import numpy as np
 from dfav_fc.core.actuators import input_bounds
 from dfav_fc.core.codegen import compile_function
 from dfav_fc.core.dob import DisturbanceObserver, DobConfig
+from dfav_fc.core.kinds import kind as controller_kind
 from dfav_fc.core.model import NU, NX
 from dfav_fc.core.mpc import DYN_ROWS, Discrepancy, MpcConfig, ProblemOne, ReferenceWindow
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.trim import trim_hover
 
-KINDS = ("nominal", "cfc", "proposed")
 MODES = ("lqr", "mpc", "fallback_plan", "fallback_lqr", "fallback_hover")
 
 
@@ -54,8 +54,7 @@ class ControllerConfig:
     max_target_tilt_change_rad: float = 0.5
 
     def __post_init__(self) -> None:
-        if self.kind not in KINDS:
-            raise ValueError(f"controller kind must be one of {KINDS}, got {self.kind!r}")
+        controller_kind(self.kind)          # raises for an unknown kind
         if self.deadline_s is not None and not (math.isfinite(self.deadline_s)
                                                 and self.deadline_s > 0):
             raise ValueError(f"deadline must be > 0 s or None, got {self.deadline_s}")
@@ -108,7 +107,8 @@ class Controller:
         self.n_coef = self.problem.n_coef
         self.coef = np.zeros(self.n_coef)
         self.model_version = 0
-        self.dob = DisturbanceObserver(params, config.dob) if config.kind == "cfc" else None
+        self.kind = controller_kind(config.kind)
+        self.dob = DisturbanceObserver(params, config.dob) if self.kind.observer else None
         self._u_lo, self._u_hi = input_bounds(params, self.limits)
         self._hover = trim_hover(params, self.limits)
         self.K = self.problem.lqr_gain
@@ -204,8 +204,8 @@ class Controller:
             raise ValueError("reference contains NaN or Inf")
         xr = ref.x_ref.copy()
         xr[:, 8] += 2 * np.pi * np.round((x[8] - xr[0, 8]) / (2 * np.pi))  # yaw near x
-        d = self.disturbance_estimate if self.config.kind == "cfc" else np.zeros(6)
-        coef = self.coef if self.config.kind == "proposed" else np.zeros(self.n_coef)
+        d = self.disturbance_estimate if self.kind.observer else np.zeros(6)
+        coef = self.coef if self.kind.coefficients else np.zeros(self.n_coef)
         xr, ur = self._target(ReferenceWindow(xr, ref.u_ref), d, coef)
         e = x - xr[0]
         enorm = float(np.linalg.norm(e))
