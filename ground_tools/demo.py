@@ -47,6 +47,8 @@ def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--case", type=int, default=3, choices=[0, 1, 2, 3])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--draw", choices=["flyable", "any"], default="flyable",
+                   help="the vehicles' uncertainty draw (dfav-sim run --draw)")
     p.add_argument("--fault-time", type=float, default=16.0,
                    help="wing fault at this vehicle time, s (take-off takes ~5 s)")
     p.add_argument("--altitude", type=float, default=5.0, help="take-off altitude, m")
@@ -122,6 +124,7 @@ class Demo:
             self._spawn(f"sim-{vid}", [py, "-m", "sim_bridge.cli", "run", "--clock", "lockstep",
                                        "--case", str(a.case), "--seed", str(a.seed + i),
                                        "--fault-time", str(a.fault_time), "--start", "ground",
+                                       "--draw", getattr(a, "draw", "flyable"),
                                        "--truth-log", str(self.out / f"truth-{vid}.npz"),
                                        "--bind", f"127.0.0.1:{sim_port}",
                                        "--peer", f"127.0.0.1:{fc_port}"])

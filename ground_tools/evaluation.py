@@ -129,6 +129,7 @@ class RunSpec:
     # same vehicle before the run, whose baseline model the run starts from; 0 = learn
     # online from physics alone.
     preflight_s: float = 30.0
+    draw: str = "flyable"          # sim_bridge.scenario.draw_params
 
     @property
     def run_id(self) -> str:
@@ -184,13 +185,14 @@ def _rounded(a: np.ndarray, decimals: int = 5) -> list:
 
 
 @functools.lru_cache(maxsize=32)
-def identified_baseline(seed: int, uncertainty: float, duration_s: float
-                        ) -> tuple[Any, dict[str, Any]]:
+def identified_baseline(seed: int, uncertainty: float, duration_s: float,
+                        draw: str = "flyable") -> tuple[Any, dict[str, Any]]:
     """The identification flight of one vehicle (seed), once per worker process."""
     from sim_bridge.identification import IdentificationConfig, identification_flight
     from sim_bridge.scenario import plant_config
 
-    return identification_flight(plant_config(1, seed=seed, uncertainty=uncertainty),
+    return identification_flight(plant_config(1, seed=seed, uncertainty=uncertainty,
+                                              draw=draw),
                                  config=IdentificationConfig(duration_s=duration_s))
 
 
@@ -230,7 +232,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     stack = study_stack(spec, params)
     loop = stack.loop
     pcfg = plant_config(spec.case, seed=spec.seed, uncertainty=spec.uncertainty,
-                        fault_time_s=spec.fault_time_s)
+                        fault_time_s=spec.fault_time_s, draw=spec.draw)
     x0 = initial_state(spec.trajectory, spec.form, ref)
     if x0 is None:
         x0 = np.asarray(ref.window(0.0, 1, loop.period_s).x_ref[0], dtype=float).copy()
@@ -243,7 +245,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         initial = None
         if spec.preflight_s > 0:
             initial, preflight = identified_baseline(spec.seed, spec.uncertainty,
-                                                     spec.preflight_s)
+                                                     spec.preflight_s, spec.draw)
         library = loop.controller.problem.discrepancy.library
         learner = LearnerThread(params, STACK_LEARNER, library=library)
         if initial is not None:
@@ -761,7 +763,7 @@ def figure_wind(results: list[dict[str, Any]], seed: int, path: Path) -> bool:
     cands.sort(key=lambda r: (r["spec"]["case"] != 2, r["diverged"], -r["steps"]))
     r = cands[0]
     s = r["spec"]
-    wcfg = plant_config(s["case"], seed=s["seed"]).wind
+    wcfg = plant_config(s["case"], seed=s["seed"], draw=s.get("draw", "flyable")).wind
     tw = np.asarray(r["trace"]["wind_t_s"])
     total = np.asarray(r["trace"]["wind_frd_m_s"])
     sinus = (sinusoidal_wind_frd_m_s(tw, wcfg.sinusoid_amplitude_m_s) if wcfg.sinusoid
@@ -914,7 +916,8 @@ THRUST_MARGIN_MIN = 1.3
 
 
 def plant_authority(seeds: list[int], uncertainty: float,
-                    speeds: tuple[float, ...] = (6.0, 10.0)) -> list[dict[str, Any]]:
+                    speeds: tuple[float, ...] = (6.0, 10.0),
+                    draw: str = "flyable") -> list[dict[str, Any]]:
     """What each seed's true plant can hold, from its own trims (calm air, no controller).
 
     Vane use = max |delta| / delta_max of the hover or level-flight trim (inf: no trim inside
@@ -937,7 +940,7 @@ def plant_authority(seeds: list[int], uncertainty: float,
 
     out = []
     for seed in seeds:
-        pc = plant_config(3, seed=seed, uncertainty=uncertainty)
+        pc = plant_config(3, seed=seed, uncertainty=uncertainty, draw=draw)
         q = pc.params
         eff = "wing_right_eff" if pc.fault.wing == "right" else "wing_left_eff"
         qf = q.replace(**{eff: 0.0})
@@ -1316,6 +1319,24 @@ def _grid_table(idx, grid: dict[str, Any], cell: Callable[[list[dict[str, Any]]]
     return lines
 
 
+def draws_bullet(grid: dict[str, Any]) -> str:
+    from dfav_fc.core.params import VehicleParams
+    from sim_bridge.scenario import draw_params
+
+    draw = grid.get("draw", "flyable")
+    if draw != "flyable":
+        return "* Vehicles: the raw 30 % draw of each seed (`--draw any`), flyable or not."
+    refused = {s: draw_params(VehicleParams(), grid["uncertainty"], s)[1]
+               for s in grid["seeds"]}
+    total = sum(refused.values())
+    per = ", ".join(f"seed {s}: {n}" for s, n in refused.items() if n)
+    return (f"* Vehicles: flyable draws (`--draw flyable`, `sim_bridge/scenario.py`): a draw "
+            f"whose true plant cannot trim hover and level flight at 6 and 10 m/s, with and "
+            f"without the wing fault, inside 80 % of each actuator's range with a thrust "
+            f"margin >= 1.3 is redrawn from the seed's stream. {total} draws refused for "
+            f"{len(grid['seeds'])} vehicles" + (f" ({per})." if per else "."))
+
+
 def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
                figures: list[tuple[str, str]], campaign_timing=None, timing_results=None,
                late_rows=None) -> None:
@@ -1340,6 +1361,7 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
              f"{', '.join(grid['forms'])}; cases {', '.join(map(str, grid['cases']))}; "
              f"controllers {', '.join(LABELS[c] for c in ctrls)}; seeds "
              f"{', '.join(map(str, grid['seeds']))}.",
+             draws_bullet(grid),
              f"* {grid['duration']:g} s per flight"
              f"{' (as the paper)' if grid['duration'] == 10 else ''}; prediction horizon "
              f"N = {grid['horizon']} x 0.05 s; solver `{grid['solver']}`; 30 % parametric "
@@ -1415,7 +1437,7 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
         return text
 
     lines += ["## Lost runs", ""] + _grid_table(idx, grid, lost_cell)
-    auth = plant_authority(grid["seeds"], grid["uncertainty"])
+    auth = plant_authority(grid["seeds"], grid["uncertainty"], draw=grid.get("draw", "flyable"))
     lines += ["", "## Plant authority per seed", "",
               "The seed draws the true plant's 30 % parameter errors. Its own trims (calm air, "
               "no controller: `dfav_fc/core/trim.py` on the true parameters) show how much of "
@@ -1560,6 +1582,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="re-fly the feasible paper trajectories (first seed) one run at a time "
                         "for the timing table and Fig. 9; auto: on when --jobs > 1 without "
                         "--quick (parallel runs share the cores and inflate the timings)")
+    p.add_argument("--draw", choices=["flyable", "any"], default="flyable",
+                   help="flyable (default): redraw a vehicle that cannot trim hover and "
+                        "6/10 m/s level flight (sim_bridge.scenario.flyable); any: raw draw")
     p.add_argument("--preflight", type=float, default=30.0, metavar="S",
                    help="proposed controller: seconds of identification flight on the same "
                         "vehicle (calm air, multisine) whose baseline model each run starts "
@@ -1579,7 +1604,7 @@ def _grid(args: argparse.Namespace) -> dict[str, Any]:
         "duration": args.duration or base["duration"],
         "horizon": args.horizon, "solver": args.solver, "fault_time": args.fault_time,
         "uncertainty": args.uncertainty, "diverge_m": args.diverge_m,
-        "preflight_s": args.preflight,
+        "preflight_s": args.preflight, "draw": args.draw,
     }
     g["late_from_s"] = args.late_from if args.late_from is not None else 0.6 * g["duration"]
     # De-duplicate, keep order.
@@ -1600,7 +1625,8 @@ def build_specs(grid: dict[str, Any], traces: str = "first") -> list[RunSpec]:
                             grid["horizon"], grid["solver"], grid["fault_time"],
                             grid["uncertainty"], grid["diverge_m"], grid["late_from_s"],
                             keep_trace=traces == "all" or (traces == "first" and k == 0),
-                            preflight_s=float(grid.get("preflight_s", 30.0))))
+                            preflight_s=float(grid.get("preflight_s", 30.0)),
+                            draw=grid.get("draw", "flyable")))
     return specs
 
 

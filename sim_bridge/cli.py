@@ -49,7 +49,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     try:
         cfg = IdentificationConfig(duration_s=args.duration)
-        pcfg = plant_config(1, seed=args.seed, uncertainty=args.uncertainty)
+        pcfg = plant_config(1, seed=args.seed, uncertainty=args.uncertainty, draw=args.draw)
     except ValueError as exc:
         print(f"dfav-sim identify: {exc}", file=sys.stderr)
         return 2
@@ -87,6 +87,9 @@ RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
     "case": ("int", 0, "scenario case 0..3 (see sim_bridge.scenario.CASES)"),
     "seed": ("int", 0, "seed of the uncertainty draw and the turbulence"),
     "uncertainty": ("float", 0.3, "parametric uncertainty fraction (cases 1-3)"),
+    "draw": ("str", "flyable", "'flyable': redraw an uncertainty draw whose true plant cannot "
+                               "trim hover and 6/10 m/s level flight (with and without the "
+                               "wing fault) inside 80 % of its actuators; 'any': the raw draw"),
     "fault_time": ("float", 3.0, "case 3: wing-fault time, s"),
     "fault_wing": ("str", "right", "case 3: 'left' or 'right'"),
     "clock": ("str", "lockstep", "'lockstep' or 'realtime'"),
@@ -195,7 +198,7 @@ def build_run_configs(opts: dict[str, Any]):  # -> (VehicleConfig, PlantConfig, 
     try:
         pc = plant_config(opts["case"], seed=opts["seed"], uncertainty=opts["uncertainty"],
                           fault_time_s=opts["fault_time"], fault_wing=opts["fault_wing"],
-                          ground_z_ned_m=0.0)
+                          ground_z_ned_m=0.0, draw=opts["draw"])
         sensor_kw = dict(opts.get("sensors") or {})
         seed = opts["sensor_seed"] if opts["sensor_seed"] is not None else opts["seed"]
         sc = (SensorConfig(seed=seed, **sensor_kw) if opts["noise"]
@@ -277,7 +280,8 @@ def _add_run_arguments(r: argparse.ArgumentParser) -> None:
                 except ValueError as exc:
                     raise argparse.ArgumentTypeError(str(exc)) from None
         choices = {"case": [0, 1, 2, 3], "clock": ["lockstep", "realtime"],
-                   "start": ["hover", "ground"], "fault_wing": ["left", "right"]}.get(k)
+                   "start": ["hover", "ground"], "fault_wing": ["left", "right"],
+                   "draw": ["flyable", "any"]}.get(k)
         r.add_argument(flag, dest=k, type=conv, default=argparse.SUPPRESS, choices=choices,
                        help=help_text)
 
@@ -296,6 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
                                         "registry that dfav-fc run --registry resumes")
     i.add_argument("--seed", type=int, default=0, help="the vehicle: uncertainty draw seed")
     i.add_argument("--uncertainty", type=float, default=0.3, help="parametric uncertainty")
+    i.add_argument("--draw", choices=["flyable", "any"], default="flyable",
+                   help="the vehicle of --seed as dfav-sim run --draw draws it")
     i.add_argument("--duration", type=float, default=30.0, help="flight time, s (>= 5)")
     i.add_argument("--registry", default=None, metavar="DIR", help="store the model here")
     i.add_argument("--json", action="store_true", help="machine-readable output")

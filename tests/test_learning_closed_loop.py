@@ -207,12 +207,13 @@ def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild(wi
 
 
 def test_identification_flight_aborts_a_departing_vehicle_and_retries_smaller():
-    """Seed 2's true plant cannot follow the full multisine (nominal MPC departs by > 1 m):
+    """Seed 2's raw draw (``draw='any'``: the flyable draw redraws it) cannot follow the
+    full multisine (nominal MPC departs by > 1 m):
     that flight is aborted (its data would describe a vehicle out of control) and flown
     again at half amplitude, whose baseline is the one returned."""
     from sim_bridge.identification import identification_flight
 
-    rec, report = identification_flight(plant_config(1, seed=2))
+    rec, report = identification_flight(plant_config(1, seed=2, draw="any"))
     attempts = report["attempts"]
     assert attempts[0]["amplitude_scale"] == 1.0 and attempts[0]["aborted"]
     assert attempts[0]["max_pos_err_m"] > 1.0
