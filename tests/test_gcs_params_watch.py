@@ -20,7 +20,9 @@ def gcs(*args: str, ok: bool = True) -> subprocess.CompletedProcess:
 
 def test_params_list_get_set_with_units_and_watch_frames():
     zport = free_port()
-    stack = Stack(daemon_args=("--zenoh-port", str(zport))).start()
+    # 60 s idle disarm: lockstep runs several times faster than real time, and a separate
+    # dfav-gcs process per step takes a wall second or more on a loaded machine
+    stack = Stack(daemon_args=("--zenoh-port", str(zport), "--idle-disarm", "60")).start()
     conn = ["--connect", f"udpout:127.0.0.1:{stack.ground_port}", "--timeout", "10"]
     try:
         listed = json.loads(gcs("params", "list", *conn, "--json").stdout)
