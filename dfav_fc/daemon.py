@@ -33,7 +33,6 @@ import select
 import signal
 import sys
 import time
-import tomllib
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,8 +45,6 @@ from dfav_fc.adapters.mavlink_link import (
     ResolvedAddress,
     load_signing_key,
     mavlink2,
-    parse_address,
-    parse_addresses,
 )
 from dfav_fc.core import kinds
 from dfav_fc.core.actuator_codec import (
@@ -56,10 +53,11 @@ from dfav_fc.core.actuator_codec import (
     N_CONTROLS,
     encode_mode,
 )
+from dfav_fc.core.controller import ControllerConfig
 from dfav_fc.core.estimator import EstimatorConfig
 from dfav_fc.core.modes import CommanderConfig
-from dfav_fc.core.safety import Envelope
 from dfav_fc.ground import GroundConfig, GroundServer, Home, ParamDef, ParamTable, Telemetry
+from dfav_fc.settings import SettingsError
 from dfav_fc.stack import FlightStack, StackConfig
 
 log = logging.getLogger("dfav_fc.daemon")
@@ -69,8 +67,7 @@ VEHICLE_BATCH = 256
 MAV_COMP_ID_IMU = 200
 
 
-class DaemonConfigError(ValueError):
-    """A bad ``dfav-fc run`` option (command line or TOML file)."""
+DaemonConfigError = SettingsError     # a bad ``dfav-fc run`` option (CLI, TOML, PARAM)
 
 
 @dataclass(frozen=True)
@@ -94,6 +91,8 @@ class DaemonConfig:
     ground_hold: bool = True            # lockstep: vehicle time holds on the ground
     apply_models: bool = False          # False: learned models in shadow mode
     flight_log: str | None = None       # write the stack's flight log here (.npz) at exit
+    # The controller as configured (kind and horizon above win; see dfav_fc/settings.py).
+    controller_config: ControllerConfig = field(default_factory=ControllerConfig)
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -130,7 +129,8 @@ class Daemon:
             period_us=cfg.period_us, controller=cfg.controller, horizon=cfg.horizon,
             lockstep=self.lockstep, ground_hold=cfg.ground_hold,
             idle_fan_fraction=cfg.idle_fan_fraction, commander=cfg.commander,
-            estimator=cfg.estimator, apply_models=cfg.apply_models))
+            estimator=cfg.estimator, apply_models=cfg.apply_models,
+            controller_config=cfg.controller_config))
         self.estimator = self.stack.estimator
         self.commander = self.stack.commander
         self.limits, self.trim = self.stack.limits, self.stack.trim
@@ -182,69 +182,37 @@ class Daemon:
         self.stack.build_controller()
 
     def _param_defs(self) -> list[ParamDef]:
-        c, cc, env = self.config, self.config.commander, self.config.commander.envelope
-        kind = float(kinds.kind(c.controller).param_index)
-        return [
-            ParamDef("MAV_SYS_ID", c.sysid, 1, 255, "", "MAVLink system id", True),
-            ParamDef("DFAV_CTRL_KIND", kind, 0, len(kinds.NAMES) - 1, "", kinds.param_doc(),
-                     True),
-            ParamDef("DFAV_LOOP_RATE", c.rate_hz, 10, 100, "Hz", "control rate", True),
-            ParamDef("DFAV_HORIZON", c.horizon, 1, 400, "steps", "MPC horizon (compiled)", True),
-            ParamDef("DFAV_MPC_DT", 0.05, 0.01, 0.2, "s", "MPC step (compiled)", True),
-            ParamDef("DFAV_Q_POS", 40.0, 0, 1e4, "1/m^2", "MPC position weight (compiled)", True),
-            ParamDef("DFAV_Q_VEL", 4.0, 0, 1e4, "s^2/m^2", "MPC velocity weight (compiled)", True),
-            ParamDef("DFAV_Q_ATT", 2.0, 0, 1e4, "1/rad^2", "MPC roll/pitch weight (compiled)",
-                     True),
-            ParamDef("DFAV_TERM_RAD", 0.04, 0.0, 1.0, "", "terminal region radius (LQR inside)"),
-            ParamDef("DFAV_DEADLINE", 0.0, 0.0, 100.0, "ms", "MPC solve deadline, 0 = none"),
-            ParamDef("COM_OF_LOSS_T", cc.offboard_timeout_s, 0.2, 10.0, "s",
-                     "offboard setpoint loss -> hold"),
-            ParamDef("DFAV_OFB_LAND_T", cc.offboard_loss_land_s, 0.5, 60.0, "s",
-                     "hold after offboard loss, then land"),
-            ParamDef("DFAV_STATE_LOSS", cc.state_loss_timeout_s, 0.1, 5.0, "s",
-                     "vehicle state loss -> failsafe"),
-            ParamDef("DFAV_FS_TRIM_T", cc.failsafe_trim_s, 0.1, 10.0, "s",
-                     "failsafe: hover trim this long, then cut"),
-            ParamDef("MIS_TAKEOFF_ALT", cc.takeoff_alt_m, 0.5, 50.0, "m",
-                     "default takeoff climb above the current altitude"),
-            ParamDef("MPC_TKO_SPEED", cc.takeoff_speed_m_s, 0.2, 5.0, "m/s", "takeoff speed"),
-            ParamDef("MPC_LAND_SPEED", cc.land_speed_m_s, 0.2, 3.0, "m/s", "landing speed"),
-            ParamDef("DFAV_GOTO_SPEED", cc.goto_speed_m_s, 0.5, env.max_speed_m_s, "m/s",
-                     "reposition speed"),
-            ParamDef("COM_DISARM_LAND", cc.land_disarm_s, 0.1, 20.0, "s",
-                     "landed this long -> disarm"),
-            ParamDef("COM_DISARM_PRFLT", cc.idle_disarm_s, 1.0, 60.0, "s",
-                     "armed idle on the ground this long -> disarm"),
-            ParamDef("GF_MAX_HOR_DIST", env.max_horizontal_m, 1.0, 1e5, "m",
-                     "geofence |north|, |east|", True),
-            ParamDef("GF_MAX_VER_DIST", env.max_altitude_m, 1.0, 1e4, "m",
-                     "geofence ceiling above home", True),
-            ParamDef("DFAV_MAX_SPEED", env.max_speed_m_s, 0.1, 100.0, "m/s",
-                     "setpoint speed limit", True),
-        ]
+        """The PARAM table, generated from the settings registry (dfav_fc/settings.py)."""
+        from dfav_fc import settings
 
-    _COMMANDER_PARAMS = {"COM_OF_LOSS_T": "offboard_timeout_s",
-                         "DFAV_OFB_LAND_T": "offboard_loss_land_s",
-                         "DFAV_STATE_LOSS": "state_loss_timeout_s",
-                         "DFAV_FS_TRIM_T": "failsafe_trim_s", "MIS_TAKEOFF_ALT": "takeoff_alt_m",
-                         "MPC_TKO_SPEED": "takeoff_speed_m_s", "MPC_LAND_SPEED": "land_speed_m_s",
-                         "DFAV_GOTO_SPEED": "goto_speed_m_s", "COM_DISARM_LAND": "land_disarm_s",
-                         "COM_DISARM_PRFLT": "idle_disarm_s"}
+        out = []
+        for st in settings.SETTINGS:
+            if st.param:
+                lo, hi = settings.param_range(st)
+                out.append(ParamDef(st.param, settings.param_value(st, self.config), lo, hi,
+                                    settings.param_unit(st), settings.param_doc(st),
+                                    not st.in_flight))
+        return out
 
     def _apply_param(self, name: str, value: float) -> str:
-        if name in self._COMMANDER_PARAMS:
-            self.commander.replace_config(dataclasses.replace(
-                self.commander.config, **{self._COMMANDER_PARAMS[name]: value}))
+        from dfav_fc import settings
+
+        st = settings.BY_PARAM.get(name)
+        if st is None or not st.in_flight:
+            return f"{name} cannot be changed at runtime"
+        sec, fld = st.target.split(".")
+        v = value / st.param_scale
+        if st.key == "deadline":
+            v = v if v > 0 else None
+        if sec == "commander":
+            self.commander.replace_config(dataclasses.replace(self.commander.config,
+                                                              **{fld: v}))
             return ""
-        if self.loop is None:
-            return "controller not built yet"
-        ctrl = self.loop.controller
-        if name == "DFAV_TERM_RAD":
-            ctrl.config = dataclasses.replace(ctrl.config, terminal_radius=value)
-            return ""
-        if name == "DFAV_DEADLINE":
-            ctrl.config = dataclasses.replace(ctrl.config,
-                                              deadline_s=value * 1e-3 if value > 0 else None)
+        if sec == "controller":
+            if self.loop is None:
+                return "controller not built yet"
+            ctrl = self.loop.controller
+            ctrl.config = dataclasses.replace(ctrl.config, **{fld: v})
             return ""
         return f"{name} cannot be changed at runtime"
 
@@ -490,83 +458,16 @@ def _fmt(addr: tuple[str, int]) -> str:
 
 
 # ---------------------------------------------------------------------- command line
-# key (TOML key = argparse dest; '-' or '_' in TOML): type, default, help
-RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
-    "vehicle_bind": ("addr", "127.0.0.1:14561", "vehicle link: our UDP address"),
-    "vehicle": ("addr", "127.0.0.1:14560", "vehicle link: the vehicle (only its data is used)"),
-    "ground_bind": ("addr", "127.0.0.1:14580",
-                    "ground link: our UDP address (clients: udpout://HOST:PORT)"),
-    "ground_out": ("addrs", "", "comma-separated addresses always sent telemetry, e.g. "
-                                "127.0.0.1:14550 (QGC) or 127.0.0.1:14540 (MAVSDK udpin)"),
-    "sysid": ("int", 1, "MAVLink system id (component id is 1)"),
-    "clock": ("str", "lockstep", "'lockstep' (step on each trigger IMU) or 'realtime'"),
-    "rate": ("float", 20.0, "control rate, Hz (10..100; lockstep: = 1 / the vehicle's period)"),
-    "controller": ("str", "proposed", " | ".join(f"'{k}'" for k in kinds.NAMES)),
-    "horizon": ("int", 20, "MPC horizon, steps"),
-    "signing_key_file": ("str", None, "MAVLink 2 signing key for the ground link: 64 hex "
-                                      "digits, or a passphrase (sha256)"),
-    "signing_link_id": ("int", 0, "link id of our signed messages"),
-    "offboard_timeout": ("float", 1.0, "offboard setpoint loss -> hold, s"),
-    "offboard_land_after": ("float", 5.0, "hold after offboard loss, then land, s"),
-    "state_loss_timeout": ("float", 0.5, "vehicle state loss -> failsafe, s"),
-    "failsafe_trim_time": ("float", 2.0, "failsafe: hover trim this long, then cut, s"),
-    "takeoff_alt": ("float", 2.5, "default takeoff climb above the current altitude, m"),
-    "idle_disarm": ("float", 10.0, "armed but idle on the ground this long -> disarm, s"),
-    "geofence_horizontal": ("float", 500.0, "geofence |north|, |east| around home, m"),
-    "geofence_altitude": ("float", 120.0, "geofence ceiling above home, m"),
-    "max_speed": ("float", 15.0, "setpoint speed limit, m/s"),
-    "home_lat": ("float", 47.397742, "home latitude, deg"),
-    "home_lon": ("float", 8.545594, "home longitude, deg"),
-    "home_alt": ("float", 488.0, "home altitude AMSL, m"),
-    "vehicle_timeout": ("float", 1.0, "wall time without vehicle data -> 'link silent', s"),
-    "log_level": ("str", "info", "debug | info | warning | error"),
-}
-_UNSET = object()
-
-
-def _convert(key: str, kind: str, value: Any, where: str) -> Any:
-    ok = {"int": isinstance(value, int) and not isinstance(value, bool),
-          "float": isinstance(value, int | float) and not isinstance(value, bool)
-          }.get(kind, isinstance(value, str))
-    if not ok:
-        raise DaemonConfigError(f"{where}: '{key}' must be {kind}, got {value!r}")
-    try:
-        if kind == "addr":
-            return parse_address(value)
-        if kind == "addrs":
-            return parse_addresses(value)
-    except ValueError as exc:
-        raise DaemonConfigError(f"{where}: '{key}': {exc}") from None
-    return float(value) if kind == "float" else value
-
-
 def resolve_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Defaults <- TOML file (--config) <- command line (flags actually given)."""
-    opts = {k: (_convert(k, kind, d, "default") if d is not None else None)
-            for k, (kind, d, _) in RUN_OPTIONS.items()}
-    path = getattr(args, "config", None)
-    if path:
-        try:
-            with open(path, "rb") as fh:
-                raw = tomllib.load(fh)
-        except OSError as exc:
-            raise DaemonConfigError(f"cannot read config {path}: {exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise DaemonConfigError(f"{path}: invalid TOML: {exc}") from None
-        for key, value in raw.items():
-            k = key.replace("-", "_")
-            if k not in RUN_OPTIONS:
-                raise DaemonConfigError(f"{path}: unknown key {key!r}; valid: "
-                                        f"{sorted(RUN_OPTIONS)}")
-            opts[k] = _convert(key, RUN_OPTIONS[k][0], value, str(path))
-    for k in RUN_OPTIONS:
-        v = getattr(args, k, _UNSET)
-        if v is not _UNSET:
-            opts[k] = v
-    return opts
+    """Defaults (the config dataclasses) <- TOML file (--config) <- command line."""
+    from dfav_fc import settings
+
+    return settings.resolve(args)
 
 
 def build_config(opts: dict[str, Any]) -> DaemonConfig:
+    from dfav_fc import settings
+
     try:
         key = None
         if opts["signing_key_file"]:
@@ -574,21 +475,7 @@ def build_config(opts: dict[str, Any]) -> DaemonConfig:
                 key = load_signing_key(opts["signing_key_file"])
             except OSError as exc:
                 raise DaemonConfigError(f"cannot read signing key: {exc}") from None
-        env = Envelope(max_horizontal_m=opts["geofence_horizontal"],
-                       max_altitude_m=opts["geofence_altitude"], max_speed_m_s=opts["max_speed"])
-        cc = CommanderConfig(envelope=env, offboard_timeout_s=opts["offboard_timeout"],
-                             offboard_loss_land_s=opts["offboard_land_after"],
-                             state_loss_timeout_s=opts["state_loss_timeout"],
-                             failsafe_trim_s=opts["failsafe_trim_time"],
-                             takeoff_alt_m=opts["takeoff_alt"],
-                             idle_disarm_s=opts["idle_disarm"])
-        return DaemonConfig(
-            vehicle_bind=opts["vehicle_bind"], vehicle_addr=opts["vehicle"],
-            ground_bind=opts["ground_bind"], ground_out=opts["ground_out"], sysid=opts["sysid"],
-            clock=opts["clock"], rate_hz=opts["rate"], controller=opts["controller"],
-            horizon=opts["horizon"], signing_key=key, signing_link_id=opts["signing_link_id"],
-            vehicle_timeout_s=opts["vehicle_timeout"], commander=cc,
-            home=Home(opts["home_lat"], opts["home_lon"], opts["home_alt"]))
+        return settings.build(opts, key)
     except DaemonConfigError:
         raise
     except (TypeError, ValueError) as exc:
@@ -596,49 +483,15 @@ def build_config(opts: dict[str, Any]) -> DaemonConfig:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``--config`` and the Zenoh options, then one option per setting (dfav_fc/settings.py);
+    every setting is also a key of the TOML file."""
+    from dfav_fc import settings
     from dfav_fc.adapters.zenoh_bus import add_bus_arguments
-    from dfav_fc.bus_link import LEARNER_MODES
 
-    p.add_argument("--vehicle-id", default="dfav1",
-                   help="Zenoh namespace dfav/<id>/... of this vehicle (default: dfav1)")
-    p.add_argument("--no-bus", action="store_true",
-                   help="no Zenoh bus (no telemetry, no model updates, no learner)")
-    p.add_argument("--learner", choices=LEARNER_MODES, default="builtin",
-                   help="builtin thread (default), external (dfav-fc learner), or off")
-    def adopt_list(text: str) -> tuple[str, ...]:
-        from dfav_fc.adapters.zenoh_bus import parse_adopt_from
-        try:
-            return parse_adopt_from(text)
-        except ValueError as exc:   # SchemaError: a malformed vehicle id
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    p.add_argument("--adopt-from", type=adopt_list, default=(), metavar="ID,ID|*",
-                   help="also accept model updates other vehicles publish (comma-separated "
-                        "vehicle ids, or '*' for all), through the same checks as our own; "
-                        "default: none (foreign updates are refused and counted)")
-    p.add_argument("--learned-models", choices=("shadow", "apply"), default="shadow",
-                   help="shadow (default): learn and publish, fly on physics; apply: the "
-                        "controller takes the learned models (watchdog-guarded)")
-    p.add_argument("--flight-log", default=None, metavar="FILE.npz",
-                   help="write the stack's flight log (per control step) here at exit")
-    p.add_argument("--registry", default=None, metavar="DIR",
-                   help="persist accepted models here; a restart resumes the last good one")
-    add_bus_arguments(p, role="hub")
     p.add_argument("--config", metavar="TOML", default=None,
-                   help="config file; its keys mirror these flags (the command line wins)")
-    for k, (kind, default, text) in RUN_OPTIONS.items():
-        conv: Any = {"int": int, "float": float}.get(kind, str)
-        if kind in ("addr", "addrs"):
-            fn = parse_address if kind == "addr" else parse_addresses
-
-            def conv(text: str, fn=fn) -> Any:
-                try:
-                    return fn(text)
-                except ValueError as exc:
-                    raise argparse.ArgumentTypeError(str(exc)) from None
-        choices = {"clock": ["lockstep", "realtime"], "controller": list(kinds.NAMES)}.get(k)
-        p.add_argument("--" + k.replace("_", "-"), dest=k, type=conv, default=argparse.SUPPRESS,
-                       choices=choices, help=f"{text} (default: {default})")
+                   help="config file; its keys are the settings below (the command line wins)")
+    add_bus_arguments(p, role="hub")
+    settings.add_arguments(p)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -647,9 +500,8 @@ def main(args: argparse.Namespace) -> int:
         level = getattr(logging, str(opts["log_level"]).upper(), None)
         if not isinstance(level, int):
             raise DaemonConfigError(f"unknown log_level {opts['log_level']!r}")
-        cfg = dataclasses.replace(
-            build_config(opts), apply_models=getattr(args, "learned_models", "") == "apply",
-            flight_log=getattr(args, "flight_log", None))
+        cfg = build_config(opts)
+        args = argparse.Namespace(**{**vars(args), **opts})   # resolved (TOML included)
     except DaemonConfigError as exc:
         print(f"dfav-fc run: {exc}", file=sys.stderr)
         return 2
@@ -671,7 +523,7 @@ def main(args: argparse.Namespace) -> int:
         try:
             daemon.build_controller()
             learner = _attach_learner(daemon, args)
-            if not getattr(args, "no_bus", False):
+            if args.bus:
                 _attach_bus(daemon, args, learner)
             if learner is not None:
                 learner.start()     # after the bus registered its publisher

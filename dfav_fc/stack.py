@@ -57,6 +57,7 @@ class StackConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     handoff_budget_s: float = 0.1
     apply_models: bool = True           # False: shadow mode (learn, check, never fly)
+    controller_config: object = None    # ControllerConfig (kind/horizon/solver above win)
 
     def __post_init__(self) -> None:
         if not 10_000 <= self.period_us <= 100_000:
@@ -140,6 +141,8 @@ class FlightStack:
     def build_controller(self) -> None:
         """The same ControlLoop class as every test; the library discrepancy makes the
         learner's coefficients fit (the first build compiles, later ones load the cache)."""
+        import dataclasses
+
         from dfav_fc.core.controller import Controller, ControllerConfig
         from dfav_fc.core.learned import LibraryDiscrepancy
         from dfav_fc.core.library import default_library
@@ -149,10 +152,10 @@ class FlightStack:
 
         cfg = self.config
         params, limits = cfg.commander.params, self.limits
-        ctrl = Controller(ControllerConfig(kind=cfg.controller,
-                                           mpc=MpcConfig(horizon=cfg.horizon,
-                                                         solver=cfg.solver)),
-                          params, limits, LibraryDiscrepancy(default_library(params)))
+        base = cfg.controller_config or ControllerConfig(mpc=MpcConfig())
+        ctrl_cfg = dataclasses.replace(base, kind=cfg.controller, mpc=dataclasses.replace(
+            base.mpc, horizon=cfg.horizon, solver=cfg.solver))
+        ctrl = Controller(ctrl_cfg, params, limits, LibraryDiscrepancy(default_library(params)))
         self.loop = ControlLoop(ctrl, HoldReference((0.0, 0.0, 0.0), 0.0, params), params,
                                 limits, cfg.period_us * 1e-6)
         self.gate = ModelGate(ctrl, ctrl.problem.discrepancy.library.names)

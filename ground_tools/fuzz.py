@@ -356,7 +356,7 @@ def _daemon_toml_target() -> Target:
 
 
 def _daemon_keys() -> list[str]:
-    from dfav_fc.daemon import RUN_OPTIONS
+    from dfav_fc.settings import BY_KEY as RUN_OPTIONS
 
     return list(RUN_OPTIONS)
 

@@ -403,12 +403,15 @@ def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
             assert stack.daemon.poll() is None, stack.logs()
         fuzz_wall_s = time.monotonic() - t0
         # the loop keeps going after the flood
-        # (a condition, not a rate: in lockstep the step may wait for the learner's fit)
-        n_mid = len(stack.tap.answer_ns)
+        # (a condition, not a rate: in lockstep the step may wait for the learner's fit).
+        # Every actuator message counts: should the targeted fuzz have landed and disarmed
+        # the vehicle, its time holds on the ground and the daemon answers held steps.
+        steps_mid = len(stack.tap.answer_ns)
+        n_mid = stack.tap.actuators
         deadline = time.monotonic() + 60.0
-        while len(stack.tap.answer_ns) <= n_mid + 10 and time.monotonic() < deadline:
+        while stack.tap.actuators <= n_mid + 10 and time.monotonic() < deadline:
             gcs.wait_for(lambda m: False, 0.5)
-        n_after = len(stack.tap.answer_ns)
+        n_after = stack.tap.actuators
         assert stack.daemon.poll() is None, stack.logs()
         hb = heartbeat_mode(gcs)
     finally:
@@ -418,7 +421,7 @@ def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
         daemon, vehicle = stack.stop()
     assert sent["ground"] == n_per_port
     assert sent["vehicle_foreign"] + sent["vehicle_trusted"] == n_per_port
-    assert n_mid > answered_before + 20, "the loop stalled during the fuzz"
+    assert steps_mid > answered_before + 20, "the loop stalled during the fuzz"
     assert n_after > n_mid + 10, "the loop stalled after the fuzz"
     assert hb is not None
     assert daemon["actuator_bounds_violations"] == 0

@@ -394,8 +394,12 @@ def test_daemon_config_from_toml_and_flags(tmp_path):
     toml.write_text("no_such_key = 1\n")
     with pytest.raises(DaemonConfigError, match="unknown key"):
         resolve_options(p.parse_args(["--config", str(toml)]))
+    # Out of range: refused on the command line (by argparse) and in the file alike.
+    with pytest.raises(SystemExit):
+        p.parse_args(["--rate", "300"])
+    toml.write_text("rate = 300\n")
     with pytest.raises(DaemonConfigError, match="rate"):
-        build_config(resolve_options(p.parse_args(["--rate", "300"])))
+        resolve_options(p.parse_args(["--config", str(toml)]))
 
 
 def test_px4_identity_answers_protocol_version_and_body_ned_positions(h):
