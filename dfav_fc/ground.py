@@ -25,7 +25,6 @@ from __future__ import annotations
 import logging
 import math
 import struct
-import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -952,7 +951,3 @@ class GroundServer:
                 "counters": dict(self.counters), "command_results": dict(self.results),
                 "health_changes": self.health_changes()}
 
-
-def wall_clock() -> Callable[[], float]:
-    t0 = time.monotonic()
-    return lambda: time.monotonic() - t0

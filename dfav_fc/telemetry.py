@@ -55,11 +55,8 @@ def to_t_us(t_s: float) -> int:
 
 
 def measurement_msg(vehicle_id: str, m: Any) -> MeasurementMsg:
-    """From ``sim_bridge.lockstep.Measurement`` (t_s, u_applied) or the core's
-    ``discrepancy.Measurement`` (t_us, u), or anything with those attributes."""
-    t_us = int(m.t_us) if hasattr(m, "t_us") else to_t_us(m.t_s)
-    u = m.u_applied if hasattr(m, "u_applied") else m.u
-    return MeasurementMsg(t_us, vehicle_id, np.asarray(m.x, float), np.asarray(u, float),
+    """From the core's ``discrepancy.Measurement`` (t_us, x, u, specific force, gyro)."""
+    return MeasurementMsg(int(m.t_us), vehicle_id, np.asarray(m.x, float), np.asarray(m.u, float),
                           np.asarray(m.specific_force_frd_m_s2, float),
                           np.asarray(m.gyro_frd_rad_s, float))
 

@@ -297,6 +297,8 @@ class Demo:
         if not a.json and sys.stderr.isatty():
             print(file=sys.stderr)
         if errors:
+            if time.monotonic() > self.deadline:     # a flight's wait ran into the timeout
+                raise DemoTimeout(f"--timeout {a.timeout:g} s ran out while flying")
             raise RuntimeError("; ".join(errors))
 
     # ------------------------------------------------------------------ summary
@@ -331,6 +333,7 @@ class Demo:
                     "samples": tr["samples"],
                     "mae_m": tr["mae_m"],
                     "mae_mean_m": tr.get("mae_mean_m"),
+                    "mae_against": tr["against"],    # true states, or the estimate
                     "fault_detected_at_s": (div[0][3] / 1e6 if div and div[0][3] else None),
                     "divergences": len(div),
                     "model_updates_accepted": tr["model_changes"],

@@ -109,6 +109,11 @@ def flight_tracking(flight: dict, truth: dict, commander_mode: str = "trajectory
     step. Steps in ``commander_mode`` whose time the vehicle recorded are compared;
     returns per-axis MAE (m), the number of samples and the applied model versions.
     """
+    source = "truth"
+    if not len(truth.get("t_us", [])) and len(flight.get("t_us", [])):
+        # No true states (the vehicle process died before writing them): the stack's own
+        # estimate is the best there is, and the result says so.
+        truth, source = {"t_us": flight["t_us"], "x": flight["x_est"]}, "estimate"
     t_f = np.asarray(flight.get("t_us", []), dtype=np.int64)
     t_v = np.asarray(truth.get("t_us", []), dtype=np.int64)
     modes = np.asarray(flight.get("commander_mode", []))
@@ -122,7 +127,7 @@ def flight_tracking(flight: dict, truth: dict, commander_mode: str = "trajectory
         versions = versions[:sel[-1] + 1]
     changes = int(np.count_nonzero(np.diff(versions))) if versions.size > 1 else 0
     if not pairs:
-        return {"samples": 0, "mae_m": {}, "model_changes": changes,
+        return {"samples": 0, "mae_m": {}, "model_changes": changes, "against": source,
                 "versions": sorted({int(v) for v in versions})}
     fi, vi = (np.array(c) for c in zip(*pairs, strict=True))
     err = np.asarray(truth["x"])[vi, 0:3] - np.asarray(flight["x_ref"])[fi, 0:3]
@@ -130,5 +135,5 @@ def flight_tracking(flight: dict, truth: dict, commander_mode: str = "trajectory
     return {"samples": len(pairs),
             "mae_m": {k: float(v) for k, v in zip(("north", "east", "down"), per_axis,
                                                   strict=True)},
-            "mae_mean_m": float(np.mean(per_axis)),
+            "mae_mean_m": float(np.mean(per_axis)), "against": source,
             "model_changes": changes, "versions": sorted({int(v) for v in versions})}

@@ -36,7 +36,8 @@ import sys
 import time
 from typing import Any
 
-from ground_tools.bench_link import GroundClient, Stack, arm_and_take_off
+from ground_tools.client import GroundClient, arm_and_take_off
+from ground_tools.launcher import Stack
 
 
 def rss_kib(pid: int) -> int | None:

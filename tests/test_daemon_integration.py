@@ -32,13 +32,8 @@ from dfav_fc.ground import (  # noqa: E402
     PX4_MAIN_OFFBOARD,
     px4_custom_mode,
 )
-from ground_tools.bench_link import (  # noqa: E402
-    HOME_ALT_AMSL_M,
-    REPO,
-    GroundClient,
-    Stack,
-    arm_and_take_off,
-)
+from ground_tools.client import HOME_ALT_AMSL_M, GroundClient, arm_and_take_off  # noqa: E402
+from ground_tools.launcher import REPO, Stack  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
 

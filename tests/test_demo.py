@@ -32,8 +32,9 @@ def test_quick_demo_flies_tracks_records_and_leaves_nothing_running(tmp_path):
         p.read_text() for p in out_dir.glob("*.log"))
     summary = json.loads(res.stdout)
     (veh,) = summary["vehicles"]
-    assert veh["samples"] > 200
-    assert max(veh["mae_m"].values()) < 0.25          # tracked within bounds
+    assert veh["samples"] >= 160          # the whole 8 s trajectory at 20 Hz (flight log)
+    # Deterministic in lockstep (docs/architecture.md): 4.5, 3.4, 2.1 cm on any machine.
+    assert max(veh["mae_m"].values()) < 0.06
     assert veh["compute_median_ms"] is not None
     rrd = Path(summary["recording"])
     assert rrd.exists() and rrd.stat().st_size > 10_000  # headless: recorded, not shown

@@ -24,8 +24,9 @@ DT_S = 0.01
 
 
 def fly_plant(n_steps: int, seed: int = 3):
-    """Case-1 plant (30 % parametric uncertainty), open loop around nominal hover thrust."""
-    cfg = plant_config(1, seed=seed)
+    """Case-1 plant (30 % parametric uncertainty: seed 3's raw draw), open loop around
+    nominal hover thrust."""
+    cfg = plant_config(1, seed=seed, draw="any")
     plant = Plant(cfg)
     w_hover = np.sqrt(P.mass_kg * P.g_m_s2 / P.a_wt_n_s2)
     plant.reset(np.zeros(12), omega_r_rad_s=w_hover)

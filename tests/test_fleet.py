@@ -86,9 +86,13 @@ def test_daemon_flag_parses_adopt_from():
 
     p = argparse.ArgumentParser()
     daemon.add_arguments(p)
-    assert p.parse_args([]).adopt_from == ()
-    assert p.parse_args(["--adopt-from", "dfav1,dfav3"]).adopt_from == ("dfav1", "dfav3")
-    assert p.parse_args(["--adopt-from", "*"]).adopt_from == ("*",)
+
+    def adopt(argv):
+        return daemon.resolve_options(p.parse_args(argv))["adopt_from"]
+
+    assert adopt([]) == ()
+    assert adopt(["--adopt-from", "dfav1,dfav3"]) == ("dfav1", "dfav3")
+    assert adopt(["--adopt-from", "*"]) == ("*",)
     with pytest.raises(SystemExit):
         p.parse_args(["--adopt-from", "no/slash"])
 

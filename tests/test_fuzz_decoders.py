@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from ground_tools import fuzz
-from ground_tools.bench_link import REPO
+from ground_tools.launcher import REPO
 
 EXAMPLES = {"schema": 600, "daemon_vehicle": 600, "daemon_ground": 500, "vehicle": 500,
             "daemon_toml": 300, "sim_toml": 300, "decode_controls": 400}

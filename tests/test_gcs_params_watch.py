@@ -7,7 +7,7 @@ import sys
 
 from helpers import free_port
 
-from ground_tools.bench_link import Stack
+from ground_tools.launcher import Stack
 
 
 def gcs(*args: str, ok: bool = True) -> subprocess.CompletedProcess:

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from helpers import MavproxySession, mavproxy_exe
 
-from ground_tools.bench_link import Stack, free_udp_port
+from ground_tools.launcher import Stack, free_udp_port
 
 
 # ---------------------------------------------------------------------- MAVSDK

@@ -35,7 +35,7 @@ from dfav_fc.ground import (  # noqa: E402
     Telemetry,
     px4_custom_mode,
 )
-from ground_tools.bench_link import GroundClient  # noqa: E402
+from ground_tools.client import GroundClient  # noqa: E402
 
 KEY = bytes(range(32))
 

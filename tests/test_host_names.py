@@ -10,7 +10,8 @@ import pytest
 os.environ["MAVLINK20"] = "1"
 
 from dfav_fc.adapters.mavlink_link import ResolvedAddress, parse_address  # noqa: E402
-from ground_tools.bench_link import GroundClient, Stack, arm_and_take_off  # noqa: E402
+from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
+from ground_tools.launcher import Stack  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
 

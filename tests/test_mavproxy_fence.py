@@ -28,7 +28,8 @@ from dfav_fc.adapters.mavlink_link import LinkConfig, MavlinkLink
 from dfav_fc.core.modes import Commander, CommanderConfig, VehicleState
 from dfav_fc.core.safety import Envelope
 from dfav_fc.ground import GroundConfig, GroundServer, ParamDef, ParamTable, Telemetry
-from ground_tools.bench_link import GroundClient, Stack
+from ground_tools.client import GroundClient
+from ground_tools.launcher import Stack
 
 MODULES = "param,arm,fence,link"
 

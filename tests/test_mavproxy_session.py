@@ -10,7 +10,7 @@ import re
 import pytest
 from helpers import MavproxySession, mavproxy_exe
 
-from ground_tools.bench_link import Stack
+from ground_tools.launcher import Stack
 
 MODULES = "param,arm,mode,cmdlong,fence,misc,wp,link"
 

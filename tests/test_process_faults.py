@@ -24,13 +24,8 @@ os.environ["MAVLINK20"] = "1"
 
 from helpers import seed_registry as _seed_registry  # noqa: E402
 
-from ground_tools.bench_link import (  # noqa: E402
-    REPO,
-    GroundClient,
-    Stack,
-    arm_and_take_off,
-    free_udp_port,
-)
+from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
+from ground_tools.launcher import REPO, Stack, free_udp_port  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
 

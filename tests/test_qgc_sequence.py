@@ -20,7 +20,8 @@ import time
 from pymavlink.dialects.v20 import common as m2
 
 from dfav_fc.adapters.mavlink_extra import MAVLINK_MSG_ID_PROTOCOL_VERSION
-from ground_tools.bench_link import GroundClient, Stack
+from ground_tools.client import GroundClient
+from ground_tools.launcher import Stack
 
 CMD_TRIES, CMD_ACK_TIMEOUT_S = 3, 3.0                   # Vehicle.h
 PARAM_LIST_TRIES, PARAM_INITIAL_TIMEOUT_S = 1 + 4, 5.0  # ParameterManager: 4 list retries

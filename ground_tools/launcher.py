@@ -1,0 +1,325 @@
+"""The processes of one flight on loopback: the virtual vehicle and the daemon, optionally
+with a passive lockstep tap between them (:class:`LockstepTap`: forwards every datagram,
+then stamps triggers and answers). Integration tests, benches and soaks start flights here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import select
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+os.environ["MAVLINK20"] = "1"
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+MSG_ID_HIGHRES_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
+MSG_ID_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+HOME_ALT_AMSL_M = 488.0
+
+
+def free_udp_port() -> int:
+    """A port the kernel just handed out (bind to 0, read it, release it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _msgid(buf: bytes) -> int | None:
+    if len(buf) >= 10 and buf[0] == 0xFD:
+        return buf[7] | (buf[8] << 8) | (buf[9] << 16)
+    if len(buf) >= 6 and buf[0] == 0xFE:
+        return buf[5]
+    return None
+
+
+# ---------------------------------------------------------------------- the tap
+class LockstepTap:
+    """UDP relay vehicle <-> daemon that timestamps triggers and answers (see module doc).
+
+    ``drop_to_daemon(msgid) -> bool`` drops vehicle datagrams (e.g. to cut the position
+    stream); :meth:`inject_to_daemon` sends bytes to the daemon from the vehicle-side address
+    the daemon trusts. Every actuator message is decoded and checked: finite, fan in [0, 1],
+    the other channels in [-1, 1].
+    """
+
+    def __init__(self, daemon_addr: tuple[str, int], period_us: int = 50_000) -> None:
+        self.daemon_addr = daemon_addr
+        self.period_us = period_us
+        self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.vehicle_side.bind(("127.0.0.1", 0))
+        self.daemon_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.daemon_side.bind(("127.0.0.1", 0))
+        for s in (self.vehicle_side, self.daemon_side):
+            with contextlib.suppress(OSError):
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+            s.setblocking(False)
+        self.vehicle_addr: tuple[str, int] | None = None
+        self.drop_to_daemon: Callable[[int | None], bool] | None = None
+        self.trigger_ns: dict[int, int] = {}
+        self.answer_ns: dict[int, int] = {}
+        self.answer_armed: dict[int, bool] = {}
+        self.hop_ns: list[int] = []
+        self.actuators = 0
+        self.actuator_violations: list[str] = []
+        self.channel_min = [math.inf] * 16
+        self.channel_max = [-math.inf] * 16
+        self.dropped = 0
+        self._parser = mavlink2.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="lockstep-tap", daemon=True)
+        self._lock = threading.Lock()
+
+    @property
+    def vehicle_facing(self) -> tuple[str, int]:
+        """Give this to the vehicle as its peer."""
+        return self.vehicle_side.getsockname()[:2]
+
+    @property
+    def daemon_facing(self) -> tuple[str, int]:
+        """Give this to the daemon as the vehicle's address."""
+        return self.daemon_side.getsockname()[:2]
+
+    def start(self) -> LockstepTap:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.vehicle_side.close()
+        self.daemon_side.close()
+
+    def inject_to_daemon(self, data: bytes) -> None:
+        with contextlib.suppress(OSError):
+            self.daemon_side.sendto(data, self.daemon_addr)
+
+    def _run(self) -> None:
+        socks = [self.vehicle_side, self.daemon_side]
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select(socks, [], [], 0.05)
+            except (OSError, ValueError):
+                return
+            for s in ready:
+                for _ in range(256):
+                    try:
+                        data, addr = s.recvfrom(65535)
+                    except OSError:   # empty (BlockingIOError) or an ICMP error
+                        break
+                    t_in = time.perf_counter_ns()
+                    if s is self.vehicle_side:
+                        self._from_vehicle(data, addr, t_in)
+                    else:
+                        self._from_daemon(data, t_in)
+
+    def _from_vehicle(self, data: bytes, addr: tuple[str, int], t_in: int) -> None:
+        self.vehicle_addr = addr
+        mid = _msgid(data)
+        if self.drop_to_daemon is not None and self.drop_to_daemon(mid):
+            self.dropped += 1
+            return
+        with contextlib.suppress(OSError):
+            self.daemon_side.sendto(data, self.daemon_addr)
+        t_out = time.perf_counter_ns()
+        if len(self.hop_ns) < 100_000:
+            self.hop_ns.append(t_out - t_in)
+        if mid == MSG_ID_HIGHRES_IMU and len(data) >= 18:
+            t_us = int.from_bytes(data[10:18], "little")   # time_usec: first payload field
+            if t_us % self.period_us == 0:
+                with self._lock:
+                    self.trigger_ns.setdefault(t_us, t_in)
+
+    def _from_daemon(self, data: bytes, t_in: int) -> None:
+        if self.vehicle_addr is not None:
+            with contextlib.suppress(OSError):
+                self.vehicle_side.sendto(data, self.vehicle_addr)
+        if _msgid(data) != MSG_ID_HIL_ACTUATOR_CONTROLS:
+            return
+        p = self._parser
+        p.buf, p.buf_index = bytearray(), 0
+        try:
+            msgs = p.parse_buffer(data) or []
+        except Exception:   # noqa: BLE001 - a tool: count nothing, just skip
+            msgs = []
+        for m in msgs:
+            if m.get_type() != "HIL_ACTUATOR_CONTROLS":
+                continue
+            self.actuators += 1
+            armed = bool(int(m.mode) & 128)
+            for i, v in enumerate(m.controls):
+                lo = 0.0 if i == 0 else -1.0
+                if not (math.isfinite(v) and lo - 1e-6 <= v <= 1.0 + 1e-6):
+                    self.actuator_violations.append(f"t={m.time_usec} controls[{i}]={v}")
+                elif not armed and v != 0.0:
+                    self.actuator_violations.append(f"disarmed but controls[{i}]={v}")
+                else:
+                    self.channel_min[i] = min(self.channel_min[i], v)
+                    self.channel_max[i] = max(self.channel_max[i], v)
+            with self._lock:
+                self.answer_ns.setdefault(int(m.time_usec), t_in)
+                self.answer_armed.setdefault(int(m.time_usec), armed)
+
+    def latencies_ms(self, armed_only: bool = True) -> list[float]:
+        with self._lock:
+            return [(self.answer_ns[t] - t0) * 1e-6 for t, t0 in self.trigger_ns.items()
+                    if t in self.answer_ns and (self.answer_armed.get(t) or not armed_only)]
+
+    def realtime_factor(self, armed_only: bool = True) -> float:
+        with self._lock:
+            ts = sorted(t for t in self.trigger_ns if t in self.answer_ns
+                        and (self.answer_armed.get(t) or not armed_only))
+            if len(ts) < 2:
+                return math.nan
+            wall = (self.trigger_ns[ts[-1]] - self.trigger_ns[ts[0]]) * 1e-9
+        return (ts[-1] - ts[0]) * 1e-6 / wall if wall > 0 else math.nan
+
+
+# ---------------------------------------------------------------------- ground client
+def _cmd(module: str) -> list[str]:
+    return [sys.executable, "-m", module]
+
+
+class Stack:
+    """dfav-fc + tap + dfav-sim on free loopback ports; ``stop()`` returns both stats."""
+
+    def __init__(self, daemon_args: tuple[str, ...] = (), sim_args: tuple[str, ...] = (),
+                 cwd: Path = REPO, period_us: int = 50_000, ready_timeout_s: float = 180.0,
+                 with_tap: bool = True) -> None:
+        self.ground_port = free_udp_port()
+        self.daemon_vehicle_port = free_udp_port()
+        self.sim_port = free_udp_port()
+        self.tap = LockstepTap(("127.0.0.1", self.daemon_vehicle_port), period_us) \
+            if with_tap else None
+        vehicle_addr = self.tap.daemon_facing if self.tap else ("127.0.0.1", self.sim_port)
+        sim_peer = self.tap.vehicle_facing if self.tap else ("127.0.0.1",
+                                                            self.daemon_vehicle_port)
+        # Off the Zenoh bus unless asked: daemons of concurrent or consecutive tests would
+        # otherwise share the default hub port and each other's topics.
+        wants_bus = any(a.startswith("--zenoh") or a in ("--learner", "--registry",
+                                                          "--vehicle-id")
+                        for a in daemon_args)
+        self.daemon_cmd = _cmd("dfav_fc.cli") + [
+            "run", "--vehicle-bind", f"127.0.0.1:{self.daemon_vehicle_port}",
+            "--vehicle", f"{vehicle_addr[0]}:{vehicle_addr[1]}",
+            "--ground-bind", f"127.0.0.1:{self.ground_port}", *daemon_args,
+            *([] if wants_bus else ["--no-bus"])]
+        self.sim_cmd = _cmd("sim_bridge.cli") + [
+            "run", "--clock", "lockstep", "--start", "ground", "--bind",
+            f"127.0.0.1:{self.sim_port}", "--peer", f"{sim_peer[0]}:{sim_peer[1]}",
+            "--log-level", "warning", *sim_args]
+        self.cwd = cwd
+        self.log_dir = Path(tempfile.mkdtemp(prefix="dfav-stack-"))
+        self.ready_timeout_s = ready_timeout_s
+        self.daemon: subprocess.Popen | None = None
+        self.sim: subprocess.Popen | None = None
+        self.daemon_out = ""
+        self.sim_out = ""
+        self.ready_line = ""
+
+    @property
+    def ground_addr(self) -> tuple[str, int]:
+        return ("127.0.0.1", self.ground_port)
+
+    def start(self) -> Stack:
+        # stderr (logs) to files: a full pipe would block the process that writes to it
+        self._daemon_err = open(self.log_dir / "dfav-fc.err", "w")   # noqa: SIM115
+        self._sim_err = open(self.log_dir / "dfav-sim.err", "w")     # noqa: SIM115
+        self.daemon = subprocess.Popen(self.daemon_cmd, cwd=self.cwd, stdout=subprocess.PIPE,
+                                       stderr=self._daemon_err, text=True)
+        t_end = time.monotonic() + self.ready_timeout_s
+        assert self.daemon.stdout is not None
+        while time.monotonic() < t_end:
+            line = self.daemon.stdout.readline()
+            if not line:
+                break
+            if "ready" in line:
+                self.ready_line = line.strip()
+                break
+        if not self.ready_line:
+            self.stop()
+            raise RuntimeError(f"dfav-fc did not get ready: {self.daemon_out}")
+        if self.tap is not None:
+            self.tap.start()
+        self.sim = subprocess.Popen(self.sim_cmd, cwd=self.cwd, stdout=subprocess.PIPE,
+                                    stderr=self._sim_err, text=True)
+        return self
+
+    def __enter__(self) -> Stack:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop_sim(self) -> dict:
+        if self.sim is None:
+            return {}
+        if self.sim.poll() is None:
+            self.sim.send_signal(signal.SIGTERM)
+        try:
+            out, _ = self.sim.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.sim.kill()
+            out, _ = self.sim.communicate()
+        self.sim_out = out
+        self.sim_returncode = self.sim.returncode
+        self.sim = None
+        return _stats_line(out, "dfav-sim stats: ")
+
+    def stop(self) -> tuple[dict, dict]:
+        vehicle = self.stop_sim()
+        daemon: dict = {}
+        if self.daemon is not None:
+            if self.daemon.poll() is None:
+                self.daemon.send_signal(signal.SIGTERM)
+            try:
+                out, _ = self.daemon.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.daemon.kill()
+                out, _ = self.daemon.communicate()
+            self.daemon_out = out
+            self.daemon_returncode = self.daemon.returncode
+            self.daemon = None
+            daemon = _stats_line(out, "dfav-fc stats: ")
+        if self.tap is not None and self.tap._thread.is_alive():
+            self.tap.stop()
+        for f in (getattr(self, "_daemon_err", None), getattr(self, "_sim_err", None)):
+            if f is not None and not f.closed:
+                f.close()
+        self._logs = self.logs()
+        shutil.rmtree(self.log_dir, ignore_errors=True)
+        self.daemon_stats, self.vehicle_stats = daemon, vehicle
+        return daemon, vehicle
+
+    def logs(self) -> str:
+        """The stderr of both processes (for assertion messages; kept after stop())."""
+        if getattr(self, "_logs", None) is not None:
+            return self._logs
+        out = []
+        for name in ("dfav-fc.err", "dfav-sim.err"):
+            path = self.log_dir / name
+            if path.exists():
+                out.append(f"--- {name}\n{path.read_text()[-4000:]}")
+        return "\n".join(out)
+
+
+def _stats_line(out: str, prefix: str) -> dict:
+    for line in reversed(out.splitlines()):
+        if line.startswith(prefix):
+            return json.loads(line[len(prefix):])
+    return {}
+
