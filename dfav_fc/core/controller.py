@@ -108,7 +108,12 @@ class Controller:
         self.coef = np.zeros(self.n_coef)
         self.model_version = 0
         self.kind = controller_kind(config.kind)
-        self.dob = DisturbanceObserver(params, config.dob) if self.kind.observer else None
+        self.dob = None
+        if self.kind.observer:
+            # With learned coefficients too (learned-dob), the observer's model is physics
+            # plus the learned correction: it estimates only the residual.
+            corr = self._learned_correction() if self.kind.coefficients else None
+            self.dob = DisturbanceObserver(params, config.dob, corr)
         self._u_lo, self._u_hi = input_bounds(params, self.limits)
         self._hover = trim_hover(params, self.limits)
         self.K = self.problem.lqr_gain
@@ -119,6 +124,20 @@ class Controller:
         self._target_fns = self._build_target_functions()
         self._target_dx = np.zeros(2)
         self._target_du = np.zeros(NU)
+
+    def _learned_correction(self):
+        """x_dot correction of the learned model at the current coefficients (numeric)."""
+        disc = self.problem.discrepancy
+        if not hasattr(disc, "xdot_correction"):
+            return None
+        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        c = ca.SX.sym("c", self.n_coef)
+        fn = ca.Function("learned_correction", [x, u, c], [disc.xdot_correction(x, u, c)])
+
+        def corr(xv: np.ndarray, uv: np.ndarray) -> np.ndarray:
+            return np.asarray(fn(xv, uv, self.coef)).ravel()
+
+        return corr
 
     # ---------------------------------------------------------------- model updates
     def set_coefficients(self, coef: np.ndarray, version: int | None = None) -> None:

@@ -8,6 +8,7 @@ faster than the observer, the paper's argument).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,9 +30,15 @@ class DobConfig:
 
 
 class DisturbanceObserver:
-    def __init__(self, params: VehicleParams, config: DobConfig | None = None) -> None:
+    """``correction(x, u) -> (12,)``: a model term added to the physics (learned-dob: the
+    learned discrepancy), so the observer estimates only what that model leaves."""
+
+    def __init__(self, params: VehicleParams, config: DobConfig | None = None,
+                 correction: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+                 ) -> None:
         self.params = params
         self.config = config or DobConfig()
+        self.correction = correction
         self.z = np.zeros(6)
         self._initialised = False
 
@@ -56,6 +63,8 @@ class DisturbanceObserver:
         else:
             xp = self._x_prev
             f = 0.5 * (xdot(xp, u_prev, self.params) + xdot(x, u_prev, self.params))[_DYN]
+            if self.correction is not None:
+                f = f + 0.5 * (self.correction(xp, u_prev) + self.correction(x, u_prev))[_DYN]
             self.z = self.z + dt_s * (-lg * self.z - lg * (lg * xp[_DYN] + f))
         self._x_prev = x.copy()
         self._d = np.clip(self.z + lg * x[_DYN], -self.config.limit, self.config.limit)

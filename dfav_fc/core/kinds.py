@@ -34,7 +34,12 @@ PROPOSED = ControllerKind("proposed", "Proposed", 2, observer=False, coefficient
                           learner=True, color="tab:blue",
                           description="physics + adaptive-SINDy discrepancy (the paper)")
 
-KINDS: dict[str, ControllerKind] = {k.name: k for k in (NOMINAL, CFC, PROPOSED)}
+LEARNED_DOB = ControllerKind(
+    "learned-dob", "Learned + DOB", 3, observer=True, coefficients=True, learner=True,
+    color="tab:purple",
+    description="physics + learned discrepancy, and a disturbance observer on what it leaves")
+
+KINDS: dict[str, ControllerKind] = {k.name: k for k in (NOMINAL, CFC, PROPOSED, LEARNED_DOB)}
 NAMES: tuple[str, ...] = tuple(KINDS)
 
 
