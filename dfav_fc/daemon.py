@@ -79,6 +79,7 @@ VEHICLE_BATCH = 256
 MAV_COMP_ID_IMU = 200
 CONTROLLER_KINDS = ("nominal", "cfc", "proposed")
 COMPUTE_RING = 20_000      # step times kept for the stats (the newest)
+REFUSED_REPORT_S = 5.0     # gate/time-jump STATUSTEXT: at most one per this wall time
 
 
 class DaemonConfigError(ValueError):
@@ -187,6 +188,7 @@ class Daemon:
         self._latest_imu_wall: float | None = None
         self._vehicle_seen_wall: float | None = None
         self._vehicle_silent = False
+        self._refused_reported: tuple[int, float | None] = (0, None)
         self._est: StateEstimate | None = None
         self._x_valid: np.ndarray | None = None
         self._compute_ms = np.zeros(COMPUTE_RING)
@@ -324,12 +326,16 @@ class Daemon:
                     self._latest_imu_us, self._latest_imu_wall = t_us, wall
                     if self.bus_link is not None and self._last_cmd is not None:
                         self._learner_sample(t_us, msg)
+                elif est.rejected["imu_jump"]:
+                    self._report_refused(wall)
                 if self.lockstep and t_us % self.config.period_us == 0:
                     self._on_trigger(t_us, wall)
             elif name == "LOCAL_POSITION_NED":
                 if est.on_local_position_ned(int(msg.time_boot_ms) * 1000,
                                              (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)):
                     self._vehicle_seen(wall)
+                else:
+                    self._report_refused(wall)
             elif name == "ATTITUDE_QUATERNION":
                 if est.on_attitude_quaternion(int(msg.time_boot_ms) * 1000,
                                               (msg.q1, msg.q2, msg.q3, msg.q4),
@@ -361,9 +367,21 @@ class Daemon:
             self._vehicle_silent = False
             self.ground.statustext("notice", "vehicle link resumed")
 
+    def _report_refused(self, wall: float) -> None:
+        """STATUSTEXT for gate-refused samples and refused time jumps: the first at once,
+        then at most one per ``REFUSED_REPORT_S`` with the count since the last one."""
+        c = self.estimator.rejected
+        n = (c["position_innovation"] + c["velocity_innovation"] + c["imu_jump"]
+             + c["position_ahead"] + c["attitude_ahead"] + self.counters["trigger_out_of_sequence"])
+        last_n, last_wall = self._refused_reported
+        if n > last_n and (last_wall is None or wall - last_wall >= REFUSED_REPORT_S):
+            why = self.estimator.last_rejection or "vehicle time jump"
+            self.ground.statustext("warning", f"estimator gate: {n - last_n} vehicle sample(s) "
+                                              f"refused ({why})")
+            self._refused_reported = (n, wall)
+
     def _on_trigger(self, t_us: int, wall: float) -> None:
         last = self._last_trigger_us
-        max_jump_us = int(self.config.estimator.max_stamp_jump_s * 1e6)
         if last is not None and t_us == last:
             self.counters["trigger_duplicates"] += 1
             if self._last_answer is not None and wall - self._last_answer_wall > 0.1:
@@ -371,8 +389,12 @@ class Daemon:
                 self._last_answer_wall = wall
                 self.counters["trigger_reanswered"] += 1
             return
-        if last is not None and not 0 < t_us - last <= max_jump_us:
+        # Lockstep: the vehicle waits for each answer, so the next trigger is exactly one
+        # period later (a lost answer makes it re-send the same one). Any other stamp, ahead
+        # or behind, is refused; only the restart rule below follows a new timeline.
+        if last is not None and t_us - last != self.config.period_us:
             self.counters["trigger_out_of_sequence"] += 1
+            self._report_refused(wall)
             self._maybe_vehicle_restart(t_us, wall)
             return
         self._back_trigger = None

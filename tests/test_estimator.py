@@ -115,3 +115,98 @@ def test_random_garbage_never_makes_a_non_finite_estimate(seed):
             est.on_attitude_quaternion(t, tuple(pick[0:4]), tuple(pick[4:7]))
         e = est.estimate(t)
         assert np.all(np.isfinite(e.x))
+
+
+# ---------------------------------------------------------------------- gates (issue 15)
+LEVEL_IMU = ((0.0, 0.0, -G), (0.0, 0.0, 0.0), None)
+HOVER = (0.0, 0.0, -2.5)
+
+
+def _hovering(est: Estimator, t0_us: int, t1_us: int, pos=HOVER) -> None:
+    """IMU at 100 Hz, LOCAL_POSITION_NED and attitude at 50 Hz, hovering still at pos."""
+    for t in range(t0_us, t1_us, 10_000):
+        assert est.on_highres_imu(t, *LEVEL_IMU)
+        if t % 20_000 == 0:
+            assert est.on_local_position_ned(t, pos, (0.0, 0.0, 0.0))
+            assert est.on_attitude_quaternion(t, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+def test_one_position_or_velocity_outlier_is_refused_and_counted():
+    est = Estimator()
+    _hovering(est, 0, 1_000_000)
+    assert est.on_highres_imu(1_000_000, *LEVEL_IMU)
+    # 1 km off for one sample (inside the old |p| <= 1e5 m bound): refused.
+    assert not est.on_local_position_ned(1_000_000, (1000.0, 0.0, -2.5), (0.0, 0.0, 0.0))
+    assert not est.on_local_position_ned(1_000_000, HOVER, (40.0, 0.0, 0.0))
+    assert "velocity innovation 40.0 m/s" in est.last_rejection
+    r = est.stats()["rejected"]
+    assert r["position_innovation"] == 1 and r["velocity_innovation"] == 1
+    e = est.estimate(1_000_000)
+    assert e.valid and np.allclose(e.x[0:3], HOVER)         # the estimate did not move
+    _hovering(est, 1_010_000, 1_200_000)                   # the true samples go on
+    assert est.estimate(1_200_000).valid
+    # Inside the gate (a real 1 m/s velocity change, 0.5 m step): accepted.
+    assert est.on_local_position_ned(1_200_000, (0.5, 0.0, -2.5), (1.0, 0.0, 0.0))
+
+
+def test_time_jumps_either_way_are_refused_and_do_not_block_the_real_stream():
+    est = Estimator()
+    _hovering(est, 0, 1_000_000)
+    assert not est.on_highres_imu(1_000_000 + 10_000_000, *LEVEL_IMU)   # 10 s ahead
+    assert not est.on_highres_imu(1_000_000 + 2_000_000, *LEVEL_IMU)    # 2 s ahead
+    assert not est.on_highres_imu(1_000_000 - 5_000_000, *LEVEL_IMU)    # 5 s behind
+    # A position stamp 0.9 s ahead of the IMU (within the jump bound): refused, and the
+    # stream's stamp is not advanced by it, so the true samples after it are taken.
+    assert not est.on_local_position_ned(1_900_000, HOVER, (0.0, 0.0, 0.0))
+    assert not est.on_local_position_ned(1_000_000 + 50_000, (900.0, 0, 0), (0.0, 0.0, 0.0))
+    _hovering(est, 1_000_000, 1_300_000)
+    r = est.stats()["rejected"]
+    assert r["imu_jump"] == 2 and r["imu_reordered"] == 1 and r["position_ahead"] == 1
+    assert est.timeline_resets == 0 and est.estimate(1_290_000).valid
+
+
+def test_gates_that_keep_refusing_feed_the_state_loss_failsafe_then_reanchor():
+    """A shifted but self-consistent track (the vehicle's own estimate jumped 50 m): refused
+    until the estimate goes stale, so the commander's state-loss failsafe fires; after
+    gate_reanchor_s of consistent samples the estimator takes the new track (and the
+    commander holds where it now is)."""
+    from dfav_fc.core.modes import Commander, Mode, VehicleState
+
+    est = Estimator()
+    c = Commander()
+    shifted = (50.0, 0.0, -2.5)
+
+    def step(t_us: int, pos) -> None:
+        _hovering(est, t_us, t_us + 50_000, pos) if pos is HOVER else None
+        e = est.estimate(t_us)
+        c.update_state(t_us * 1e-6, VehicleState.from_x(e.x, e.valid))
+        c.tick(t_us * 1e-6)
+
+    for t in range(0, 1_000_000, 50_000):
+        step(t, HOVER)
+    assert c.arm(1.0).accepted
+    for t in range(1_000_000, 1_500_000, 50_000):
+        step(t, HOVER)
+    assert c.goto(1.5, HOVER).accepted
+    for t in range(1_500_000, 2_000_000, 50_000):
+        step(t, HOVER)
+    assert c.mode == Mode.HOLD and c.armed
+    modes, valid = [], []
+    for t in range(2_000_000, 4_000_000, 10_000):
+        assert est.on_highres_imu(t, *LEVEL_IMU)
+        if t % 20_000 == 0:
+            est.on_local_position_ned(t, shifted, (0.0, 0.0, 0.0))
+            est.on_attitude_quaternion(t, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        if t % 50_000 == 0:
+            e = est.estimate(t)
+            valid.append(e.valid)
+            c.update_state(t * 1e-6, VehicleState.from_x(e.x, e.valid))
+            c.tick(t * 1e-6)
+            modes.append(c.mode)
+    assert c.counters["state_loss_failsafes"] == 1
+    assert Mode.FAILSAFE in modes and not all(valid)
+    assert est.position_reanchors == 1, (est.stats(), est._gated and est._gated[:2])
+    assert est.stats()["rejected"]["position_innovation"] >= 25     # ~1 s of 50 Hz samples
+    e = est.estimate(3_990_000)
+    assert e.valid and np.allclose(e.x[0:3], shifted)
+    assert c.mode == Mode.HOLD and c.armed                         # recovered in the air

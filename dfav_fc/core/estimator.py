@@ -20,8 +20,27 @@ Sources, per quantity (every stamp is vehicle time in microseconds):
 Input hygiene, per message kind: a sample is rejected and counted if a used field is NaN/Inf
 or implausible (bounds in :class:`EstimatorConfig`), its stamp equals the last accepted one
 (duplicate), is older (reordered) or jumps more than ``max_stamp_jump_s`` ahead (jump).
-``timeline_reset_count`` consecutive rejected-but-self-consistent IMU stamps (a restarted
-vehicle whose clock went back to 0) reset the estimator onto the new timeline.
+
+Innovation gates (in the spirit of PX4 EKF2's ``EKF2_GPS_P_GATE``/``_V_GATE``, with fixed
+bounds instead of a covariance): a position sample is refused (``position_innovation``) when
+it is farther than ``position_gate_m + 0.5 gate_accel_m_s2 dt^2`` from the last accepted one
+predicted with its velocity, and a velocity sample (``velocity_innovation``) when it differs
+by more than ``velocity_gate_m_s + gate_accel_m_s2 dt``. A refused sample does not refresh
+the position, so gates that keep refusing make the state stale: the estimate turns invalid
+after ``max_position_age_s`` and the commander's state-loss failsafe fires after its timeout.
+Samples that are refused but consistent among themselves for ``gate_reanchor_s`` (longer than
+the state-loss timeout: the vehicle's own estimate really moved, e.g. an EKF reset) re-anchor
+the estimate on them (``position_reanchors``).
+
+Vehicle time, and how a jump is told from a restart (the documented rule):
+
+* a stamp more than ``max_stamp_jump_s`` (1 s) ahead of the last accepted one, or older than
+  it, is refused; so is a position or attitude stamp more than ``max_lead_s`` ahead of the
+  newest IMU stamp, and a gate-refused sample does not advance its stream's stamp. One such
+  stamp (a glitch, a forgery) changes nothing;
+* a restart is ``timeline_reset_count`` consecutive refused IMU stamps that advance
+  consistently (each 0 < step <= 1 s after the previous): a restarted vehicle whose clock
+  went back (or jumped) and then runs on. Then the estimator resets onto the new timeline.
 """
 
 from __future__ import annotations
@@ -48,19 +67,26 @@ class EstimatorConfig:
     accel_gate_m_s2: float = 2.0          # use the accelerometer only if | |g_body| - g | < gate
     accel_lowpass_s: float = 0.1          # low-pass of the velocity derivative (compensation)
     mag_earth_ned_gauss: tuple[float, float, float] = (0.21, 0.0, 0.43)
-    max_stamp_jump_s: float = 10.0
+    max_stamp_jump_s: float = 1.0        # a stamp further ahead is a jump (refused)
     timeline_reset_count: int = 20
     max_accel_m_s2: float = 160.0         # plausibility bounds (per component)
     max_gyro_rad_s: float = 35.0
     max_mag_gauss: float = 16.0
     max_position_m: float = 1.0e5
     max_velocity_m_s: float = 200.0
+    position_gate_m: float = 3.0          # innovation gates (see the module doc)
+    velocity_gate_m_s: float = 3.0
+    gate_accel_m_s2: float = 30.0         # gates grow with the time since the last sample
+    gate_reanchor_s: float = 1.0          # consistent refused samples this long: re-anchor
+    max_lead_s: float = 0.2               # position/attitude stamps ahead of the IMU: refused
 
     def __post_init__(self) -> None:
         for name in ("max_position_age_s", "max_attitude_age_s", "max_imu_age_s",
                      "tilt_time_constant_s", "heading_time_constant_s", "accel_gate_m_s2",
                      "accel_lowpass_s", "max_stamp_jump_s", "max_accel_m_s2", "max_gyro_rad_s",
-                     "max_mag_gauss", "max_position_m", "max_velocity_m_s"):
+                     "max_mag_gauss", "max_position_m", "max_velocity_m_s",
+                     "position_gate_m", "velocity_gate_m_s", "gate_accel_m_s2",
+                     "gate_reanchor_s", "max_lead_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {v!r}")
@@ -121,6 +147,9 @@ class Estimator:
         self.rejected: Counter[str] = Counter()
         self.accepted: Counter[str] = Counter()
         self.timeline_resets = 0
+        self.position_reanchors = 0
+        self.last_innovation_m = 0.0     # of the last position sample checked by the gates
+        self.last_rejection = ""         # e.g. "position innovation 1000.0 m > gate 3.0 m"
         b = np.asarray(self.config.mag_earth_ned_gauss, dtype=float)
         self._mag_declination_rad = math.atan2(b[1], b[0])
         self.reset()
@@ -136,10 +165,17 @@ class Estimator:
         self._acc_ned = np.zeros(3)                # low-passed d/dt of the reported velocity
         self._acc_t: int | None = None
         self._candidate: tuple[int, int] | None = None   # (last stamp, count) of a new timeline
+        # Gate-refused samples consistent among themselves: (first t, last t, pos, vel).
+        self._gated: tuple[int, int, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ inputs
     def _stamp_ok(self, kind: str, t_us: int) -> bool:
         why = self._stamps[kind].check(t_us)
+        imu = self._stamps["imu"].last
+        if kind != "imu" and imu is not None and why in ("", "jump"):
+            # The IMU timeline is the vehicle's clock: a position or attitude stamp is judged
+            # against it (a gap in its own stream, e.g. while gated, is no jump).
+            why = "ahead" if t_us - imu > self.config.max_lead_s * 1e6 else ""
         if why:
             self.rejected[f"{kind}_{why}"] += 1
             if kind == "imu":
@@ -206,8 +242,13 @@ class Estimator:
             return self._reject("position", "implausible")
         if not self._stamp_ok("position", t_us):
             return False
-        self._stamps["position"].last = t_us
+        pos = np.asarray(pos_ned_m, dtype=float)
         vel = np.asarray(vel_ned_m_s, dtype=float)
+        why = self._gate(t_us, pos, vel)
+        if why:     # its stamp is not taken: a forged future stamp must not block the rest
+            self.rejected[why] += 1
+            return False
+        self._stamps["position"].last = t_us
         if self._pos is not None and self._acc_t is not None:
             dt = (t_us - self._pos[0]) * 1e-6
             if 0 < dt <= 0.2:
@@ -217,9 +258,46 @@ class Estimator:
             else:
                 self._acc_ned = np.zeros(3)
         self._acc_t = t_us
-        self._pos = (t_us, np.asarray(pos_ned_m, dtype=float), vel)
+        self._pos = (t_us, pos, vel)
         self.accepted["position"] += 1
         return True
+
+    def _innovation(self, ref: tuple[int, np.ndarray, np.ndarray], t_us: int, pos: np.ndarray,
+                    vel: np.ndarray) -> tuple[str, float]:
+        """'' or the gate a sample fails against ``ref`` (t, pos, vel); and the innovation."""
+        cfg = self.config
+        dt = max(0.0, (t_us - ref[0]) * 1e-6)
+        d_pos = float(np.linalg.norm(pos - (ref[1] + ref[2] * dt)))
+        gate_pos = cfg.position_gate_m + 0.5 * cfg.gate_accel_m_s2 * dt * dt
+        if d_pos > gate_pos:
+            return f"position innovation {d_pos:.1f} m > gate {gate_pos:.1f} m", d_pos
+        d_vel = float(np.linalg.norm(vel - ref[2]))
+        gate_vel = cfg.velocity_gate_m_s + cfg.gate_accel_m_s2 * dt
+        if d_vel > gate_vel:
+            return f"velocity innovation {d_vel:.1f} m/s > gate {gate_vel:.1f} m/s", d_pos
+        return "", d_pos
+
+    def _gate(self, t_us: int, pos: np.ndarray, vel: np.ndarray) -> str:
+        """'' to accept the sample, else the rejection counter name (see the module doc)."""
+        if self._pos is None:
+            return ""
+        why, self.last_innovation_m = self._innovation(self._pos, t_us, pos, vel)
+        if not why:
+            self._gated = None
+            return ""
+        self.last_rejection = why
+        g = self._gated
+        if g is not None and not self._innovation((g[1], g[2], g[3]), t_us, pos, vel)[0]:
+            self._gated = (g[0], t_us, pos, vel)
+            if (t_us - g[0]) * 1e-6 >= self.config.gate_reanchor_s:
+                self.position_reanchors += 1
+                self._gated = None
+                self._pos = None                     # the new track: accepted from here
+                self._acc_ned = np.zeros(3)
+                return ""
+        else:
+            self._gated = (t_us, t_us, pos, vel)
+        return "position_innovation" if why.startswith("position") else "velocity_innovation"
 
     def on_attitude_quaternion(self, t_us: int, quat_wxyz: tuple[float, float, float, float],
                                rates_frd_rad_s: tuple[float, float, float]) -> bool:
@@ -326,4 +404,6 @@ class Estimator:
     def stats(self) -> dict:
         return {"accepted": dict(self.accepted), "rejected": dict(self.rejected),
                 "rejected_total": sum(self.rejected.values()),
-                "timeline_resets": self.timeline_resets}
+                "timeline_resets": self.timeline_resets,
+                "position_reanchors": self.position_reanchors,
+                "last_rejection": self.last_rejection}
