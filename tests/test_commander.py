@@ -176,13 +176,14 @@ def test_operator_mode_change_cancels_the_offboard_loss_landing():
 
 def test_velocity_setpoint_integrates_and_stops_at_the_fence():
     env = Envelope(max_horizontal_m=10.0)
+    # (the reference already moves at 2 m/s: a stream; a step from rest is ramped, below)
     ref = SetpointReference(OffboardSetpoint(vel_ned_m_s=(2.0, 0.0, 0.0)), 0.0, (0.0, 0.0, -5.0),
-                            0.0, env, VehicleParams(), 1.0)
+                            0.0, env, VehicleParams(), 1.0, anchor_vel_ned_m_s=(2.0, 0.0, 0.0))
     w = ref.window(0.5, 10, 0.1)
     assert w.x_ref[0, 0] == pytest.approx(1.0) and w.x_ref[5, 0] == pytest.approx(2.0)
     assert np.allclose(w.x_ref[:, 3], 2.0)
     far = SetpointReference(OffboardSetpoint(vel_ned_m_s=(2.0, 0.0, 0.0)), 0.0, (9.5, 0.0, -5.0),
-                            0.0, env, VehicleParams(), 1.0)
+                            0.0, env, VehicleParams(), 1.0, anchor_vel_ned_m_s=(2.0, 0.0, 0.0))
     w = far.window(1.0, 10, 0.1)
     assert np.max(w.x_ref[:, 0]) <= 10.0 and w.x_ref[-1, 3] == 0.0
 
@@ -284,3 +285,73 @@ def test_envelope_accepts_inside_and_checks_trajectories():
     c.arm(0.0)
     assert c.offboard_setpoint(0.0, OffboardSetpoint(pos_ned_m=(600.0, 0, -5))).result == DENIED
     assert c.offboard_setpoint(0.0, OffboardSetpoint(pos_ned_m=(6.0, 0, -5))).result == ACCEPTED
+
+
+# ------------------------------------------------------------------ setpoint sanity (issue 15)
+def _offboard(c: Commander, t: float, sp: OffboardSetpoint) -> None:
+    assert c.offboard_setpoint(t, sp).accepted
+    assert c.set_mode(t, Mode.OFFBOARD).accepted
+
+
+def _profile(c: Commander, t0: float, t1: float, dt: float = 0.05) -> np.ndarray:
+    """The reference state the controller is given at each step from t0 to t1."""
+    return np.array([c.guidance(t).reference.window(t, 1, dt).x_ref[0]
+                     for t in np.arange(t0, t1, dt)])
+
+
+def test_a_400m_position_velocity_step_is_ramped_within_the_limits():
+    c, t = airborne()
+    cfg = c.config
+    sp = OffboardSetpoint(pos_ned_m=(400.0, 0.0, -5.0), vel_ned_m_s=(2.0, 0.0, 0.0))
+    _offboard(c, t, sp)
+    x = _profile(c, t, t + 2.0)
+    assert np.linalg.norm(x[0, 0:3] - [0.0, 0.0, -5.0]) < 1e-6          # no step
+    speed = np.linalg.norm(x[:, 3:6], axis=1)
+    assert np.max(speed) <= cfg.goto_speed_m_s + 1e-9
+    acc = np.diff(x[:, 3:6], axis=0) / 0.05
+    assert np.max(np.linalg.norm(acc, axis=1)) <= cfg.ramp_accel_m_s2 + 1e-6
+    # The stream goes on (the target moves at 2 m/s): the ramp is kept, not restarted.
+    for k in range(1, 40):
+        tk = t + 0.05 * k
+        assert c.offboard_setpoint(tk, OffboardSetpoint((400.0 + 2.0 * 0.05 * k, 0.0, -5.0),
+                                                        (2.0, 0.0, 0.0))).accepted
+    x2 = _profile(c, t + 2.0, t + 4.0)
+    assert np.all(np.diff(x2[:, 0]) > 0) and np.max(np.linalg.norm(x2[:, 3:6], axis=1)) <= \
+        cfg.goto_speed_m_s + 1e-9
+    # Close to the reference (within setpoint_step_m), pos+vel is flown as sent.
+    c2, t2 = airborne()
+    _offboard(c2, t2, OffboardSetpoint((0.5, 0.0, -5.0), (1.0, 0.0, 0.0)))
+    w = c2.guidance(t2).reference.window(t2, 10, 0.1)
+    assert w.x_ref[0, 0] == pytest.approx(0.5) and w.x_ref[0, 3] == pytest.approx(1.0)
+
+
+def test_a_velocity_step_is_rate_limited():
+    c, t = airborne()
+    _offboard(c, t, OffboardSetpoint(vel_ned_m_s=(10.0, 0.0, 0.0)))
+    w = c.guidance(t).reference.window(t, 40, 0.1)
+    a = c.config.ramp_accel_m_s2
+    assert w.x_ref[0, 3] == pytest.approx(0.0) and w.x_ref[1, 3] == pytest.approx(a * 0.1)
+    assert np.max(np.diff(w.x_ref[:, 3]) / 0.1) <= a + 1e-9
+    assert w.x_ref[0, 0] == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("yaw", [3e38, -1001.0, math.inf, math.nan])
+def test_absurd_yaw_is_refused_in_setpoints_and_repositions(yaw):
+    c, t = airborne()
+    d = c.offboard_setpoint(t, OffboardSetpoint(pos_ned_m=(0.0, 0.0, -5.0), yaw_rad=yaw))
+    assert not d.accepted and "yaw" in d.reason
+    d = c.goto(t, (1.0, 0.0, -5.0), yaw)
+    if math.isnan(yaw):
+        assert d.accepted                          # NaN: keep the heading (MAVLink)
+    else:
+        assert not d.accepted and "yaw" in d.reason
+
+
+def test_yaw_is_wrapped_the_short_way():
+    c, t = airborne()
+    _offboard(c, t, OffboardSetpoint(pos_ned_m=(0.0, 0.0, -5.0), yaw_rad=7.0))
+    w = c.guidance(t).reference.window(t, 2, 0.1)
+    assert w.x_ref[0, 8] == pytest.approx(7.0 - 2 * math.pi)
+    assert c.goto(t, (1.0, 0.0, -5.0), 999.0).accepted
+    yaw = c.guidance(t).reference.window(t, 1, 0.1).x_ref[0, 8]
+    assert abs(yaw) <= math.pi and math.isclose(math.cos(yaw), math.cos(999.0), abs_tol=1e-9)

@@ -42,7 +42,9 @@ from dfav_fc.core.safety import (
     check_position,
     check_setpoint,
     check_trajectory,
+    check_yaw,
     clamp_to_geofence,
+    wrap_yaw_near,
 )
 from dfav_fc.core.setpoints import HoldReference, ReferenceSource, TrajectoryReference
 
@@ -124,13 +126,14 @@ class CommanderConfig:
     arrive_radius_m: float = 0.2
     land_target_below_m: float = 0.5    # the land ramp ends this far below the ground
     setpoint_horizon_s: float = 1.0     # how far a pos+vel(+acc) setpoint is extrapolated
+    setpoint_step_m: float = 1.0        # a pos+vel setpoint farther away is ramped to
 
     def __post_init__(self) -> None:
         for name in ("offboard_timeout_s", "offboard_loss_land_s", "state_loss_timeout_s",
                      "failsafe_trim_s", "takeoff_alt_m", "takeoff_speed_m_s", "land_speed_m_s",
                      "goto_speed_m_s", "ramp_accel_m_s2", "landed_height_m", "landed_speed_m_s",
                      "land_disarm_s", "idle_disarm_s", "arrive_radius_m", "land_target_below_m",
-                     "setpoint_horizon_s"):
+                     "setpoint_horizon_s", "setpoint_step_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"CommanderConfig.{name} must be finite and > 0, got {v!r}")
@@ -228,14 +231,34 @@ class SetpointReference:
     ramp_speed_m_s: float = 3.0
     ramp_accel_m_s2: float = 1.0
     name: str = "offboard"
+    anchor_vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)   # reference velocity
+    max_step_m: float = 1.0      # a pos+vel setpoint farther than this is ramped to
 
     def _ramp(self) -> RampReference | None:
+        """Rest-to-rest ramp to the setpoint position: for position-only setpoints, and for
+        pos+vel(+acc) ones farther than ``max_step_m`` from the reference (a step the MPC
+        must not see; PX4 smooths it the same way), whose feed-forward is used once the
+        reference has caught up (``Commander`` keeps the ramp while the target moves less
+        than ``max_step_m``)."""
         sp = self.setpoint
-        if sp.pos_ned_m is None or sp.vel_ned_m_s is not None:
+        if sp.pos_ned_m is None:
+            return None
+        if sp.vel_ned_m_s is not None and self.step_m() <= self.max_step_m:
             return None
         return RampReference(self.anchor_ned_m, sp.pos_ned_m, self.t_setpoint_s,
                              self.ramp_speed_m_s, self.ramp_accel_m_s2, self.yaw0_rad,
                              self.params, self.name)
+
+    def step_m(self) -> float:
+        """Distance from the reference to the setpoint position when it arrived (0: none)."""
+        if self.setpoint.pos_ned_m is None:
+            return 0.0
+        return float(np.linalg.norm(np.subtract(self.setpoint.pos_ned_m, self.anchor_ned_m)))
+
+    def yaw_ref_rad(self) -> float | None:
+        """The setpoint's yaw, wrapped to within pi of the current one (None: not given)."""
+        sp = self.setpoint
+        return None if sp.yaw_rad is None else wrap_yaw_near(sp.yaw_rad, self.yaw0_rad)
 
     def position_at(self, t_s: float) -> np.ndarray:
         return self.window(t_s, 1, 0.05).x_ref[0, 0:3]
@@ -259,16 +282,28 @@ class SetpointReference:
             moving = (tau < self.horizon_cap_s)[:, None]
             x[:, 3:6] = np.where(moving, vel + a * tc, 0.0)
             acc = np.where(moving, a, 0.0)
-        else:   # velocity only: integrate from the anchor, for at most 2 cap lengths
+        else:
+            # Velocity only: from the reference velocity to the setpoint's at the ramp
+            # acceleration (no velocity step), integrated from the anchor for at most 2 cap
+            # lengths.
             tc = np.minimum(tau, 2 * self.horizon_cap_s)[:, None]
-            vel = np.asarray(sp.vel_ned_m_s)
-            x[:, 0:3] = np.asarray(self.anchor_ned_m) + vel * tc
-            x[:, 3:6] = vel
+            v0 = np.asarray(self.anchor_vel_ned_m_s, dtype=float)
+            dv = np.asarray(sp.vel_ned_m_s, dtype=float) - v0
+            t_r = float(np.linalg.norm(dv)) / self.ramp_accel_m_s2
+            if t_r > 0:
+                tr = np.minimum(tc, t_r)
+                x[:, 0:3] = (np.asarray(self.anchor_ned_m) + v0 * tc + dv * tr**2 / (2 * t_r)
+                             + dv * (tc - tr))
+                x[:, 3:6] = v0 + dv * tr / t_r
+                acc = np.where(tc < t_r, dv / t_r, 0.0)
+            else:
+                x[:, 0:3] = np.asarray(self.anchor_ned_m) + v0 * tc
+                x[:, 3:6] = v0
         clamped = clamp_to_geofence(x[:, 0:3], self.envelope)
         x[:, 3:6] = np.where(np.abs(clamped - x[:, 0:3]) > 1e-9, 0.0, x[:, 3:6])
         x[:, 0:3] = clamped
         if sp.yaw_rad is not None:
-            x[:, 8] = sp.yaw_rad
+            x[:, 8] = self.yaw_ref_rad()
         elif sp.yaw_rate_rad_s is not None:
             x[:, 8] = self.yaw0_rad + sp.yaw_rate_rad_s * np.minimum(tau, 2 * self.horizon_cap_s)
             x[:, 11] = sp.yaw_rate_rad_s
@@ -399,14 +434,26 @@ class Commander:
 
     def _offboard_reference(self, now_s: float, sp: OffboardSetpoint) -> SetpointReference:
         prev = self._ref if isinstance(self._ref, SetpointReference) else None
-        anchor = prev.position_at(now_s) if prev is not None else self._pos()
-        yaw0 = self._yaw()
+        anchor, vel, yaw0 = self._pos(), np.zeros(3), self._yaw()
         if prev is not None:
-            yaw0 = float(prev.window(now_s, 1, 0.05).x_ref[0, 8])
+            x0 = prev.window(now_s, 1, 0.05).x_ref[0]
+            anchor, vel, yaw0 = x0[0:3], x0[3:6], float(x0[8])
         return SetpointReference(sp, now_s, tuple(float(v) for v in anchor), yaw0,
                                  self.config.envelope, self.config.params,
                                  self.config.setpoint_horizon_s, self.config.goto_speed_m_s,
-                                 self.config.ramp_accel_m_s2)
+                                 self.config.ramp_accel_m_s2,
+                                 anchor_vel_ned_m_s=tuple(float(v) for v in vel),
+                                 max_step_m=self.config.setpoint_step_m)
+
+    def _keeps_ramp(self, sp: OffboardSetpoint) -> bool:
+        """A pos+vel setpoint while the current reference still ramps toward (about) it."""
+        prev = self._ref
+        if not (isinstance(prev, SetpointReference) and prev._ramp() is not None
+                and prev.setpoint.vel_ned_m_s is not None and sp.pos_ned_m is not None
+                and sp.vel_ned_m_s is not None):
+            return False
+        moved = float(np.linalg.norm(np.subtract(sp.pos_ned_m, prev.setpoint.pos_ned_m)))
+        return moved <= self.config.setpoint_step_m
 
     # ------------------------------------------------------------ inputs
     def update_state(self, now_s: float, state: VehicleState) -> None:
@@ -437,6 +484,11 @@ class Commander:
         # A repeated position setpoint changes nothing; a velocity one re-anchors where the
         # reference is now, so the integration never jumps.
         if self.mode == Mode.OFFBOARD and (not same or sp.pos_ned_m is None):
+            if self._keeps_ramp(sp):
+                ref = self._ref
+                ramp = ref._ramp()
+                if ramp is not None and now_s - ramp.t_start_s < ramp.duration_s:
+                    return Decision(ACCEPTED)      # still ramping to it: keep that ramp
             self._set_ref(self._offboard_reference(now_s, sp), continuous=True)
         return Decision(ACCEPTED)
 
@@ -579,8 +631,13 @@ class Commander:
         why = check_position(tuple(pos_ned_m), cfg.envelope)
         if why:
             return Decision(DENIED, f"reposition refused: {why}")
-        if yaw_rad is not None and not math.isfinite(yaw_rad):
-            yaw_rad = None
+        if yaw_rad is not None:       # NaN: keep the current heading (as MAVLink says)
+            if math.isnan(yaw_rad):
+                yaw_rad = None
+            elif check_yaw(yaw_rad):
+                return Decision(DENIED, f"reposition refused: {check_yaw(yaw_rad)}")
+            else:
+                yaw_rad = wrap_yaw_near(yaw_rad, self._yaw())
         target = np.asarray(pos_ned_m, dtype=float)
         if self.mode == Mode.HOLD and self._goto_target is not None and \
                 np.allclose(self._goto_target, target, atol=1e-3):

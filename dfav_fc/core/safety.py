@@ -76,6 +76,23 @@ def check_position(pos_ned_m: tuple[float, float, float], env: Envelope) -> str:
     return ""
 
 
+MAX_ABS_YAW_RAD = 1.0e3    # a yaw beyond this is garbage, not a heading (wrapped otherwise)
+
+
+def check_yaw(yaw_rad: float) -> str:
+    """'' if ``yaw_rad`` is a usable heading (finite, within +-MAX_ABS_YAW_RAD), else why."""
+    if not (isinstance(yaw_rad, int | float) and math.isfinite(yaw_rad)):
+        return "yaw is not finite"
+    if abs(yaw_rad) > MAX_ABS_YAW_RAD:
+        return f"yaw {yaw_rad:.3g} rad outside +-{MAX_ABS_YAW_RAD:g} rad"
+    return ""
+
+
+def wrap_yaw_near(yaw_rad: float, ref_rad: float) -> float:
+    """``yaw_rad`` moved by whole turns to within pi of ``ref_rad``: the short way round."""
+    return ref_rad + (yaw_rad - ref_rad + math.pi) % (2 * math.pi) - math.pi
+
+
 def check_setpoint(sp: OffboardSetpoint, env: Envelope) -> str:
     """'' if the setpoint may be flown, else the reason."""
     if sp.pos_ned_m is None and sp.vel_ned_m_s is None:
@@ -93,8 +110,10 @@ def check_setpoint(sp: OffboardSetpoint, env: Envelope) -> str:
         mag = math.sqrt(sum(c * c for c in v))
         if mag > lim:
             return f"{name} {mag:.1f} {unit} above the limit {lim:g} {unit}"
-    if sp.yaw_rad is not None and not math.isfinite(sp.yaw_rad):
-        return "yaw is not finite"
+    if sp.yaw_rad is not None:
+        why = check_yaw(sp.yaw_rad)
+        if why:
+            return why
     if sp.yaw_rate_rad_s is not None:
         if not math.isfinite(sp.yaw_rate_rad_s):
             return "yaw rate is not finite"
