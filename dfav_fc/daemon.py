@@ -247,6 +247,12 @@ class Daemon:
                      "vehicle state loss -> failsafe"),
             ParamDef("DFAV_FS_TRIM_T", cc.failsafe_trim_s, 0.1, 10.0, "s",
                      "failsafe: hover trim this long, then cut"),
+            ParamDef("COM_DL_LOSS_T", cc.ground_link_timeout_s, 1.0, 300.0, "s",
+                     "ground link loss -> NAV_DLL_ACT"),
+            ParamDef("NAV_DLL_ACT", cc.ground_loss_action, 0, 3, "",
+                     "ground link loss: 0 none, 1 hold then land, 3 land"),
+            ParamDef("DFAV_DLL_LAND_T", cc.ground_loss_land_s, 0.5, 300.0, "s",
+                     "hold after ground link loss, then land"),
             ParamDef("MIS_TAKEOFF_ALT", cc.takeoff_alt_m, 0.5, 50.0, "m",
                      "default takeoff climb above the current altitude"),
             ParamDef("MPC_TKO_SPEED", cc.takeoff_speed_m_s, 0.2, 5.0, "m/s", "takeoff speed"),
@@ -271,9 +277,17 @@ class Daemon:
                          "DFAV_FS_TRIM_T": "failsafe_trim_s", "MIS_TAKEOFF_ALT": "takeoff_alt_m",
                          "MPC_TKO_SPEED": "takeoff_speed_m_s", "MPC_LAND_SPEED": "land_speed_m_s",
                          "DFAV_GOTO_SPEED": "goto_speed_m_s", "COM_DISARM_LAND": "land_disarm_s",
+                         "COM_DL_LOSS_T": "ground_link_timeout_s",
+                         "NAV_DLL_ACT": "ground_loss_action",
+                         "DFAV_DLL_LAND_T": "ground_loss_land_s",
                          "COM_DISARM_PRFLT": "idle_disarm_s"}
 
     def _apply_param(self, name: str, value: float) -> str:
+        if name == "NAV_DLL_ACT":
+            from dfav_fc.core.modes import GROUND_LOSS_ACTIONS
+            if value not in GROUND_LOSS_ACTIONS:
+                return f"NAV_DLL_ACT must be one of {sorted(GROUND_LOSS_ACTIONS)}"
+            value = int(value)
         if name in self._COMMANDER_PARAMS:
             self.commander.replace_config(dataclasses.replace(
                 self.commander.config, **{self._COMMANDER_PARAMS[name]: value}))
@@ -644,6 +658,11 @@ RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
     "offboard_land_after": ("float", 5.0, "hold after offboard loss, then land, s"),
     "state_loss_timeout": ("float", 0.5, "vehicle state loss -> failsafe, s"),
     "failsafe_trim_time": ("float", 2.0, "failsafe: hover trim this long, then cut, s"),
+    "ground_loss_timeout": ("float", 10.0, "ground link silent this long (wall) -> "
+                                           "ground_loss_action, s (COM_DL_LOSS_T)"),
+    "ground_loss_action": ("int", 1, "ground link loss: 0 none, 1 hold then land, 3 land "
+                                     "(NAV_DLL_ACT)"),
+    "ground_loss_land_after": ("float", 10.0, "hold after ground link loss, then land, s"),
     "takeoff_alt": ("float", 2.5, "default takeoff climb above the current altitude, m"),
     "idle_disarm": ("float", 10.0, "armed but idle on the ground this long -> disarm, s"),
     "geofence_horizontal": ("float", 500.0, "geofence |north|, |east| around home, m"),
@@ -714,6 +733,9 @@ def build_config(opts: dict[str, Any]) -> DaemonConfig:
                              offboard_loss_land_s=opts["offboard_land_after"],
                              state_loss_timeout_s=opts["state_loss_timeout"],
                              failsafe_trim_s=opts["failsafe_trim_time"],
+                             ground_link_timeout_s=opts["ground_loss_timeout"],
+                             ground_loss_action=opts["ground_loss_action"],
+                             ground_loss_land_s=opts["ground_loss_land_after"],
                              takeoff_alt_m=opts["takeoff_alt"],
                              idle_disarm_s=opts["idle_disarm"])
         return DaemonConfig(

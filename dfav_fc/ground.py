@@ -288,6 +288,21 @@ class GroundServer:
         self._last_text: dict[tuple[int, str], float] = {}
         self._statustext_id = 0
         self._last_cmd: dict[tuple[str, int], tuple[tuple, int, float]] = {}
+        self._link_seen_s: float | None = None   # wall time of the last message from a peer
+        self._link_alive = False
+
+    def _check_link(self, now: float) -> None:
+        """Ground-link loss (COM_DL_LOSS_T, wall time): no message from any peer for the
+        commander's ``ground_link_timeout_s`` after one was connected. Edges only."""
+        if self._link_seen_s is None:
+            return
+        alive = now - self._link_seen_s <= self.commander.config.ground_link_timeout_s
+        if alive != self._link_alive:
+            self._link_alive = alive
+            if not alive:
+                self.counters["ground_link_losses"] += 1
+            self.commander.ground_link(self.control_now_s(), alive)
+            self.publish_events()
 
     # ------------------------------------------------------------------ peers
     def recipients(self) -> list[tuple[str, int]]:
@@ -300,11 +315,21 @@ class GroundServer:
         p = self.peers.get(addr)
         if p is not None:
             p.last_seen_s = now
+            self._link_seen_s = now
             return
         if len(self.peers) >= self.config.max_peers:
+            # Full: an established (live) peer is never evicted by an unauthenticated
+            # newcomer (8 spoofed source ports would otherwise cut the real ground station
+            # off). With signing, the newcomer proved the key: the oldest peer makes room.
+            if self.link.signature is None:
+                self.counters["peers_refused"] += 1
+                self.log("peers_full", f"ground peer {addr[0]}:{addr[1]} refused: "
+                                       f"{self.config.max_peers} live peers already")
+                return
             oldest = min(self.peers, key=lambda a: self.peers[a].last_seen_s)
             del self.peers[oldest]
             self.counters["peers_evicted"] += 1
+        self._link_seen_s = now
         self.peers[addr] = _Peer(msg.get_srcSystem(), msg.get_srcComponent(), now)
         self.counters["peers_connected"] += 1
         log.info("ground peer %s:%d connected (sysid %d compid %d)", addr[0], addr[1],
@@ -435,6 +460,7 @@ class GroundServer:
         """Send due telemetry, publish commander events, expire silent peers."""
         now = self.wall_now_s()
         self._expire_peers(now)
+        self._check_link(now)
         self.publish_events()
         tel: Telemetry | None = None
         for name, interval in self._intervals_s.items():
@@ -464,6 +490,7 @@ class GroundServer:
         """One accepted message from a ground peer; never raises."""
         now = self.wall_now_s()
         self._touch_peer(msg, addr, now)
+        self._check_link(now)
         name = msg.get_type()
         handler = self._handlers.get(name)
         if handler is None:

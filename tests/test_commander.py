@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -355,3 +356,39 @@ def test_yaw_is_wrapped_the_short_way():
     assert c.goto(t, (1.0, 0.0, -5.0), 999.0).accepted
     yaw = c.guidance(t).reference.window(t, 1, 0.1).x_ref[0, 8]
     assert abs(yaw) <= math.pi and math.isclose(math.cos(yaw), math.cos(999.0), abs_tol=1e-9)
+
+
+# ------------------------------------------------------------------ ground-link loss (issue 15)
+def test_ground_link_loss_holds_then_lands_and_regain_cancels():
+    c, t = airborne()
+    traj = make_trajectory("helix", "feasible", 8.0)
+    assert c.fly_trajectory(t, traj, 8.0).accepted and c.mode == Mode.TRAJECTORY
+    c.drain_events()
+    c.ground_link(t + 1.0, False)
+    assert c.mode == Mode.HOLD and c.counters["ground_link_losses"] == 1
+    assert "ground link lost" in c.drain_events()[-1].text
+    land_s = c.config.ground_loss_land_s
+    feed(c, t + 1.0 + land_s - 0.1, state((0, 0, -5)))
+    assert c.mode == Mode.HOLD
+    feed(c, t + 1.0 + land_s + 0.1, state((0, 0, -5)))
+    assert c.mode == Mode.LAND and "landing" in c.drain_events()[-1].text
+    # Regained before the landing time: it stays in hold.
+    c, t = airborne()
+    c.ground_link(t, False)
+    c.ground_link(t + 1.0, True)
+    feed(c, t + 100.0, state((0, 0, -5)))
+    assert c.mode == Mode.HOLD and "landing cancelled" in c.drain_events()[-1].text
+
+
+def test_ground_link_loss_actions_land_and_none_and_on_the_ground():
+    c, t = airborne()
+    c.replace_config(dataclasses.replace(c.config, ground_loss_action=3))
+    c.ground_link(t, False)
+    assert c.mode == Mode.LAND
+    c, t = airborne()
+    c.replace_config(dataclasses.replace(c.config, ground_loss_action=0))
+    c.ground_link(t, False)
+    feed(c, t + 100.0, state((0, 0, -5)))
+    assert c.mode == Mode.HOLD and c.armed
+    with pytest.raises(ValueError):
+        CommanderConfig(ground_loss_action=2)

@@ -3,6 +3,7 @@ the ground protocol answers (commands, params, missions, FTP, TIMESYNC, setpoint
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import os
@@ -11,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import wait_until
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as m2  # noqa: E402
@@ -396,3 +398,45 @@ def test_daemon_config_from_toml_and_flags(tmp_path):
         resolve_options(p.parse_args(["--config", str(toml)]))
     with pytest.raises(DaemonConfigError, match="rate"):
         build_config(resolve_options(p.parse_args(["--rate", "300"])))
+
+
+# ------------------------------------------------------------------ peers (issue 15)
+def test_unsigned_newcomers_cannot_evict_an_established_ground_station(h):
+    h.client.heartbeat()
+    h.pump(0.2)
+    established = next(iter(h.server.peers))
+    spoofers = [GroundClient(h.link.address) for _ in range(8)]
+    try:
+        for _ in range(3):
+            for s in spoofers:
+                s.heartbeat()
+            h.client.heartbeat()
+            h.pump(0.2)
+        assert established in h.server.peers
+        assert h.server.counters["peers_refused"] >= 1
+        assert h.server.counters.get("peers_evicted", 0) == 0
+        msgs = h.pump(1.1)                       # and it still gets telemetry
+        assert any(m.get_type() == "HEARTBEAT" for m in msgs)
+    finally:
+        for s in spoofers:
+            s.close()
+
+
+def test_a_silent_ground_link_tells_the_commander_once():
+    hh = Harness()
+    try:
+        hh.commander.replace_config(dataclasses.replace(hh.commander.config,
+                                                        ground_link_timeout_s=1.0))
+        hh.pump(0.2)
+        hh.server.service()
+        assert hh.server.counters.get("ground_link_losses", 0) == 0   # never connected
+        hh.client.heartbeat()
+        hh.pump(0.3)
+        hh.client._last_hb = float("inf")         # the client goes silent
+        assert wait_until(lambda: hh.pump(0.05) is not None and
+                          hh.server.counters.get("ground_link_losses", 0) == 1, 10)
+        assert hh.commander.counters["ground_link_losses"] == 1
+        hh.pump(0.3)
+        assert hh.server.counters["ground_link_losses"] == 1          # an edge, not a level
+    finally:
+        hh.close()

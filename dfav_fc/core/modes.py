@@ -58,6 +58,9 @@ class Mode(StrEnum):
     FAILSAFE = "failsafe"
 
 
+# NAV_DLL_ACT values we support (PX4's numbers): off, hold (then land), land.
+GROUND_LOSS_ACTIONS = {0: "none", 1: "hold, then land", 3: "land"}
+
 # Decision results (the ground link maps them to MAV_RESULT).
 ACCEPTED, DENIED, TEMPORARILY_REJECTED, UNSUPPORTED = (
     "accepted", "denied", "temporarily_rejected", "unsupported")
@@ -127,16 +130,26 @@ class CommanderConfig:
     land_target_below_m: float = 0.5    # the land ramp ends this far below the ground
     setpoint_horizon_s: float = 1.0     # how far a pos+vel(+acc) setpoint is extrapolated
     setpoint_step_m: float = 1.0        # a pos+vel setpoint farther away is ramped to
+    # Ground-link loss (PX4 NAV_DLL_ACT / COM_DL_LOSS_T): the adapter judges the link on wall
+    # time (ground_link_timeout_s); the commander acts: 0 nothing, 1 hold then land after
+    # ground_loss_land_s, 3 land at once.
+    ground_link_timeout_s: float = 10.0
+    ground_loss_action: int = 1
+    ground_loss_land_s: float = 10.0
 
     def __post_init__(self) -> None:
         for name in ("offboard_timeout_s", "offboard_loss_land_s", "state_loss_timeout_s",
                      "failsafe_trim_s", "takeoff_alt_m", "takeoff_speed_m_s", "land_speed_m_s",
                      "goto_speed_m_s", "ramp_accel_m_s2", "landed_height_m", "landed_speed_m_s",
                      "land_disarm_s", "idle_disarm_s", "arrive_radius_m", "land_target_below_m",
-                     "setpoint_horizon_s", "setpoint_step_m"):
+                     "setpoint_horizon_s", "setpoint_step_m", "ground_link_timeout_s",
+                     "ground_loss_land_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"CommanderConfig.{name} must be finite and > 0, got {v!r}")
+        if self.ground_loss_action not in GROUND_LOSS_ACTIONS:
+            raise ValueError(f"CommanderConfig.ground_loss_action must be one of "
+                             f"{sorted(GROUND_LOSS_ACTIONS)}, got {self.ground_loss_action!r}")
         if not math.isfinite(self.ground_z_ned_m):
             raise ValueError("CommanderConfig.ground_z_ned_m must be finite")
 
@@ -344,6 +357,8 @@ class Commander:
         self._setpoint: OffboardSetpoint | None = None
         self._setpoint_s: float | None = None
         self._offboard_lost_s: float | None = None
+        self._ground_lost_s: float | None = None     # control time the ground link was lost
+        self._ground_land_pending = False
         self._failsafe_s: float | None = None
         self._landed_since_s: float | None = None
         self._takeoff: tuple[np.ndarray, float, float] | None = None  # target, t0, duration
@@ -472,6 +487,38 @@ class Commander:
                 self._landed_since_s = now_s
         else:
             self._landed_since_s = None
+
+    def ground_link(self, now_s: float, alive: bool) -> None:
+        """The ground link's state, as the adapter judges it (on wall time). On loss in the
+        air: NAV_DLL_ACT (``ground_loss_action``); on regain the pending landing is off."""
+        cfg = self.config
+        if alive:
+            if self._ground_lost_s is not None:
+                self._ground_lost_s = None
+                if self._ground_land_pending:
+                    self._ground_land_pending = False
+                    self._event("notice", "ground link regained: landing cancelled, holding")
+                else:
+                    self._event("notice", "ground link regained")
+            return
+        if self._ground_lost_s is not None:
+            return
+        self._ground_lost_s = now_s
+        self._count("ground_link_losses")
+        in_air = self.armed and not self.landed and self.mode not in (Mode.LAND, Mode.FAILSAFE)
+        if cfg.ground_loss_action == 0 or not in_air:
+            self._event("warning", "ground link lost")
+            return
+        if cfg.ground_loss_action == 3 and self._state_valid:
+            self.land(now_s)
+            self._event("warning", "ground link lost: landing")
+            return
+        if self.mode != Mode.HOLD or self._goto_target is not None or self._offboard_lost_s:
+            self._enter_hold(now_s)
+        self._offboard_lost_s = None
+        self._ground_land_pending = True
+        self._event("warning", f"ground link lost for {cfg.ground_link_timeout_s:g} s: "
+                               f"holding, landing in {cfg.ground_loss_land_s:g} s")
 
     def offboard_setpoint(self, now_s: float, sp: OffboardSetpoint) -> Decision:
         why = check_setpoint(sp, self.config.envelope)
@@ -709,6 +756,12 @@ class Commander:
             self._offboard_lost_s = now_s
             self._event("warning", f"offboard setpoints lost for {age:.2f} s: holding, landing "
                                    f"in {cfg.offboard_loss_land_s:g} s")
+        if self._ground_land_pending and self._ground_lost_s is not None and \
+                now_s - self._ground_lost_s > cfg.ground_loss_land_s:
+            self._ground_land_pending = False
+            if self.mode == Mode.HOLD and self.armed and self._state_valid:
+                self.land(now_s)
+                self._event("warning", "ground link loss: landing")
         if self.mode == Mode.HOLD and self._offboard_lost_s is not None and \
                 now_s - self._offboard_lost_s > cfg.offboard_loss_land_s:
             self._offboard_lost_s = None
