@@ -44,10 +44,17 @@ clean:
 FUZZ_MINUTES ?= 10
 SOAK_SECONDS ?= 600
 
-.PHONY: fuzz soak
+.PHONY: fuzz soak relay
 
 fuzz: $(STAMP)
 	$(BIN)/python -m ground_tools.fuzz --minutes $(FUZZ_MINUTES)
 
 soak: $(STAMP)
 	$(BIN)/python -m ground_tools.soak --duration $(SOAK_SECONDS)
+
+# Links that lie (docs/reliability.md): the realtime hold over a vehicle link with 2 % loss
+# (RELAY_HOLD_SECONDS of hold), plus the short relay cases of the CI suite.
+RELAY_HOLD_SECONDS ?= 60
+
+relay: $(STAMP)
+	DFAV_LONG_RELAY=1 DFAV_RELAY_HOLD_S=$(RELAY_HOLD_SECONDS) $(BIN)/python -m pytest -q -s tests/test_link_faults.py
