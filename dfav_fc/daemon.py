@@ -99,6 +99,7 @@ class DaemonConfig:
     horizon: int = 20
     signing_key: bytes | None = None
     signing_link_id: int = 0
+    signing_state_file: str | None = None   # persisted signing timestamps (MAVLink 2 spec)
     vehicle_timeout_s: float = 1.0      # wall time without vehicle data -> "link silent"
     idle_fan_fraction: float = 0.4      # ground idle: this fraction of the hover fan speed
     commander: CommanderConfig = field(default_factory=CommanderConfig)
@@ -154,7 +155,8 @@ class Daemon:
         self.commander = Commander(cfg.commander)
         self.vehicle_link = MavlinkLink(LinkConfig("vehicle", cfg.vehicle_bind, cfg.sysid, 1))
         self.ground_link = MavlinkLink(LinkConfig("ground", cfg.ground_bind, cfg.sysid, 1,
-                                                  cfg.signing_key, cfg.signing_link_id))
+                                                  cfg.signing_key, cfg.signing_link_id,
+                                                  signing_state_file=cfg.signing_state_file))
         self.params = ParamTable(self._param_defs(), self._apply_param)
         # Names resolve here and again on failure; the source check compares resolved IPs.
         self.vehicle_peer = ResolvedAddress(cfg.vehicle_addr)
@@ -204,6 +206,7 @@ class Daemon:
         self.ground_link.open()
 
     def close(self) -> None:
+        self.ground_link.save_signing_state(time.monotonic(), clean=True)
         self.vehicle_link.close()
         self.ground_link.close()
 
@@ -589,6 +592,7 @@ class Daemon:
                     self.counters["realtime_overruns"] += 1
                     self._next_tick_wall = wall + period
             self._check_vehicle_silence(wall)
+            self.ground_link.save_signing_state(wall)
             if self.bus_link is not None:
                 self._report_learner()
             try:
@@ -654,6 +658,8 @@ RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
     "signing_key_file": ("str", None, "MAVLink 2 signing key for the ground link: 64 hex "
                                       "digits, or a passphrase (sha256)"),
     "signing_link_id": ("int", 0, "link id of our signed messages"),
+    "signing_state_file": ("str", None, "signing timestamps, saved every 10 s and at exit "
+                                        "(default: the key file + '.state.json')"),
     "offboard_timeout": ("float", 1.0, "offboard setpoint loss -> hold, s"),
     "offboard_land_after": ("float", 5.0, "hold after offboard loss, then land, s"),
     "state_loss_timeout": ("float", 0.5, "vehicle state loss -> failsafe, s"),
@@ -743,6 +749,8 @@ def build_config(opts: dict[str, Any]) -> DaemonConfig:
             ground_bind=opts["ground_bind"], ground_out=opts["ground_out"], sysid=opts["sysid"],
             clock=opts["clock"], rate_hz=opts["rate"], controller=opts["controller"],
             horizon=opts["horizon"], signing_key=key, signing_link_id=opts["signing_link_id"],
+            signing_state_file=(opts["signing_state_file"] or (
+                f"{opts['signing_key_file']}.state.json" if key is not None else None)),
             vehicle_timeout_s=opts["vehicle_timeout"], commander=cc,
             home=Home(opts["home_lat"], opts["home_lon"], opts["home_alt"]))
     except DaemonConfigError:

@@ -234,8 +234,8 @@ def test_offboard_loss_and_state_loss_failsafes_fire_within_their_timeouts():
 # ---------------------------------------------------------------------- signing
 def test_signing_unsigned_refused_signed_accepted_replay_refused(tmp_path):
     key_file = tmp_path / "signing.key"
-    key_file.write_text("dfav test passphrase\n")
-    key = __import__("hashlib").sha256(b"dfav test passphrase").digest()
+    key_file.write_text("dfav-test-passphrase\n")
+    key = __import__("hashlib").sha256(b"dfav-test-passphrase").digest()
     stack = Stack(daemon_args=("--signing-key-file", str(key_file))).start()
     signed = GroundClient(stack.ground_addr, signing_key=key)
     plain = GroundClient(stack.ground_addr, sysid=254)
@@ -266,6 +266,41 @@ def test_signing_unsigned_refused_signed_accepted_replay_refused(tmp_path):
     rej = daemon["ground_link"]["rejected"]
     assert rej["unsigned"] >= 2 and rej["replay"] >= 1 and rej["bad_signature"] >= 2
     assert daemon["ground"]["command_results"] == {"accepted": 2}
+
+
+def test_signed_arm_captured_before_a_restart_is_refused_after_it(tmp_path):
+    """MAVLink 2 signing per spec: the timestamps persist (--signing-key-file's
+    '.state.json', saved every 10 s and at exit), so a signed ARM captured before a daemon
+    restart does not replay after it (it did within 60 s: the streams were in memory)."""
+    key_file = tmp_path / "signing.key"
+    key_file.write_text("dfav-replay-test\n")
+    key = __import__("hashlib").sha256(b"dfav-replay-test").digest()
+    stack = Stack(daemon_args=("--signing-key-file", str(key_file))).start()
+    signed = GroundClient(stack.ground_addr, signing_key=key)
+    try:
+        signed.heartbeat()
+        assert signed.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 20) is not None
+        raw_arm = signed.send(signed.command_encode(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+        ack = signed.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 3)
+        assert ack is not None and ack.result == m2.MAV_RESULT_ACCEPTED
+        assert signed.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 0) == m2.MAV_RESULT_ACCEPTED
+    finally:
+        signed.close()
+        stack.stop()
+    assert stack.daemon_returncode == 0
+    saved = json.loads((tmp_path / "signing.key.state.json").read_text())
+    assert saved["clean"] is True and saved["streams"], saved
+    again = Stack(daemon_args=("--signing-key-file", str(key_file))).start()
+    attacker = GroundClient(again.ground_addr)
+    try:
+        attacker.send_raw(raw_arm)                          # the captured signed ARM
+        assert attacker.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 3) is None
+    finally:
+        attacker.close()
+        daemon, _ = again.stop()
+    assert daemon["ground_link"]["rejected"].get("replay", 0) >= 1, daemon["ground_link"]
+    assert daemon["ground"]["command_results"] == {}
+    assert not daemon["armed"]
 
 
 # ---------------------------------------------------------------------- fuzz

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
 import os
 import random
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as m2  # noqa: E402
 
 from dfav_fc.adapters.mavlink_link import (  # noqa: E402
+    SIGNING_SAVE_INTERVAL_S,
     LinkConfig,
     MavlinkLink,
     SignatureChecker,
@@ -60,8 +63,8 @@ def test_signing_key_file_hex_or_passphrase(tmp_path):
     p = tmp_path / "k"
     p.write_text(KEY.hex().upper() + "\n")
     assert load_signing_key(p) == KEY
-    p.write_text("correct horse battery staple\n")
-    assert load_signing_key(p) == hashlib.sha256(b"correct horse battery staple").digest()
+    p.write_text("correct-horse-battery-staple\n")
+    assert load_signing_key(p) == hashlib.sha256(b"correct-horse-battery-staple").digest()
     p.write_text("   ")
     with pytest.raises(ValueError, match="empty"):
         load_signing_key(p)
@@ -440,3 +443,77 @@ def test_a_silent_ground_link_tells_the_commander_once():
         assert hh.server.counters["ground_link_losses"] == 1          # an edge, not a level
     finally:
         hh.close()
+
+
+
+# ------------------------------------------------------------------ signing per spec (issue 15)
+def test_passphrase_rule_is_mavproxys_and_refuses_what_mavproxy_cannot_type(tmp_path):
+    from MAVProxy.modules.mavproxy_signing import SigningModule
+
+    p = tmp_path / "k"
+    p.write_text("dfav-Secret_42\n")
+    assert load_signing_key(p) == SigningModule.passphrase_to_key(None, "dfav-Secret_42")
+    for bad in ("two words", "caf\u00e9"):
+        p.write_text(bad)
+        with pytest.raises(ValueError, match="one word of ASCII"):
+            load_signing_key(p)
+
+
+def _signed_heartbeat(key: bytes, ts: int, link_id: int = 1) -> bytes:
+    mav = signed_packer(key, link_id=link_id)
+    mav.signing.timestamp = ts
+    return heartbeat(mav)
+
+
+def _link(state: Path) -> MavlinkLink:
+    return MavlinkLink(LinkConfig("ground", ("127.0.0.1", 0), 1, 1, KEY,
+                                  signing_state_file=str(state)))
+
+
+def test_signing_timestamps_survive_a_restart_clean_or_not(tmp_path):
+    state = tmp_path / "signing.state.json"
+    now = signing_timestamp_now()
+    first = _signed_heartbeat(KEY, now)
+    a = _link(state)
+    assert len(a.handle_datagram(first, ("127.0.0.1", 5))) == 1
+    assert a.save_signing_state(0.0, clean=True) and json.loads(state.read_text())["clean"]
+    b = _link(state)                                   # a clean restart
+    assert b.handle_datagram(first, ("127.0.0.1", 5)) == []
+    assert b.stats()["rejected"] == {"replay": 1}
+    assert len(b.handle_datagram(_signed_heartbeat(KEY, now + 1), ("127.0.0.1", 5))) == 1
+    # A crash: the last periodic save is up to SIGNING_SAVE_INTERVAL_S old; everything sent
+    # in that interval may have been captured. Loaded unclean, the state is advanced by it.
+    assert b.save_signing_state(100.0)
+    assert not json.loads(state.read_text())["clean"]
+    captured = _signed_heartbeat(KEY, now + int(0.9 * SIGNING_SAVE_INTERVAL_S * 100_000))
+    c = _link(state)
+    assert c.handle_datagram(captured, ("127.0.0.1", 5)) == []
+    assert c.stats()["rejected"] == {"replay": 1}
+    # Our own timestamps never go back either.
+    assert c.mav.signing.timestamp > now
+
+
+def test_a_clock_running_behind_cannot_reopen_old_timestamps(tmp_path):
+    state = tmp_path / "s.json"
+    day = 86_400 * 100_000
+    ahead = signing_timestamp_now() + day       # what the host saw before its clock fell back
+    a = _link(state)
+    assert len(a.handle_datagram(_signed_heartbeat(KEY, ahead), ("127.0.0.1", 5))) == 1
+    a.save_signing_state(0.0, clean=True)
+    b = _link(state)
+    # A new stream (another link id) stamped "now" by the wrong clock: a day older than
+    # the newest timestamp the daemon has seen, so older than the one-minute window.
+    assert b.handle_datagram(_signed_heartbeat(KEY, ahead - day, link_id=9),
+                             ("127.0.0.1", 6)) == []
+    assert len(b.handle_datagram(_signed_heartbeat(KEY, ahead + 5, link_id=9),
+                                 ("127.0.0.1", 6))) == 1
+
+
+def test_a_corrupt_signing_state_is_moved_aside_not_fatal(tmp_path):
+    state = tmp_path / "s.json"
+    state.write_text("[1, 2")
+    link = _link(state)
+    assert link.counters["signing_state_errors"] == 1
+    assert (tmp_path / "s.json.corrupt").exists()
+    assert len(link.handle_datagram(_signed_heartbeat(KEY, signing_timestamp_now()),
+                                    ("127.0.0.1", 5))) == 1

@@ -286,11 +286,13 @@ def test_realtime_hold_within_0_3m_with_2pc_vehicle_link_loss():
             for m in gcs.poll(0.1):
                 if m.get_type() == "LOCAL_POSITION_NED":
                     worst = max(worst, math.dist((m.x, m.y, m.z), (0.0, 0.0, -2.0)))
+        texts = list(gcs.statustexts)      # before the stop (the vehicle stops first)
     finally:
         gcs.close()
         daemon, vehicle = stack.stop()
         relay.stop()
-    print(f"relay {relay.stats()}; worst hold error {worst:.3f} m")
+    print(f"relay {relay.stats()}; worst hold error {worst:.3f} m; "
+          f"overruns {daemon['counters'].get('realtime_overruns', 0)}")
     assert worst < 0.3, worst
-    assert "state_loss_failsafes" not in daemon["commander"]
+    assert not any("state lost" in t for t in texts), texts
     assert vehicle["actuators_rejected"] == 0 and daemon["actuator_bounds_violations"] == 0

@@ -13,6 +13,12 @@ none of it belongs in the control code:
   the last valid one of that (link id, sysid, compid) stream, or a new stream more than one
   minute older than our clock) are rejected and counted;
 * outgoing messages are signed with the same key (timestamp: 10 us units since 2015-01-01);
+* the signing timestamps persist (MAVLink 2 signing spec): with a state file, the per-stream
+  timestamps and our own are saved every ``SIGNING_SAVE_INTERVAL_S`` and at shutdown, and
+  loaded at start, so a restart never accepts a message older than one it had seen. A state
+  not saved at a clean shutdown (a crash) is advanced by the save interval on load; the new
+  stream rule compares with max(our clock, the newest timestamp ever seen), so a host
+  clock that runs behind cannot reopen old timestamps;
 * log lines about bad input go through :class:`RateLimitedLog`: the first of each kind at
   once, then at most one summary per interval, so a flood cannot flood the log.
 """
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import logging
 import os
 import re
@@ -41,18 +48,30 @@ MAVLINK2_MAGIC = 0xFD
 IFLAG_SIGNED = 0x01
 
 
-def load_signing_key(path: str | Path) -> bytes:
-    """A 32-byte key from a file: 64 hex digits, or any other text as a passphrase (sha256).
+SIGNING_SAVE_INTERVAL_S = 10.0            # the state file is rewritten at least this often
+SIGNING_STATE_FORMAT = "dfav-signing-state/1"
 
-    The passphrase rule is MAVProxy's (``signing setup <passphrase>``), so the same secret
-    configures both ends.
-    """
+
+def passphrase_to_key(passphrase: str) -> bytes:
+    """MAVProxy's rule (``MAVProxy/modules/mavproxy_signing.py``, ``passphrase_to_key``):
+    key = sha256(passphrase as ASCII). MAVProxy's ``signing setup`` takes the first word
+    only, so a passphrase with whitespace or non-ASCII characters could never be typed
+    there: refused, rather than a key no other tool reproduces."""
+    if not passphrase.isascii() or any(c.isspace() for c in passphrase):
+        raise ValueError("a signing passphrase must be one word of ASCII characters (as "
+                         "MAVProxy's 'signing setup PASSPHRASE' takes it); use 64 hex digits "
+                         "for any other key")
+    return hashlib.sha256(passphrase.encode("ascii")).digest()
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """A 32-byte key from a file: 64 hex digits, or a passphrase (:func:`passphrase_to_key`)."""
     text = Path(path).read_text(encoding="utf-8").strip()
     if not text:
         raise ValueError(f"signing key file {path} is empty")
     if re.fullmatch(r"[0-9a-fA-F]{64}", text):
         return bytes.fromhex(text)
-    return hashlib.sha256(text.encode("utf-8")).digest()
+    return passphrase_to_key(text)
 
 
 def signing_timestamp_now() -> int:
@@ -67,6 +86,22 @@ class SignatureChecker:
             raise ValueError("a MAVLink signing key has 32 bytes")
         self.key = bytes(key)
         self.streams: dict[tuple[int, int, int], int] = {}
+        self.floor = 0          # newest timestamp ever seen (persisted): our clock's floor
+
+    def local_timestamp(self) -> int:
+        """Our notion of now: the clock, never behind a timestamp already seen."""
+        return max(signing_timestamp_now(), self.floor)
+
+    def state(self) -> dict:
+        return {"streams": [[*k, v] for k, v in sorted(self.streams.items())],
+                "floor": max([self.floor, *self.streams.values()])}
+
+    def restore(self, state: dict, advance: int = 0) -> None:
+        """Load a saved state; ``advance`` (10 us units) is added after an unclean stop."""
+        for link_id, sysid, compid, ts in state.get("streams", []):
+            key = (int(link_id), int(sysid), int(compid))
+            self.streams[key] = max(self.streams.get(key, 0), int(ts) + advance)
+        self.floor = max(self.floor, int(state.get("floor", 0)) + advance)
 
     def check(self, msgbuf: bytes | bytearray, sysid: int, compid: int) -> str:
         """'' for a valid, fresh signature; else 'unsigned' | 'bad_signature' | 'replay'."""
@@ -82,7 +117,7 @@ class SignatureChecker:
         last = self.streams.get(stream)
         if last is not None and ts <= last:
             return "replay"
-        if last is None and ts + SIGNING_NEW_STREAM_MAX_AGE < signing_timestamp_now():
+        if last is None and ts + SIGNING_NEW_STREAM_MAX_AGE < self.local_timestamp():
             return "replay"
         self.streams[stream] = ts
         return ""
@@ -128,6 +163,7 @@ class LinkConfig:
     signing_key: bytes | None = None
     signing_link_id: int = 0
     rcvbuf_bytes: int = 4 << 20
+    signing_state_file: str | None = None     # persisted signing timestamps (see module doc)
 
     def __post_init__(self) -> None:
         if not (1 <= self.sysid <= 255 and 0 <= self.compid <= 255):
@@ -172,8 +208,58 @@ class MavlinkLink:
             self._mav.signing.sign_outgoing = True
             self._mav.signing.timestamp = signing_timestamp_now()
         self.counters: Counter[str] = Counter()
+        self._next_signing_save = 0.0
+        if self.signature is not None and config.signing_state_file:
+            self._load_signing_state(Path(config.signing_state_file))
         self.rx_by_type: Counter[str] = Counter()
         self.tx_by_type: Counter[str] = Counter()
+
+    # ------------------------------------------------------------------ signing state
+    def _load_signing_state(self, path: Path) -> None:
+        """Restore the timestamps; a missing file is a first start, a bad one is logged and
+        moved aside (never fatal: then only the clock and the one-minute rule protect)."""
+        if not path.exists():
+            return
+        try:
+            raw = json.loads(path.read_text(encoding="utf-8"))
+            if not isinstance(raw, dict) or raw.get("format") != SIGNING_STATE_FORMAT:
+                raise ValueError("not a signing state file")
+            clean = raw.get("clean") is True
+            advance = 0 if clean else int(SIGNING_SAVE_INTERVAL_S * 100_000)
+            assert self.signature is not None
+            self.signature.restore(raw, advance)
+            tx = int(raw.get("tx", 0)) + advance
+        except Exception as exc:   # noqa: BLE001 - any bad content: aside, loudly
+            self.counters["signing_state_errors"] += 1
+            with contextlib.suppress(OSError):
+                os.replace(path, path.with_name(path.name + ".corrupt"))
+            logging.getLogger("dfav_fc.link").error(
+                "%s link: signing state %s unusable (%s: %s); moved aside", self.config.name,
+                path, type(exc).__name__, exc)
+            return
+        self._mav.signing.timestamp = max(self._mav.signing.timestamp, tx + 1,
+                                          self.signature.floor + 1)
+        self.counters["signing_state_loaded"] += 1
+
+    def save_signing_state(self, now_s: float, clean: bool = False) -> bool:
+        """Write the state file if due (every SIGNING_SAVE_INTERVAL_S) or ``clean`` (at
+        shutdown: no advance on the next load). False if there is none or it failed."""
+        path = self.config.signing_state_file
+        if self.signature is None or not path or (not clean and now_s < self._next_signing_save):
+            return False
+        from dfav_fc.core.registry import atomic_write_text
+        state = {"format": SIGNING_STATE_FORMAT, "clean": clean,
+                 "tx": int(self._mav.signing.timestamp), **self.signature.state()}
+        try:
+            atomic_write_text(Path(path), json.dumps(state))
+        except OSError as exc:
+            self.counters["signing_state_errors"] += 1
+            self.log("signing_state", f"{self.config.name} link: cannot save the signing "
+                                      f"state {path}: {exc}", logging.ERROR)
+            return False
+        self._next_signing_save = now_s + SIGNING_SAVE_INTERVAL_S
+        self.counters["signing_state_saves"] += 1
+        return True
 
     # ------------------------------------------------------------------ socket
     def open(self) -> tuple[str, int]:
