@@ -171,6 +171,7 @@ def test_offboard_flight_over_a_ground_link_with_5pc_loss_and_20ms_jitter():
         daemon, vehicle = stack.stop()
         relay.stop()
     st = relay.stats()
+    print(f"ground relay {st}; setpoints {daemon['commander'].get('setpoints_accepted')}")
     assert st["up"]["dropped"] > 0 and st["down"]["dropped"] > 0, st
     assert "ground_link_losses" not in daemon["commander"], daemon["commander"]
     assert "offboard_losses" not in daemon["commander"], daemon["commander"]
@@ -246,8 +247,11 @@ def test_lockstep_over_a_lossy_vehicle_link_resends_and_never_answers_a_step_twi
         daemon, vehicle = stack.stop()
         relay.stop()
     st = relay.stats()
-    assert st["up"]["dropped"] > 0 and st["down"]["dropped"] > 0, st
     c = daemon["counters"]
+    print(f"vehicle relay {st}; daemon steps {daemon['control_steps']}, vehicle steps "
+          f"{vehicle['lockstep_steps']}, stalls {vehicle['stalls']}, "
+          f"duplicates {c.get('trigger_duplicates')}, re-answered {c.get('trigger_reanswered')}")
+    assert st["up"]["dropped"] > 0 and st["down"]["dropped"] > 0, st
     # Lost triggers and answers: the vehicle's watchdog re-sent the trigger set.
     assert vehicle["stalls"] > 0, vehicle
     # Lost answers: the vehicle re-sent its trigger and got the stored answer again.
