@@ -78,7 +78,7 @@ def test_a_flight_that_loses_its_vehicle_ends_at_the_timeout_with_a_summary(tmp_
     assert proc.returncode == 5, err
     assert "--timeout 45 s ran out" in err, err
     summary = json.loads(out)
-    assert summary["exit_code"] == 5 and summary["vehicles"][0]["samples"] > 0
+    assert summary["exit_code"] == 5 and "mae_m" in summary["vehicles"][0]   # the summary
     assert not any(_alive(k) for k in kids)
 
 

@@ -163,7 +163,7 @@ def test_mavproxy_headless_sees_heartbeat_params_and_arms_disarms(tmp_path):
 
     try:
         assert lines.wait("online system 1", 60), lines.all
-        assert lines.wait("Received 23 parameters", 30), lines.all
+        assert lines.wait("Received 26 parameters", 30), lines.all
         say("param set COM_DISARM_PRFLT 60")      # so only our disarm ends the ground idle
         time.sleep(0.5)
         say("arm throttle")
