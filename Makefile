@@ -44,7 +44,7 @@ clean:
 FUZZ_MINUTES ?= 10
 SOAK_SECONDS ?= 600
 
-.PHONY: fuzz soak fence-idle
+.PHONY: fuzz soak fence-idle relay
 
 fuzz: $(STAMP)
 	$(BIN)/python -m ground_tools.fuzz --minutes $(FUZZ_MINUTES)
@@ -56,3 +56,10 @@ soak: $(STAMP)
 # (CI runs the same check in lockstep, 60 s of vehicle time).
 fence-idle: $(STAMP)
 	DFAV_FENCE_IDLE_REALTIME=1 $(BIN)/python -m pytest -q tests/test_mavproxy_fence.py -k idle
+
+# Links that lie (docs/reliability.md): the realtime hold over a vehicle link with 2 % loss
+# (RELAY_HOLD_SECONDS of hold), plus the short relay cases of the CI suite.
+RELAY_HOLD_SECONDS ?= 60
+
+relay: $(STAMP)
+	DFAV_LONG_RELAY=1 DFAV_RELAY_HOLD_S=$(RELAY_HOLD_SECONDS) $(BIN)/python -m pytest -q -s tests/test_link_faults.py

@@ -65,6 +65,7 @@ log = logging.getLogger("dfav_fc.daemon")
 GROUND_BATCH = 32
 VEHICLE_BATCH = 256
 MAV_COMP_ID_IMU = 200
+REFUSED_REPORT_S = 5.0     # gate/time-jump STATUSTEXT: at most one per this wall time
 
 
 DaemonConfigError = SettingsError     # a bad ``dfav-fc run`` option (CLI, TOML, PARAM)
@@ -83,6 +84,7 @@ class DaemonConfig:
     horizon: int = 20
     signing_key: bytes | None = None
     signing_link_id: int = 0
+    signing_state_file: str | None = None   # persisted signing timestamps (MAVLink 2 spec)
     vehicle_timeout_s: float = 1.0      # wall time without vehicle data -> "link silent"
     idle_fan_fraction: float = 0.4      # ground idle: this fraction of the hover fan speed
     commander: CommanderConfig = field(default_factory=CommanderConfig)
@@ -136,7 +138,8 @@ class Daemon:
         self.limits, self.trim = self.stack.limits, self.stack.trim
         self.vehicle_link = MavlinkLink(LinkConfig("vehicle", cfg.vehicle_bind, cfg.sysid, 1))
         self.ground_link = MavlinkLink(LinkConfig("ground", cfg.ground_bind, cfg.sysid, 1,
-                                                  cfg.signing_key, cfg.signing_link_id))
+                                                  cfg.signing_key, cfg.signing_link_id,
+                                                  signing_state_file=cfg.signing_state_file))
         self.params = ParamTable(self._param_defs(), self._apply_param)
         # Names resolve here and again on failure; the source check compares resolved IPs.
         self.vehicle_peer = ResolvedAddress(cfg.vehicle_addr)
@@ -159,6 +162,7 @@ class Daemon:
         self._latest_imu_wall: float | None = None
         self._vehicle_seen_wall: float | None = None
         self._vehicle_silent = False
+        self._refused_reported: tuple[int, float | None] = (0, None)
         self._held = False                          # the last answer asked for a hold
         self._hold_armed_wall: float | None = None  # armed idle while held, since (wall)
         self._ch_min = [math.inf] * N_CONTROLS
@@ -175,6 +179,7 @@ class Daemon:
         self.ground_link.open()
 
     def close(self) -> None:
+        self.ground_link.save_signing_state(time.monotonic(), clean=True)
         self.vehicle_link.close()
         self.ground_link.close()
 
@@ -200,6 +205,11 @@ class Daemon:
         st = settings.BY_PARAM.get(name)
         if st is None or not st.in_flight:
             return f"{name} cannot be changed at runtime"
+        if name == "NAV_DLL_ACT":
+            from dfav_fc.core.modes import GROUND_LOSS_ACTIONS
+            if value not in GROUND_LOSS_ACTIONS:
+                return f"NAV_DLL_ACT must be one of {sorted(GROUND_LOSS_ACTIONS)}"
+            value = int(value)
         sec, fld = st.target.split(".")
         v = value / st.param_scale
         if st.key == "deadline":
@@ -248,6 +258,9 @@ class Daemon:
                         self._latest_imu_us, self._latest_imu_wall = int(msg.time_usec), wall
                 elif self._held:
                     self._vehicle_seen(wall)     # a held step re-sent: the link is alive
+                elif name == "LOCAL_POSITION_NED" or (
+                        name == "HIGHRES_IMU" and self.estimator.rejected["imu_jump"]):
+                    self._report_refused(wall)
                 if name == "HIGHRES_IMU" and self.lockstep and \
                         int(msg.time_usec) % self.config.period_us == 0:
                     self._on_trigger(int(msg.time_usec), wall)
@@ -266,9 +279,21 @@ class Daemon:
             self._vehicle_silent = False
             self.ground.statustext("notice", "vehicle link resumed")
 
+    def _report_refused(self, wall: float) -> None:
+        """STATUSTEXT for gate-refused samples and refused time jumps: the first at once,
+        then at most one per ``REFUSED_REPORT_S`` with the count since the last one."""
+        c = self.estimator.rejected
+        n = (c["position_innovation"] + c["velocity_innovation"] + c["imu_jump"]
+             + c["position_ahead"] + c["attitude_ahead"] + self.counters["trigger_out_of_sequence"])
+        last_n, last_wall = self._refused_reported
+        if n > last_n and (last_wall is None or wall - last_wall >= REFUSED_REPORT_S):
+            why = self.estimator.last_rejection or "vehicle time jump"
+            self.ground.statustext("warning", f"estimator gate: {n - last_n} vehicle sample(s) "
+                                              f"refused ({why})")
+            self._refused_reported = (n, wall)
+
     def _on_trigger(self, t_us: int, wall: float) -> None:
         last = self._last_trigger_us
-        max_jump_us = int(self.config.estimator.max_stamp_jump_s * 1e6)
         if last is not None and t_us == last and self._held:
             self.counters["held_steps"] += 1       # the vehicle re-sent a held step
             self._control_step(t_us, t_us)
@@ -280,8 +305,12 @@ class Daemon:
                 self._last_answer_wall = wall
                 self.counters["trigger_reanswered"] += 1
             return
-        if last is not None and not 0 < t_us - last <= max_jump_us:
+        # Lockstep: the vehicle waits for each answer, so the next trigger is exactly one
+        # period later (a lost answer makes it re-send the same one). Any other stamp, ahead
+        # or behind, is refused; only the restart rule below follows a new timeline.
+        if last is not None and t_us - last != self.config.period_us:
             self.counters["trigger_out_of_sequence"] += 1
+            self._report_refused(wall)
             self._maybe_vehicle_restart(t_us, wall)
             return
         self._back_trigger = None
@@ -417,6 +446,7 @@ class Daemon:
                     self.counters["realtime_overruns"] += 1
                     self._next_tick_wall = wall + period
             self._check_vehicle_silence(wall)
+            self.ground_link.save_signing_state(wall)
             if self.bus_link is not None:
                 self._report_learner()
             try:

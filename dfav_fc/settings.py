@@ -75,6 +75,8 @@ SETTINGS: tuple[Setting, ...] = (
       "or a passphrase (sha256)", default=None),
     S("signing_link_id", "int", "link id of our signed messages", "daemon.signing_link_id",
       lo=0, hi=255),
+    S("signing_state_file", "str", "signing timestamps, saved every 10 s and at exit "
+      "(default: the key file + '.state.json')", default=None),
     # --- control
     S("clock", "str", "'lockstep' (step on each trigger IMU) or 'realtime'", "daemon.clock",
       choices=("lockstep", "realtime")),
@@ -111,6 +113,14 @@ SETTINGS: tuple[Setting, ...] = (
       in_flight=True),
     S("failsafe_trim_time", "float", "failsafe: hover trim this long, then cut",
       "commander.failsafe_trim_s", "s", 0.1, 10.0, param="DFAV_FS_TRIM_T", in_flight=True),
+    S("ground_loss_timeout", "float", "ground link silent this long (wall) -> "
+      "ground_loss_action", "commander.ground_link_timeout_s", "s", 1.0, 300.0,
+      param="COM_DL_LOSS_T", in_flight=True),
+    S("ground_loss_action", "int", "ground link loss: 0 none, 1 hold then land, 3 land",
+      "commander.ground_loss_action", "", 0, 3, param="NAV_DLL_ACT", in_flight=True),
+    S("ground_loss_land_after", "float", "hold after ground link loss, then land",
+      "commander.ground_loss_land_s", "s", 0.5, 300.0, param="DFAV_DLL_LAND_T",
+      in_flight=True),
     S("takeoff_alt", "float", "default takeoff climb above the current altitude",
       "commander.takeoff_alt_m", "m", 0.5, 50.0, param="MIS_TAKEOFF_ALT", in_flight=True),
     S("takeoff_speed", "float", "takeoff speed", "commander.takeoff_speed_m_s", "m/s", 0.2,
@@ -227,6 +237,8 @@ def convert(s: Setting, value: Any, where: str) -> Any:
                                   or (s.hi is not None and value > s.hi)):
         raise SettingsError(f"{where}: '{s.key}' = {value} outside [{s.lo:g}, {s.hi:g}]"
                             f"{' ' + s.unit if s.unit else ''}")
+    if s.key == "ground_loss_action" and value not in (0, 1, 3):
+        raise SettingsError(f"{where}: 'ground_loss_action' must be 0, 1 or 3, got {value}")
     if s.choices is not None and value not in s.choices:
         raise SettingsError(f"{where}: '{s.key}' must be one of {list(s.choices)}, "
                             f"got {value!r}")
@@ -316,8 +328,10 @@ def build(opts: dict[str, Any], signing_key: bytes | None = None):
     ctrl = dataclasses.replace(sec["controller"], kind=opts["controller"], mpc=mpc,
                                **values["controller"])
     home = dataclasses.replace(sec["home"], **values["home"])
+    state = opts["signing_state_file"] or (
+        f"{opts['signing_key_file']}.state.json" if signing_key is not None else None)
     return DaemonConfig(**values["daemon"], commander=cc, home=home, controller_config=ctrl,
-                        signing_key=signing_key,
+                        signing_key=signing_key, signing_state_file=state,
                         apply_models=opts["learned_models"] == "apply",
                         flight_log=opts["flight_log"])
 

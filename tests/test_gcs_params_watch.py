@@ -26,7 +26,7 @@ def test_params_list_get_set_with_units_and_watch_frames():
     conn = ["--connect", f"udpout:127.0.0.1:{stack.ground_port}", "--timeout", "10"]
     try:
         listed = json.loads(gcs("params", "list", *conn, "--json").stdout)
-        assert listed["count"] == 23 and len(listed["params"]) == 23
+        assert listed["count"] == 26 and len(listed["params"]) == 26
         by_name = {r["name"]: r for r in listed["params"]}
         assert by_name["MIS_TAKEOFF_ALT"]["unit"] == "m"
         assert by_name["COM_OF_LOSS_T"]["unit"] == "s" and by_name["COM_OF_LOSS_T"]["value"] == 1

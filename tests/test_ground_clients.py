@@ -122,7 +122,7 @@ def test_mavproxy_headless_sees_heartbeat_params_and_arms_disarms(tmp_path):
     mp = MavproxySession(f"udpout:127.0.0.1:{stack.ground_port}", tmp_path)
     try:
         assert mp.wait("online system 1", 60), mp.tail()
-        assert mp.wait("Received 23 parameters", 30), mp.tail()
+        assert mp.wait("Received 26 parameters", 30), mp.tail()
         mp.say("param set COM_DISARM_PRFLT 60")      # so only our disarm ends the ground idle
         time.sleep(0.5)
         mp.say("arm throttle")

@@ -3,19 +3,24 @@ the ground protocol answers (commands, params, missions, FTP, TIMESYNC, setpoint
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import json
 import math
 import os
 import random
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import wait_until
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as m2  # noqa: E402
 
 from dfav_fc.adapters.mavlink_link import (  # noqa: E402
+    SIGNING_SAVE_INTERVAL_S,
     LinkConfig,
     MavlinkLink,
     SignatureChecker,
@@ -58,8 +63,8 @@ def test_signing_key_file_hex_or_passphrase(tmp_path):
     p = tmp_path / "k"
     p.write_text(KEY.hex().upper() + "\n")
     assert load_signing_key(p) == KEY
-    p.write_text("correct horse battery staple\n")
-    assert load_signing_key(p) == hashlib.sha256(b"correct horse battery staple").digest()
+    p.write_text("correct-horse-battery-staple\n")
+    assert load_signing_key(p) == hashlib.sha256(b"correct-horse-battery-staple").digest()
     p.write_text("   ")
     with pytest.raises(ValueError, match="empty"):
         load_signing_key(p)
@@ -482,3 +487,119 @@ def test_takeoff_amsl_below_home_climbs_mis_takeoff_alt_above_home_as_asked(h):
     assert any("below home" in t and "MIS_TAKEOFF_ALT 2.5" in t for t in c.statustexts)
     c.send(c.command_encode(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 488.0 + 2.0))
     assert acks(h.pump(0.2), 22) == [0] and h.commander._takeoff[0][2] == pytest.approx(-2.0)
+
+
+# ------------------------------------------------------------------ peers (issue 15)
+def test_unsigned_newcomers_cannot_evict_an_established_ground_station(h):
+    h.client.heartbeat()
+    h.pump(0.2)
+    established = next(iter(h.server.peers))
+    spoofers = [GroundClient(h.link.address) for _ in range(8)]
+    try:
+        for _ in range(3):
+            for s in spoofers:
+                s.heartbeat()
+            h.client.heartbeat()
+            h.pump(0.2)
+        assert established in h.server.peers
+        assert h.server.counters["peers_refused"] >= 1
+        assert h.server.counters.get("peers_evicted", 0) == 0
+        msgs = h.pump(1.1)                       # and it still gets telemetry
+        assert any(m.get_type() == "HEARTBEAT" for m in msgs)
+    finally:
+        for s in spoofers:
+            s.close()
+
+
+def test_a_silent_ground_link_tells_the_commander_once():
+    hh = Harness()
+    try:
+        hh.commander.replace_config(dataclasses.replace(hh.commander.config,
+                                                        ground_link_timeout_s=1.0))
+        hh.pump(0.2)
+        hh.server.service()
+        assert hh.server.counters.get("ground_link_losses", 0) == 0   # never connected
+        hh.client.heartbeat()
+        hh.pump(0.3)
+        hh.client._last_hb = float("inf")         # the client goes silent
+        assert wait_until(lambda: hh.pump(0.05) is not None and
+                          hh.server.counters.get("ground_link_losses", 0) == 1, 10)
+        assert hh.commander.counters["ground_link_losses"] == 1
+        hh.pump(0.3)
+        assert hh.server.counters["ground_link_losses"] == 1          # an edge, not a level
+    finally:
+        hh.close()
+
+
+
+# ------------------------------------------------------------------ signing per spec (issue 15)
+def test_passphrase_rule_is_mavproxys_and_refuses_what_mavproxy_cannot_type(tmp_path):
+    from MAVProxy.modules.mavproxy_signing import SigningModule
+
+    p = tmp_path / "k"
+    p.write_text("dfav-Secret_42\n")
+    assert load_signing_key(p) == SigningModule.passphrase_to_key(None, "dfav-Secret_42")
+    for bad in ("two words", "caf\u00e9"):
+        p.write_text(bad)
+        with pytest.raises(ValueError, match="one word of ASCII"):
+            load_signing_key(p)
+
+
+def _signed_heartbeat(key: bytes, ts: int, link_id: int = 1) -> bytes:
+    mav = signed_packer(key, link_id=link_id)
+    mav.signing.timestamp = ts
+    return heartbeat(mav)
+
+
+def _link(state: Path) -> MavlinkLink:
+    return MavlinkLink(LinkConfig("ground", ("127.0.0.1", 0), 1, 1, KEY,
+                                  signing_state_file=str(state)))
+
+
+def test_signing_timestamps_survive_a_restart_clean_or_not(tmp_path):
+    state = tmp_path / "signing.state.json"
+    now = signing_timestamp_now()
+    first = _signed_heartbeat(KEY, now)
+    a = _link(state)
+    assert len(a.handle_datagram(first, ("127.0.0.1", 5))) == 1
+    assert a.save_signing_state(0.0, clean=True) and json.loads(state.read_text())["clean"]
+    b = _link(state)                                   # a clean restart
+    assert b.handle_datagram(first, ("127.0.0.1", 5)) == []
+    assert b.stats()["rejected"] == {"replay": 1}
+    assert len(b.handle_datagram(_signed_heartbeat(KEY, now + 1), ("127.0.0.1", 5))) == 1
+    # A crash: the last periodic save is up to SIGNING_SAVE_INTERVAL_S old; everything sent
+    # in that interval may have been captured. Loaded unclean, the state is advanced by it.
+    assert b.save_signing_state(100.0)
+    assert not json.loads(state.read_text())["clean"]
+    captured = _signed_heartbeat(KEY, now + int(0.9 * SIGNING_SAVE_INTERVAL_S * 100_000))
+    c = _link(state)
+    assert c.handle_datagram(captured, ("127.0.0.1", 5)) == []
+    assert c.stats()["rejected"] == {"replay": 1}
+    # Our own timestamps never go back either.
+    assert c.mav.signing.timestamp > now
+
+
+def test_a_clock_running_behind_cannot_reopen_old_timestamps(tmp_path):
+    state = tmp_path / "s.json"
+    day = 86_400 * 100_000
+    ahead = signing_timestamp_now() + day       # what the host saw before its clock fell back
+    a = _link(state)
+    assert len(a.handle_datagram(_signed_heartbeat(KEY, ahead), ("127.0.0.1", 5))) == 1
+    a.save_signing_state(0.0, clean=True)
+    b = _link(state)
+    # A new stream (another link id) stamped "now" by the wrong clock: a day older than
+    # the newest timestamp the daemon has seen, so older than the one-minute window.
+    assert b.handle_datagram(_signed_heartbeat(KEY, ahead - day, link_id=9),
+                             ("127.0.0.1", 6)) == []
+    assert len(b.handle_datagram(_signed_heartbeat(KEY, ahead + 5, link_id=9),
+                                 ("127.0.0.1", 6))) == 1
+
+
+def test_a_corrupt_signing_state_is_moved_aside_not_fatal(tmp_path):
+    state = tmp_path / "s.json"
+    state.write_text("[1, 2")
+    link = _link(state)
+    assert link.counters["signing_state_errors"] == 1
+    assert (tmp_path / "s.json.corrupt").exists()
+    assert len(link.handle_datagram(_signed_heartbeat(KEY, signing_timestamp_now()),
+                                    ("127.0.0.1", 5))) == 1

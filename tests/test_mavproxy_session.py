@@ -52,7 +52,7 @@ def test_mavproxy_session_modes_params_takeoff_position_land(tmp_path):
     try:
         assert mp.wait("online system 1", 60), mp.tail()
         assert mp.wait("Mode LOITER", 30), mp.lines               # HOLD = PX4 AUTO_LOITER
-        assert mp.wait("parameters", 30), mp.lines                # "Received 23 parameters"
+        assert mp.wait("parameters", 30), mp.lines                # "Received 26 parameters"
         mp.say("param show MIS_TAKEOFF_ALT")
         assert mp.wait("MIS_TAKEOFF_ALT", 10), mp.tail()
         mp.say("param set MIS_TAKEOFF_ALT 3")                      # `takeoff 3` is AMSL (PX4)

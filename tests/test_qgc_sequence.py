@@ -134,7 +134,7 @@ def test_qgroundcontrol_connection_sequence_is_answered_within_qgc_budget():
             res, _ = q.request_message(msg_id, param2)
             assert res is not None, q.log                 # answered (UNSUPPORTED: QGC moves on)
         count, seen = q.parameters()
-        assert count == 23 and sorted(seen) == list(range(count)), q.log
+        assert count == 26 and sorted(seen) == list(range(count)), q.log
         assert {"MIS_TAKEOFF_ALT", "COM_OF_LOSS_T", "GF_MAX_HOR_DIST"} <= set(seen.values())
         assert q.mission_count(m2.MAV_MISSION_TYPE_MISSION) == 0, q.log
         # QGC downloads fence and rally points if AUTOPILOT_VERSION advertises them (and, when
