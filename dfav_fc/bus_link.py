@@ -98,7 +98,9 @@ class BusLink:
 
     def status(self) -> dict:
         gate = self.stack.gate
+        handoff = self.stack.handoff
         out = {"sink": dict(gate.counters) if gate is not None else {},
+               "handoff": handoff.status() if handoff is not None else {},
                "bus": self.bus.counters(), **self.counters,
                "receiver": self.rx.counters() if self.rx is not None else {},
                "adopt_from": list(self.rx.adopt_from) if self.rx is not None else [],

@@ -169,7 +169,7 @@ class FlightStack:
         the first step when models are applied."""
         self.learner = learner
         self.handoff.attach_learner(learner)
-        if initial is not None and self.config.apply_models:
+        if initial is not None:      # shadow mode: handed over, never flown
             self.handoff.offer_record(initial)
 
     @property

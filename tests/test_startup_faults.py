@@ -72,10 +72,11 @@ def test_corrupt_pointed_model_is_quarantined_and_the_daemon_starts_on_the_last_
     out = proc.stdout.read()
     assert code == 0, err
     assert "Traceback" not in err
-    # The built-in learner resumed version 1 and offered it to the controller.
+    # The built-in learner resumed version 1 and handed it to the stack's model hand-off
+    # (in shadow mode, the default, it is never flown).
     bus = json.loads(next(ln for ln in out.splitlines()
                           if ln.startswith("dfav-fc bus: "))[len("dfav-fc bus: "):])
-    assert bus["learner"]["version"] == 1 and bus["sink"]["offered"] == 1, bus
+    assert bus["learner"]["version"] == 1 and bus["handoff"]["arrived"] == 1, bus
     quarantine = [ln for ln in err.splitlines() if "quarantined" in ln]
     assert len(quarantine) == 1 and "model_v000002.json" in quarantine[0], err
     assert (registry / "model_v000002.json.corrupt").exists()
