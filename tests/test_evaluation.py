@@ -1,4 +1,5 @@
-"""`dfav-gcs eval` (ground_tools.evaluation): the quick campaign, lost runs, aggregation."""
+"""`dfav-gcs eval` (ground_tools.evaluation, ground_tools/study/): the quick campaign, lost
+runs, aggregation."""
 
 import csv
 import json
@@ -10,16 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from ground_tools.evaluation import (
-    CSV_COLUMNS,
-    QUICK,
-    TIMING_COLUMNS,
-    RunSpec,
-    aggregate,
-    parse_seeds,
-    run_one,
-)
 from ground_tools.metrics import AXES
+from ground_tools.study.grid import CSV_COLUMNS, QUICK, TIMING_COLUMNS, RunSpec, parse_seeds
+from ground_tools.study.results import aggregate
+from ground_tools.study.runner import run_one
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -71,7 +66,8 @@ def test_quick_campaign_writes_table_csv_figures_and_docs(tmp_path):
     assert r["status"] in ("ok", "diverged") and "mae" in r and "timing" in r
 
     text = docs.read_text()
-    assert "--quick" in text and "## Discussion" in text and "18.62" in text
+    assert "--quick" in text and "## Computed statements" in text and "18.62" in text
+    assert "docs/results.md" in text           # the reading is written by hand, there
     for png in out.glob("*.png"):
         assert f"results/{png.name}" in text   # linked relative to the docs file
 

@@ -115,3 +115,16 @@ def test_mae_per_axis_over_a_mask():
 def test_wrap_angle():
     assert wrap_angle_rad([0.0, 3 * math.pi / 2, -3 * math.pi / 2, 2 * math.pi]) == \
         pytest.approx([0.0, -math.pi / 2, math.pi / 2, 0.0])
+
+
+def test_paired_median_ratio_and_bootstrap_ci_on_hand_built_pairs():
+    from ground_tools.study.stats import _change, median_ratio_ci
+
+    pairs = [(1.0, 2.0), (1.0, 4.0), (3.0, 3.0), (2.0, 1.0), (1.0, 1.0)]   # ratios .5 .25 1 2 1
+    med, lo, hi = median_ratio_ci(pairs)
+    assert med == 1.0 and lo <= med <= hi and lo >= 0.25 and hi <= 2.0
+    assert median_ratio_ci(pairs) == (med, lo, hi)                        # reproducible
+    text = _change(pairs)
+    assert "median paired ratio 1" in text and "lower in 2 of 5" in text
+    assert "95 % CI" in text
+    assert median_ratio_ci([])[0] != median_ratio_ci([])[0]              # NaN: no pair
