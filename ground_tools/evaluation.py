@@ -246,3 +246,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"  {LABELS[t['controller']]:12s} mean {_fmt(t['mean_ms'])} ms, median "
               f"{_fmt(t['median_ms'])} ms, p99 {_fmt(t['p99_ms'])} ms")
     return 0
+
+
+if __name__ == "__main__":
+    _ap = argparse.ArgumentParser(prog="python -m ground_tools.evaluation",
+                                  description=__doc__.splitlines()[0])
+    add_arguments(_ap)
+    sys.exit(main(_ap.parse_args()))
