@@ -83,6 +83,7 @@ from ground_tools.study.runner import (  # noqa: F401 (re-exported)
     study_stack,
     warm_up,
 )
+from ground_tools.study.summary import summary
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -172,6 +173,18 @@ def _fly(specs: list[RunSpec], jobs: int, out: Path, sub: str, what: str
     return run_campaign(specs, jobs, on_result=save)
 
 
+def draws_count(grid: dict[str, Any]) -> dict[str, int]:
+    """Vehicles flown, and uncertainty draws refused as unflyable before them."""
+    from dfav_fc.core.params import VehicleParams
+    from sim_bridge.scenario import draw_params
+
+    if grid.get("draw", "flyable") != "flyable":
+        return {"accepted": len(grid["seeds"]), "refused": 0}
+    refused = sum(draw_params(VehicleParams(), grid["uncertainty"], s)[1]
+                  for s in grid["seeds"])
+    return {"accepted": len(grid["seeds"]), "refused": int(refused)}
+
+
 def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -223,6 +236,8 @@ def main(args: argparse.Namespace) -> int:
     late_rows = aggregate(results, grid["trajectories"], grid["forms"], grid["cases"],
                           grid["controllers"], key="mae_late")
     write_table_csv(late_rows, out / "table2_late.csv")
+    (out / "summary.json").write_text(json.dumps(
+        summary(results, grid, draws_count(grid)), indent=1) + "\n")
     campaign_timing = timing_rows(results, grid["controllers"])
     timing = timing_rows(timing_results, grid["controllers"]) if timing_results else \
         campaign_timing

@@ -27,7 +27,14 @@ def test_quick_campaign_writes_table_csv_figures_and_docs(tmp_path):
          "--out", str(out), "--docs", str(docs)],
         capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "runs" in proc.stderr  # the progress bar
+    assert "run" in proc.stderr  # the progress bar
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["draws"]["accepted"] == len(QUICK["seeds"])
+    cells = {(r["trajectory"], r["case"], r["controller"]) for r in summ["rows"]}
+    assert len(cells) == len(QUICK["trajectories"]) * len(QUICK["cases"]) * len(
+        QUICK["controllers"])
+    row = summ["rows"][0]
+    assert set(row["paired"]) == set(QUICK["controllers"]) - {row["controller"]}
 
     with open(out / "table2.csv") as f:
         reader = csv.reader(f)
