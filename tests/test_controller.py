@@ -210,3 +210,20 @@ def test_lqr_fallback_survives_a_large_position_step():
     a = log.arrays()
     assert np.max(np.abs(a["x"][:, 6:8])) < np.pi / 4      # tilt stays bounded
     assert final_error_m(log, 2.0) < 0.1                    # and it arrives
+
+
+def test_observer_restarts_after_a_state_gap_instead_of_failing_every_step():
+    """A gap longer than the DOB can integrate (state lost for 0.5 s at L = 8 /s) restarts
+    the observer; the next steps run normally (they used to raise on every step after)."""
+    from dfav_fc.core.setpoints import HoldReference
+    from sim_bridge.lockstep import make_loop
+
+    loop = make_loop("cfc", HoldReference((0.0, 0.0, -5.0)), VehicleParams())
+    x = loop.reference.window(0.0, 1, 0.05).x_ref[0].copy()
+    loop.step(0.0, x)
+    loop.step(0.05, x)
+    out = loop.step(0.55, x)                      # 0.5 s since the last step
+    assert np.all(np.isfinite(out.action.u))
+    assert loop.controller.observer_restarts == 1
+    out = loop.step(0.60, x)
+    assert np.all(np.isfinite(out.action.u)) and loop.controller.observer_restarts == 1

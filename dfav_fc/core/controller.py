@@ -121,6 +121,7 @@ class Controller:
         self._plan_index = 0
         self._u_prev = self._hover.u.copy()
         self.counters = {m: 0 for m in MODES}
+        self.observer_restarts = 0
         self._target_fns = self._build_target_functions()
         self._target_dx = np.zeros(2)
         self._target_du = np.zeros(NU)
@@ -160,6 +161,11 @@ class Controller:
     def observe(self, x: np.ndarray, u_applied_prev: np.ndarray, dt_s: float) -> None:
         """Feed the state measured now and the input applied over the last period."""
         if self.dob is not None:
+            if not 0 < self.dob.config.gain_1_s * dt_s < 2:
+                # A gap the observer cannot integrate over (the state was lost for a
+                # while): it starts again from here instead of failing every step after.
+                self.dob.reset()
+                self.observer_restarts += 1
             self.dob.update(x, u_applied_prev, dt_s)
 
     # ---------------------------------------------------------------- target

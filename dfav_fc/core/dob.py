@@ -54,13 +54,13 @@ class DisturbanceObserver:
         f(x_{k-1}) alone biases the estimate by dt/2 * df/dt on a manoeuvring vehicle.
         """
         lg = self.config.gain_1_s
-        if not 0 < lg * dt_s < 2:
-            raise ValueError(f"DOB unstable: L*dt = {lg * dt_s:.3f} (needs < 2)")
         x = np.asarray(x, float)
         if not self._initialised:
             self.z = -lg * x[_DYN]  # d_hat = 0 at start
             self._initialised = True
         else:
+            if not 0 < lg * dt_s < 2:
+                raise ValueError(f"DOB unstable: L*dt = {lg * dt_s:.3f} (needs < 2)")
             xp = self._x_prev
             f = 0.5 * (xdot(xp, u_prev, self.params) + xdot(x, u_prev, self.params))[_DYN]
             if self.correction is not None:
