@@ -93,8 +93,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--forms", nargs="+", choices=FORMS, default=None, help="default: both")
     p.add_argument("--cases", nargs="+", type=int, choices=[0, 1, 2, 3], default=None,
                    help="default: 1 2 3")
-    p.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=None,
-                   help="default: all three")
+    p.add_argument("--controllers", nargs="+", choices=list(KINDS), default=None,
+                   help="controller kinds (dfav_fc/core/kinds.py); default: the paper's three "
+                        f"({', '.join(CONTROLLERS)})")
     p.add_argument("--seeds", nargs="+", default=None,
                    help="N (seeds 0..N-1), or a list '0 4 7' / '0,4,7', or a range '2-5' "
                         "(default 3)")

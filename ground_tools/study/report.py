@@ -157,12 +157,10 @@ def discussion(results, rows, timing, grid, campaign_timing=None,
         on_h = [r for r in feas_runs if r["spec"]["seed"] in healthy]
         on_u = [r for r in feas_runs if r["spec"]["seed"] not in healthy]
         out.append(
-            f"Losses follow the plant's authority (table above): feasible runs lost on the "
-            f"healthy seeds {sorted(healthy)}: {sum(r['diverged'] for r in on_h)}/{len(on_h)}; "
+            f"Feasible runs lost on the seeds the authority table calls healthy "
+            f"{sorted(healthy)}: {sum(r['diverged'] for r in on_h)}/{len(on_h)}; "
             f"on the other seeds {sorted({a['seed'] for a in authority} - healthy)}: "
-            f"{sum(r['diverged'] for r in on_u)}/{len(on_u)}. All three controllers lose "
-            f"mostly the same runs: a seed whose true plant needs most of the vane range just "
-            f"to hold hover or 10 m/s level flight leaves no margin for any of them.")
+            f"{sum(r['diverged'] for r in on_u)}/{len(on_u)}.")
     # Proposed vs CFC vs nominal, position MAE, paired.
     if feas and {"proposed", "cfc"} <= have:
         for case in cases:
