@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from dfav_fc.core.kinds import KINDS
 from ground_tools.study.figures import (  # noqa: F401 (re-exported)
     make_figures,
 )
