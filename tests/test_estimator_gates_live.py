@@ -14,7 +14,8 @@ os.environ["MAVLINK20"] = "1"
 from helpers import wait_until  # noqa: E402
 from pymavlink.dialects.v20 import common as m2  # noqa: E402
 
-from ground_tools.bench_link import GroundClient, Stack, arm_and_take_off  # noqa: E402
+from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
+from ground_tools.launcher import Stack  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
 TARGET = (0.0, 0.0, -2.5)

@@ -31,7 +31,8 @@ from dfav_fc.ground import (  # noqa: E402
     PX4_MAIN_OFFBOARD,
     px4_custom_mode,
 )
-from ground_tools.bench_link import HOME_ALT_AMSL_M, GroundClient, Stack  # noqa: E402
+from ground_tools.client import HOME_ALT_AMSL_M, GroundClient  # noqa: E402
+from ground_tools.launcher import Stack  # noqa: E402
 from ground_tools.lossy_relay import LinkFaults, LossyRelay  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
