@@ -38,9 +38,11 @@ LABELS = {k.name: k.label for k in KINDS.values()}
 COLORS = {k.name: k.color for k in KINDS.values()}
 
 
-STYLES = {"proposed": {"ls": "-", "lw": 1.6, "zorder": 4},
-          "cfc": {"ls": "-", "lw": 1.1, "zorder": 3},
-          "nominal": {"ls": (0, (5, 2, 1, 2)), "lw": 1.3, "zorder": 5}}
+STYLES = {k: {"ls": "-", "lw": 1.2, "zorder": 3} for k in KINDS}   # any registered kind
+STYLES.update({"proposed": {"ls": "-", "lw": 1.6, "zorder": 4},
+               "cfc": {"ls": "-", "lw": 1.1, "zorder": 3},
+               "nominal": {"ls": (0, (5, 2, 1, 2)), "lw": 1.3, "zorder": 5},
+               "learned-dob": {"ls": (0, (3, 1)), "lw": 1.6, "zorder": 6}})
 
 
 TRAJ_LABELS = {"takeoff_bank_turn": "take-off + bank turn (Eq. 65)",
