@@ -374,6 +374,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     with contextlib.suppress(ValueError):       # SIGTERM ends the demo like Ctrl-C
         signal.signal(signal.SIGTERM, _interrupt)
+        # A demo started in the background by a non-interactive shell inherits SIGINT as
+        # ignored; `kill -INT` must still stop it (and its children).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     demo = Demo(args)
     code = 0
     try:

@@ -257,8 +257,10 @@ def test_lockstep_over_a_lossy_vehicle_link_resends_and_never_answers_a_step_twi
     assert vehicle["stalls"] > 0, vehicle
     # Lost answers: the vehicle re-sent its trigger and got the stored answer again.
     assert c.get("trigger_duplicates", 0) > 0 and c.get("trigger_reanswered", 0) > 0, c
-    # No step computed twice: one control step per distinct trigger the vehicle stepped on.
-    assert daemon["control_steps"] <= vehicle["lockstep_steps"] + 1, (daemon, vehicle)
+    # No step computed twice: one control step per distinct trigger the vehicle stepped on,
+    # plus the held steps on the ground before the take-off (no vehicle time passes there).
+    held = c.get("held_steps", 0)
+    assert daemon["control_steps"] <= vehicle["lockstep_steps"] + held + 1, (daemon, vehicle)
     assert vehicle["lockstep_steps"] <= daemon["control_steps"] + 1
     assert vehicle["actuators_rejected"] == 0 and daemon["actuator_bounds_violations"] == 0
     assert "vehicle_restarts" not in c and stack.daemon_returncode == 0
