@@ -58,9 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "--vehicles); default: --trajectory for every vehicle")
     p.add_argument("--form", default="feasible", choices=["feasible", "printed"])
     p.add_argument("--duration", type=float, default=20.0, help="trajectory length, s")
-    p.add_argument("--controller", default="learned-dob", choices=list(KIND_NAMES),
-                   help="controller kind (default: learned-dob, the daemon's; 'proposed' is "
-                        "the paper's)")
+    p.add_argument("--controller", default="proposed", choices=list(KIND_NAMES),
+                   help="controller kind (default: proposed, the paper's; learned-dob: "
+                        "docs/results.md)")
     p.add_argument("--vehicles", type=int, default=1, help="vehicle/daemon pairs")
     p.add_argument("--zenoh-port", type=int, default=0,
                    help="loopback port of the Zenoh hub the first daemon hosts (default: a "

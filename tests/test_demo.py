@@ -33,8 +33,7 @@ def test_quick_demo_flies_tracks_records_and_leaves_nothing_running(tmp_path):
     summary = json.loads(res.stdout)
     (veh,) = summary["vehicles"]
     assert veh["samples"] >= 160          # the whole 8 s trajectory at 20 Hz (flight log)
-    # Deterministic in lockstep (docs/architecture.md): learned-dob 3.8, 1.3, 0.6 cm on any
-    # machine (the paper's proposed controller: 4.5, 3.4, 2.1 cm).
+    # Deterministic in lockstep (docs/architecture.md): 4.5, 3.4, 2.1 cm on any machine.
     assert max(veh["mae_m"].values()) < 0.06
     assert veh["compute_median_ms"] is not None
     rrd = Path(summary["recording"])

@@ -245,4 +245,13 @@ def test_three_vehicles_fly_concurrently_on_separate_topics(tmp_path):
     assert top["dfav1"] - top["dfav2"] > 1.5 and top["dfav3"] - top["dfav2"] > 1.5, top
     assert abs(top["dfav1"] - top["dfav3"]) < 0.5, top          # the same helix twice
     assert east["dfav2"] - max(east["dfav1"], east["dfav3"]) > 0.5, east
+    # Each daemon's own flight log: the reference it was given over its trajectory is its own
+    # (helix 3 m wide, bank turn 4 m east), and it tracked it (per-axis MAE above).
+    ref_east = {}
+    for vid in ("dfav1", "dfav2", "dfav3"):
+        with np.load(out_dir / f"flight-{vid}.npz") as z:
+            fly = z["commander_mode"] == "trajectory"
+            ref_east[vid] = float(np.ptp(z["x_ref"][fly, 1]))
+    assert abs(ref_east["dfav1"] - 3.0) < 0.05 and abs(ref_east["dfav3"] - 3.0) < 0.05, ref_east
+    assert abs(ref_east["dfav2"] - 4.0) < 0.3, ref_east
 

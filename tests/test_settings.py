@@ -31,7 +31,7 @@ def test_defaults_come_from_the_config_dataclasses():
     assert opts["offboard_timeout"] == cc.offboard_timeout_s
     assert opts["geofence_altitude"] == cc.envelope.max_altitude_m
     cfg = build_config(opts)
-    assert cfg.commander == cc and cfg.controller == "learned-dob" and not cfg.apply_models
+    assert cfg.commander == cc and cfg.controller == "proposed" and not cfg.apply_models
 
 
 def test_every_setting_is_a_toml_key_and_a_flag_including_bus_and_learner(tmp_path):
@@ -58,7 +58,7 @@ def test_param_table_is_generated_and_in_flight_params_apply():
     defs = {p.name: p for p in d._param_defs()}
     assert set(defs) == set(settings.BY_PARAM)
     assert defs["MIS_TAKEOFF_ALT"].default == 4.0 and not defs["MIS_TAKEOFF_ALT"].read_only
-    assert defs["DFAV_HORIZON"].read_only and defs["DFAV_CTRL_KIND"].default == 3.0
+    assert defs["DFAV_HORIZON"].read_only and defs["DFAV_CTRL_KIND"].default == 2.0
     assert defs["DFAV_DEADLINE"].unit == "ms" and defs["DFAV_DEADLINE"].max == 100.0
     assert d._apply_param("COM_OF_LOSS_T", 2.5) == ""
     assert d.commander.config.offboard_timeout_s == 2.5
