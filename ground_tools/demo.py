@@ -320,7 +320,9 @@ class Demo:
 
         out = {"case": self.args.case, "controller": self.args.controller,
                "trajectory": f"{self.args.trajectory} ({self.args.form})",
-               "recording": str(getattr(self, "recording", None)), "vehicles": []}
+               "recording": (None if getattr(self, "recording", None) is None
+                             else str(self.recording)),
+               "viewer": not self.args.no_viewer, "vehicles": []}
         with self.lock:
             for run in self.runs:
                 flight, truth = self._logs(run)
@@ -336,7 +338,7 @@ class Demo:
                     "mae_m": tr["mae_m"],
                     "mae_mean_m": tr.get("mae_mean_m"),
                     "mae_against": tr["against"],    # true states, or the estimate
-                    "fault_detected_at_s": (div[0][3] / 1e6 if div and div[0][3] else None),
+                    "first_divergence_at_s": (div[0][3] / 1e6 if div and div[0][3] else None),
                     "divergences": len(div),
                     "model_updates_accepted": tr["model_changes"],
                     "model_versions_flown": tr["versions"],
@@ -354,12 +356,13 @@ def _print(s: dict) -> None:
     for v in s["vehicles"]:
         mae = ", ".join(f"{k} {val * 100:.1f} cm" for k, val in v["mae_m"].items())
         print(f"  {v['vehicle_id']}: position MAE {mae or 'n/a'} over {v['samples']} samples")
-        print(f"    fault detected at: {v['fault_detected_at_s']} s; divergences "
+        print(f"    first divergence detected at: {v['first_divergence_at_s']} s; divergences "
               f"{v['divergences']}; model updates flown: {v['model_updates_accepted']}")
         if v["compute_median_ms"] is not None:
             print(f"    time per control action: median {v['compute_median_ms']:.2f} ms, "
                   f"p99 {v['compute_p99_ms']:.2f} ms; modes {v['modes']}")
-    print(f"  recording: {s['recording'] or 'shown live in the Rerun viewer'}")
+    live = "shown live in the Rerun viewer" if s.get("viewer") else "none (--no-viewer)"
+    print(f"  recording: {s['recording'] or live}")
 
 
 def _interrupt(signum, frame) -> None:
