@@ -60,8 +60,9 @@ class ModelHandoff:
         self._offered: collections.deque[tuple[int, int]] = collections.deque()  # t_us, n
         self.counters = {"scheduled": 0, "arrived": 0, "handed": 0, "late": 0,
                          "waits": 0, "wait_timeouts": 0, "samples": 0, "samples_dropped": 0}
-        self.lateness_s: list[float] = []
-        self.applied: list[tuple[float, int]] = []        # (t_s, version) as flown
+        # The newest lateness figures and applied versions: bounded, however long it runs.
+        self.lateness_s: collections.deque[float] = collections.deque(maxlen=1000)
+        self.applied: collections.deque[tuple[float, int]] = collections.deque(maxlen=200)
         self._t_prev_us: int | None = None
 
     # -------------------------------------------------------------- sources
@@ -142,7 +143,8 @@ class ModelHandoff:
 
     def status(self) -> dict:
         late = np.asarray(self.lateness_s) if self.lateness_s else np.zeros(1)
+        applied = list(self.applied)[-50:]
         return {**self.counters, "budget_s": self.config.budget_s,
                 "lockstep": self.config.lockstep,
                 "lateness_max_s": float(late.max()),
-                "applied": [[round(t, 3), v] for t, v in self.applied[-50:]]}
+                "applied": [[round(t, 3), v] for t, v in applied]}

@@ -47,12 +47,6 @@ class Setting:
         return "--" + self.key.replace("_", "-")
 
 
-def _kinds_doc() -> str:
-    from dfav_fc.core import kinds
-
-    return " | ".join(kinds.NAMES)
-
-
 def _kind_names() -> tuple[str, ...]:
     from dfav_fc.core import kinds
 
@@ -304,7 +298,6 @@ def build(opts: dict[str, Any], signing_key: bytes | None = None):
     """The DaemonConfig of resolved options (every section filled from its settings)."""
     import dataclasses
 
-    from dfav_fc.core.controller import ControllerConfig  # noqa: F401 (section)
     from dfav_fc.daemon import DaemonConfig
 
     sec = _sections()

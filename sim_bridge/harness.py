@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from dfav_fc.core.actuator_codec import HIL_FLAG_LOCKSTEP, encode_mode  # noqa: E402
 from dfav_fc.stack import FlightStack, StackCommand  # noqa: E402
-from sim_bridge.vehicle import HIGHRES_IMU, VehicleConfig, VirtualVehicle  # noqa: E402
+from sim_bridge.vehicle import VehicleConfig, VirtualVehicle  # noqa: E402
 
 
 class InProcessVehicle(VirtualVehicle):
@@ -33,6 +33,7 @@ class InProcessVehicle(VirtualVehicle):
         self._x0_override = None if x0 is None else np.asarray(x0, dtype=float).copy()
         super().__init__(*a, **kw)
         self.deliver: Callable[[mavlink2.MAVLink_message], None] | None = None
+        self.controller_mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
         self._rx = mavlink2.MAVLink(None)
         self._rx.robust_parsing = True
 
@@ -52,7 +53,7 @@ class InProcessVehicle(VirtualVehicle):
 
     def receive(self, msg: mavlink2.MAVLink_message) -> None:
         """An actuator message from the controller, through the vehicle's own parser."""
-        buf = msg.pack(self._mav_ctrl)
+        buf = msg.pack(self.controller_mav)
         for m in self._parser.parse_buffer(buf) or []:
             self._on_message(m, ("in-process", 0))
 
@@ -81,7 +82,6 @@ def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
     period_us = stack.config.period_us
     if round(vehicle.config.control_period_s * 1e6) != period_us:
         raise ValueError("vehicle and stack control periods differ")
-    vehicle._mav_ctrl = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     vehicle.deliver = stack.on_vehicle_message
     vehicle._reset_run_state()
     ts, xs, winds = [], [], []
@@ -101,7 +101,7 @@ def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
             x_true = vehicle.plant.x.copy()
             cmd = stack.step(t_s, t_us)
             controls, armed = stack.actuator_controls(cmd)
-            vehicle.receive(vehicle._mav_ctrl.hil_actuator_controls_encode(
+            vehicle.receive(vehicle.controller_mav.hil_actuator_controls_encode(
                 t_us, controls, encode_mode(armed), HIL_FLAG_LOCKSTEP))
             ts.append(t_s)
             xs.append(x_true)
@@ -127,5 +127,5 @@ def study_vehicle(plant_config, x0: np.ndarray, sensor_config=None) -> InProcess
     return InProcessVehicle(vc, plant_config, sensor_config, x0=x0)
 
 
-__all__ = ["HIGHRES_IMU", "HarnessResult", "InProcessVehicle", "StopFlight", "fly",
+__all__ = ["HarnessResult", "InProcessVehicle", "StopFlight", "fly",
            "study_vehicle"]

@@ -127,4 +127,4 @@ def test_paired_median_ratio_and_bootstrap_ci_on_hand_built_pairs():
     text = _change(pairs)
     assert "median paired ratio 1" in text and "lower in 2 of 5" in text
     assert "95 % CI" in text
-    assert median_ratio_ci([])[0] != median_ratio_ci([])[0]              # NaN: no pair
+    assert all(math.isnan(v) for v in median_ratio_ci([]))                 # no pair
