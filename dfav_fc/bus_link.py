@@ -5,9 +5,9 @@ The built-in learner hands its models to the flight stack in-process (``dfav_fc.
 the bus carries a copy for viewers, the registry and other vehicles, and nothing of ours
 comes back. Models from the bus reach the stack only from an external learner
 (``--learner external``) or from vehicles named in ``--adopt-from``: ``ModelUpdateReceiver``
-decodes and screens them, and hands them to the stack's hand-off, whose one gate checks
-them like any other. Nothing here may stop the control loop: every call is guarded and
-counted.
+decodes and authenticates them (signed with the model key), and hands them to the stack's
+hand-off, whose one gate checks them like any other. Nothing here may stop the control
+loop: every call is guarded and counted.
 """
 
 from __future__ import annotations
@@ -38,15 +38,24 @@ class BusLink:
         external = learner_mode == "external"
         if external or adopt_from:
             # Only these models come from the bus; our own learner's never do.
-            self.rx = ModelUpdateReceiver(bus, self.controller, sink=stack.handoff,
+            self.rx = ModelUpdateReceiver(bus, stack.handoff, vehicle_id=vehicle_id,
                                           fetch_latest_s=0.5 if external else None,
                                           adopt_from=adopt_from, own=external)
         self.tele = TelemetryPublisher(bus, vehicle_id)
         self.counters = {"errors": 0, "measurements_published": 0}
         self.learner = learner
         self.lp = LearnerPublisher(bus, vehicle_id, learner) if learner is not None else None
+        self.handoff = stack.handoff if external else None
         if external:
             stack.sample_sinks.append(self.on_sample)
+            if self.handoff is not None:
+                # Its models take effect at their fit time, and lockstep waits for its
+                # reported progress, as for the built-in thread (dfav_fc.handoff); no
+                # sample may be dropped then.
+                self.handoff.attach_remote()
+                if self.handoff.config.lockstep:
+                    bus.reliable_topics.add("measurement")
+                bus.subscribe("learner", self._on_learner_event, vehicle_id)
         # Whether the learner (thread or process) is alive, and the changes not yet reported
         # to the ground (``learner_reports``); an external learner is watched through its
         # liveliness token, which Zenoh drops with the session even on kill -9.
@@ -58,7 +67,13 @@ class BusLink:
         bus.announce("controller")
         self._next_poll = 0.0
 
+    def _on_learner_event(self, msg) -> None:
+        if msg.kind == "progress" and self.handoff is not None:
+            self.handoff.remote_progress(msg.t_us, msg.version)
+
     def _on_learner_alive(self, alive: bool) -> None:
+        if self.handoff is not None and self.learner is None:
+            self.handoff.remote_alive(alive)
         with self._changes_lock:
             if alive != self.learner_alive:
                 self.learner_alive = alive
@@ -95,6 +110,8 @@ class BusLink:
         """An IMU-rate sample for an external learner (over the bus)."""
         if self._guard("measurement", self.tele.publish_measurement, m) is not None:
             self.counters["measurements_published"] += 1
+            if self.handoff is not None:
+                self.handoff.remote_sample(m.t_us)
 
     def status(self) -> dict:
         gate = self.stack.gate

@@ -12,8 +12,16 @@ control period. Sources and when their models take effect:
   data alone: a lockstep flight is identical on a busy and on a quiet machine. In
   **realtime** nothing waits: a model that is ready after its time is applied at the next
   step and its lateness (vehicle time) is counted;
-* anything else (an external learner over Zenoh, a fleet's model, a registry resume):
-  applied at the first step after it arrived (``offer``); their timing is not ours.
+* the external learner process (``attach_remote``, ``dfav-fc run --learner external``):
+  the same rule, over the bus. Its update carries ``t_fit`` (``ModelUpdate.t_us``); it
+  reports how far it got (``LearnerEvent`` kind ``progress``: the newest sample processed
+  and its newest version, published after that version). In **lockstep** the step waits
+  until the learner has reported every sample up to ``t - budget_s`` and the versions it
+  reported have arrived, so a thread and a process give the same flight. Not waited for: a
+  learner that is not alive, or has not reported yet (it joined late: its data began
+  mid-flight and the flight cannot be a function of the data alone anyway);
+* anything else (a fleet's model, a registry resume): applied at the first step after it
+  arrived (``offer``); their timing is not ours.
 
 The budget (default 0.1 s, two control periods) is what the learner may take for one
 update without the flight noticing: a recovery update takes ~2 ms, a first baseline
@@ -55,11 +63,22 @@ class ModelHandoff:
         self.config = config or HandoffConfig()
         self.learner = None
         self._lock = threading.Lock()
-        self._scheduled: list[tuple[int, object]] = []     # (effective t_us, ModelRecord)
-        self._arrived: list[tuple[int, tuple[str, ...], np.ndarray]] = []
+        # (effective t_us, version, feature names, coef, gate keywords), in arrival order
+        self._scheduled: list[tuple[int, int, tuple[str, ...], np.ndarray, dict]] = []
+        self._arrived: list[tuple[int, tuple[str, ...], np.ndarray, dict]] = []
         self._offered: collections.deque[tuple[int, int]] = collections.deque()  # t_us, n
         self.counters = {"scheduled": 0, "arrived": 0, "handed": 0, "late": 0,
-                         "waits": 0, "wait_timeouts": 0, "samples": 0, "samples_dropped": 0}
+                         "waits": 0, "wait_timeouts": 0, "samples": 0, "samples_dropped": 0,
+                         "remote_waits": 0, "remote_wait_timeouts": 0}
+        # The external learner (attach_remote): samples sent, its reported progress.
+        self.remote = False
+        self._remote_cv = threading.Condition(self._lock)
+        self._remote_sent: collections.deque[int] = collections.deque()   # sample t_us
+        self._remote_alive = False
+        self._remote_done_us: int | None = None       # newest sample it reported processed
+        self._remote_reported_version = 0              # newest version it said it published
+        self._remote_version = 0                       # newest version of it that arrived
+        self._remote_stalled = False                   # a wait timed out: no more waits
         # The newest lateness figures and applied versions: bounded, however long it runs.
         self.lateness_s: collections.deque[float] = collections.deque(maxlen=1000)
         self.applied: collections.deque[tuple[float, int]] = collections.deque(maxlen=200)
@@ -73,22 +92,92 @@ class ModelHandoff:
         learner.add_callback(self._on_record)
 
     def _on_record(self, record) -> None:     # learner thread, inside learner.process(m)
-        seen = getattr(self.learner, "measurement_t_us", None)
-        t_fit = max(int(record.created_t_us), int(seen) if seen is not None else 0)
-        eff = t_fit + int(round(self.config.budget_s * 1e6))
+        t_fit = fit_time_us(record, self.learner)
+        self._schedule(t_fit, record.version, record.model.feature_names, record.model.coef,
+                       {"output_names": tuple(record.model.output_names)})
+
+    def _schedule(self, t_fit_us: int, version: int, names, coef, kw: dict) -> None:
+        eff = int(t_fit_us) + int(round(self.config.budget_s * 1e6))
         with self._lock:
-            self._scheduled.append((eff, record))
+            self._scheduled.append((eff, int(version), tuple(names), np.asarray(coef), kw))
             self.counters["scheduled"] += 1
 
-    def offer(self, version: int, feature_names: tuple[str, ...], coef: np.ndarray) -> bool:
-        """Any other source (any thread): the gate checks it at the next control step."""
+    # -------------------------------------------------------------- external learner
+    def attach_remote(self) -> None:
+        """The external learner: samples are announced with :meth:`remote_sample`, its
+        models come through :meth:`offer` with ``t_fit_us``, its progress and liveliness
+        through :meth:`remote_progress` and :meth:`remote_alive`."""
+        self.remote = True
+
+    def remote_sample(self, t_us: int) -> None:
+        """A sample was sent to the external learner (control thread)."""
+        if self.remote and self.config.lockstep:
+            with self._lock:
+                if self._remote_alive and self._remote_done_us is not None \
+                        and not self._remote_stalled:
+                    self._remote_sent.append(int(t_us))
+
+    def remote_progress(self, t_us: int, version: int | None) -> None:
+        """The learner processed every sample up to ``t_us`` and published up to
+        ``version`` (bus thread)."""
+        with self._remote_cv:
+            self._remote_done_us = max(self._remote_done_us or 0, int(t_us))
+            self._remote_reported_version = max(self._remote_reported_version,
+                                                int(version or 0))
+            self._remote_cv.notify_all()
+
+    def remote_alive(self, alive: bool) -> None:
+        """Liveliness of the learner process (bus thread); a new one starts from scratch."""
+        with self._remote_cv:
+            self._remote_alive = bool(alive)
+            self._remote_done_us = None
+            self._remote_reported_version = self._remote_version = 0
+            self._remote_stalled = False
+            self._remote_sent.clear()
+            self._remote_cv.notify_all()
+
+    def _wait_for_remote(self, cutoff_us: int) -> None:
+        need = None
+        with self._remote_cv:
+            while self._remote_sent and self._remote_sent[0] <= cutoff_us:
+                need = self._remote_sent.popleft()
+            if need is None:
+                return
+            self.counters["remote_waits"] += 1
+
+            def ready() -> bool:
+                return not self._remote_alive or self._remote_done_us is None or (
+                    self._remote_done_us >= need
+                    and self._remote_version >= self._remote_reported_version)
+
+            if not self._remote_cv.wait_for(ready, self.config.max_wait_s):
+                # A hung learner, or progress that lies (it is not signed): stop waiting
+                # for this learner run rather than stall every step; counted.
+                self.counters["remote_wait_timeouts"] += 1
+                self._remote_stalled = True
+                self._remote_sent.clear()
+
+    def offer(self, version: int, feature_names: tuple[str, ...], coef: np.ndarray, *,
+              output_names: tuple[str, ...] | None = None,
+              source: tuple[str, int] | None = None, t_fit_us: int | None = None) -> bool:
+        """Any other source (any thread): the gate checks it at the next control step
+        (``ModelGate.offer`` takes the same arguments). With ``t_fit_us`` (the external
+        learner's models): at ``t_fit_us + budget_s``, as the built-in learner's."""
+        kw = {"output_names": output_names, "source": source}
+        if t_fit_us is not None:
+            self._schedule(t_fit_us, version, feature_names, coef, kw)
+            with self._remote_cv:
+                self._remote_version = max(self._remote_version, int(version))
+                self._remote_cv.notify_all()
+            return True
         with self._lock:
-            self._arrived.append((int(version), tuple(feature_names), np.asarray(coef)))
+            self._arrived.append((int(version), tuple(feature_names), np.asarray(coef), kw))
             self.counters["arrived"] += 1
         return True
 
     def offer_record(self, record) -> bool:
-        return self.offer(record.version, record.model.feature_names, record.model.coef)
+        return self.offer(record.version, record.model.feature_names, record.model.coef,
+                          output_names=tuple(record.model.output_names))
 
     def on_sample(self, m: Measurement) -> bool:
         """An IMU-rate sample for the built-in learner (control thread)."""
@@ -107,24 +196,27 @@ class ModelHandoff:
     def before_step(self, t_s: float) -> int | None:
         """Hand over what is due at ``t_s`` and apply it; returns the applied version."""
         t_us = int(round(t_s * 1e6))
+        cutoff_us = t_us - int(round(self.config.budget_s * 1e6))
         if self.config.lockstep and self.learner is not None:
-            self._wait_for_learner(t_us - int(round(self.config.budget_s * 1e6)))
+            self._wait_for_learner(cutoff_us)
+        if self.config.lockstep and self.remote:
+            self._wait_for_remote(cutoff_us)
         with self._lock:
-            due = [(e, r) for e, r in self._scheduled if e <= t_us]
-            self._scheduled = [(e, r) for e, r in self._scheduled if e > t_us]
+            due = [d for d in self._scheduled if d[0] <= t_us]
+            self._scheduled = [d for d in self._scheduled if d[0] > t_us]
             arrived, self._arrived = self._arrived, []
-        for e, _ in due:
+        for e, *_ in due:
             # Late: it was due at an earlier step but was not ready (realtime only; in
             # lockstep the wait above makes every model ready in time).
             if self._t_prev_us is not None and e <= self._t_prev_us:
                 self.counters["late"] += 1
                 self.lateness_s.append((t_us - e) * 1e-6)
         self._t_prev_us = t_us
-        for _, rec in sorted(due, key=lambda er: er[1].version):
-            self.gate.offer_record(rec)
+        for _, version, names, coef, kw in sorted(due, key=lambda d: d[1]):
+            self.gate.offer(version, names, coef, **kw)
             self.counters["handed"] += 1
-        for version, names, coef in arrived:
-            self.gate.offer(version, names, coef)
+        for version, names, coef, kw in arrived:
+            self.gate.offer(version, names, coef, **kw)
             self.counters["handed"] += 1
         applied = self.gate.apply_pending(t_s)
         if applied is not None:
@@ -142,9 +234,18 @@ class ModelHandoff:
             self.counters["wait_timeouts"] += 1
 
     def status(self) -> dict:
+        """Counters, the budget and the newest applied versions (for ``dfav-fc stats``)."""
         late = np.asarray(self.lateness_s) if self.lateness_s else np.zeros(1)
         applied = list(self.applied)[-50:]
         return {**self.counters, "budget_s": self.config.budget_s,
                 "lockstep": self.config.lockstep,
                 "lateness_max_s": float(late.max()),
                 "applied": [[round(t, 3), v] for t, v in applied]}
+
+
+def fit_time_us(record, learner=None) -> int:
+    """The vehicle time a learner's model was fitted up to: the newest measurement the
+    learner had seen when it published (``created_t_us``, its data time, lags by the
+    angular-acceleration filter). Thread and process compute it alike."""
+    seen = getattr(learner, "measurement_t_us", None)
+    return max(int(record.created_t_us), int(seen) if seen is not None else 0)

@@ -197,6 +197,7 @@ class LearnerThread:
         self._done = threading.Condition(threading.Lock())
         self._n_queued = 0
         self._n_done = 0
+        self._progress: tuple[int, int | None, int] = (0, None, 0)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._counters = dict.fromkeys(
             ("offered", "dropped_queue_full", "processed", "errors", "callback_errors",
@@ -340,9 +341,19 @@ class LearnerThread:
             self._stopped_reason = self._stopped_reason or "stopped"
 
     def _mark_done(self) -> None:
+        cur = self.current
         with self._done:
             self._n_done += 1
+            self._progress = (self._n_done, self.measurement_t_us,
+                              0 if cur is None else int(cur.version))
             self._done.notify_all()
+
+    def progress(self) -> tuple[int, int | None, int]:
+        """(samples processed, vehicle time of the newest, current model version), taken
+        together: every model up to that version was published before that sample was
+        marked processed (an external learner reports this as its watermark)."""
+        with self._done:
+            return self._progress
 
     def process(self, m: Measurement) -> None:
         """One sample, synchronously (the thread's body; also usable without a thread)."""

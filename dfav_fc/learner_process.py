@@ -9,9 +9,14 @@ It answers queries for the current model, so a controller started later gets it,
 ``--registry DIR`` it persists every accepted model and resumes the last good one on
 restart (republished at start).
 
-The learner's data thresholds are flags: the defaults are the daemon's (a baseline after
-2000 samples; the daemon forwards one sample per HIGHRES_IMU, 100 Hz of vehicle time, so
-about 20 s); tests and short demos lower ``--baseline-samples``.
+The learner's data thresholds are flags; their defaults are the built-in learner's
+(``dfav_fc.learner.STACK_LEARNER``: a baseline after 400 samples, 4 s of flight at the
+daemon's 100 Hz sample rate), so a process and the thread learn the same models.
+
+After every processed sample it reports a watermark (``LearnerEvent`` kind ``progress``:
+the newest sample's vehicle time and the newest version published). In lockstep the
+daemon waits for it (``dfav_fc.handoff``), so a flight with this process is identical to
+one with the built-in thread, on a busy machine as on a quiet one.
 
 Exit: after ``--duration`` seconds (wall clock), on SIGINT/SIGTERM, or when the learner
 thread stops by itself (exit code 1). A JSON status line goes to stdout at exit.
@@ -34,9 +39,9 @@ from dfav_fc.schema import MeasurementMsg, SchemaError, validate_vehicle_id
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from dfav_fc.learner import LearnerConfig
+    from dfav_fc.learner import STACK_LEARNER
 
-    d = LearnerConfig()
+    d = STACK_LEARNER
     p.add_argument("--vehicle-id", required=True, help="vehicle to learn for ([A-Za-z0-9_-])")
     p.add_argument("--registry", default=None, metavar="DIR",
                    help="persist accepted models here and resume the latest on start")
@@ -60,16 +65,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def learner_config(args: argparse.Namespace) -> Any:
-    from dfav_fc.learner import LearnerConfig
+    from dfav_fc.learner import STACK_LEARNER
 
-    d = LearnerConfig()
+    d = STACK_LEARNER
     buffer = replace(d.buffer, max_gap_us=args.max_gap_us)
     gyro = replace(d.gyro, max_gap_us=args.max_gap_us)
-    return LearnerConfig(queue_size=args.queue_size, buffer=buffer, gyro=gyro,
-                         baseline_samples=args.baseline_samples, n_folds=args.n_folds,
-                         holdout_fraction=args.holdout_fraction,
-                         recovery_samples=args.recovery_samples,
-                         recovery_max_samples=args.recovery_max_samples)
+    return replace(d, queue_size=args.queue_size, buffer=buffer, gyro=gyro,
+                   baseline_samples=args.baseline_samples, n_folds=args.n_folds,
+                   holdout_fraction=args.holdout_fraction,
+                   recovery_samples=args.recovery_samples,
+                   recovery_max_samples=args.recovery_max_samples)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -105,21 +110,33 @@ def main(args: argparse.Namespace) -> int:
     except BusError as exc:
         print(f"dfav-fc learner: {exc}", file=sys.stderr)
         return 1
-    pub = LearnerPublisher(bus, vehicle_id, learner)
+    pub = LearnerPublisher(bus, vehicle_id, learner, role="external")
     rc = 0
     try:
         def on_measurement(msg: Any) -> None:
             assert isinstance(msg, MeasurementMsg)
             counts["measurements"] += 1
             pub.note_sample(msg.t_us)
-            if learner.offer(core_measurement(msg)):
+            # Waiting (bounded) rather than dropping: a lockstep daemon waits for us, so a
+            # full queue is a passing backlog, and a dropped sample would change the flight.
+            if learner.offer(core_measurement(msg), block_s=1.0):
                 counts["offered"] += 1
             else:
                 counts["dropped"] += 1
 
+        def report_progress() -> None:
+            n = 0
+            while not stop.is_set():
+                if learner.wait_processed(n + 1, 0.05):
+                    n = learner.progress()[0]
+                    pub.progress()
+                elif not learner.alive:
+                    stop.wait(0.05)
+
         bus.subscribe("measurement", on_measurement, vehicle_id)
         bus.announce("learner")        # after subscribing: see Bus.announce
         learner.start()
+        threading.Thread(target=report_progress, name="learner-progress", daemon=True).start()
         version = learner.status()["current_version"]
         pub.event("learner_up", "resumed from registry" if version else "", version)
         pub.publish_current()

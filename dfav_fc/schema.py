@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import hmac
 import json
 import math
 import re
@@ -51,7 +52,7 @@ VEHICLE_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,32}")
 # a test checks the two agree) and learner event kinds.
 CONTROLLER_MODES = ("lqr", "mpc", "fallback_plan", "fallback_lqr", "fallback_hover")
 LEARNER_EVENT_KINDS = ("divergence", "update_accepted", "update_rejected", "learner_down",
-                       "learner_up")
+                       "learner_up", "progress")
 
 MAX_MESSAGE_BYTES = 1 << 20       # 1 MiB: a 1024 x 16 coefficient matrix fits easily
 MAX_TEXT_CHARS = 256
@@ -521,7 +522,13 @@ class LearnerEvent(Message):
 @dataclass(frozen=True)
 class ModelUpdate(Message):
     """An accepted learned discrepancy model: coefficients (n_features, n_outputs), the
-    learner's registry version and parent, scalar metrics, and the payload's sha256."""
+    learner's registry version and parent, scalar metrics, and the payload's sha256.
+
+    ``learner_id`` and ``epoch_us`` (the publishing learner's name and its start, wall
+    clock) bind the version to one run of one learner: the model gate orders versions
+    within it. ``signature`` is HMAC-SHA256 (:func:`model_signature`) with the bus's model
+    key over everything else; a receiver refuses an update without a valid one.
+    """
 
     TYPE: ClassVar[str] = "model_update"
     TOPIC: ClassVar[str] = "model"
@@ -534,6 +541,9 @@ class ModelUpdate(Message):
     coefficients: tuple[tuple[float, ...], ...] = _f(Matrix(MAX_FEATURES, MAX_OUTPUTS, 1))
     metrics: dict[str, float] = _f(FloatDict())
     checksum: str = _f(Str(64, 0))
+    learner_id: str = _f(Str(MAX_NAME_CHARS, 0), "")
+    epoch_us: int = _f(T_US, 0)
+    signature: str = _f(Str(64, 0), "")
 
     def _validate(self) -> None:
         n_f, n_o = len(self.feature_names), len(self.output_names)
@@ -544,6 +554,21 @@ class ModelUpdate(Message):
                               f"{self.version}", "range")
         if _HEX64_RE.fullmatch(self.checksum) is None:
             raise SchemaError("checksum must be 64 lowercase hex digits (sha256)", "field")
+        if self.signature and _HEX64_RE.fullmatch(self.signature) is None:
+            raise SchemaError("signature must be empty or 64 lowercase hex digits", "field")
+
+    @property
+    def source(self) -> tuple[str, int]:
+        """(learner_id, epoch_us): what the model gate orders versions within."""
+        return (self.learner_id, self.epoch_us)
+
+    def signed(self, key: bytes) -> ModelUpdate:
+        """This update with its HMAC-SHA256 signature under ``key``."""
+        return dataclasses.replace(self, signature=model_signature(self, key))
+
+    def verify_signature(self, key: bytes) -> bool:
+        return bool(self.signature) and hmac.compare_digest(self.signature,
+                                                            model_signature(self, key))
 
     @staticmethod
     def payload_checksum(vehicle_id: str, version: int, parent: int | None,
@@ -567,10 +592,11 @@ class ModelUpdate(Message):
     @classmethod
     def create(cls, t_us: int, vehicle_id: str, version: int, parent: int | None,
                feature_names: Sequence[str], output_names: Sequence[str], coefficients: Any,
-               metrics: Mapping[str, float] | None = None) -> ModelUpdate:
-        """Build an update with its checksum filled in."""
+               metrics: Mapping[str, float] | None = None, *, learner_id: str = "",
+               epoch_us: int = 0) -> ModelUpdate:
+        """Build an update with its checksum filled in (unsigned: see :meth:`signed`)."""
         msg = cls(t_us, vehicle_id, version, parent, tuple(feature_names), tuple(output_names),
-                  coefficients, dict(metrics or {}), "0" * 64)
+                  coefficients, dict(metrics or {}), "0" * 64, learner_id, epoch_us)
         return dataclasses.replace(msg, checksum=msg.compute_checksum())
 
     @property
@@ -578,6 +604,16 @@ class ModelUpdate(Message):
         """Coefficients as an (n_features, n_outputs) array."""
         return np.asarray(self.coefficients, dtype=float).reshape(
             len(self.feature_names), len(self.output_names))
+
+
+def model_signature(msg: ModelUpdate, key: bytes) -> str:
+    """HMAC-SHA256 under ``key`` of the canonical JSON of every field but the signature."""
+    if len(key) < 16:
+        raise ValueError("a model signing key needs at least 16 bytes")
+    doc = {"vehicle_id": msg.vehicle_id, **msg.to_data()}
+    doc.pop("signature")
+    text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hmac.new(key, text.encode("utf-8"), hashlib.sha256).hexdigest()
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (ModelUpdate, StateMsg, ReferenceMsg, ActuatorMsg,

@@ -14,14 +14,17 @@ value) or sent is counted and skipped.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
+import time
 from collections.abc import Mapping
 from typing import Any, Protocol
 
 import numpy as np
 
+from dfav_fc.handoff import fit_time_us
 from dfav_fc.schema import (
     MAX_METRICS,
     MAX_NAME_CHARS,
@@ -94,16 +97,19 @@ def flatten_metrics(metrics: Mapping[str, Any], limit: int = MAX_METRICS) -> dic
     return out
 
 
-def model_update_from_record(vehicle_id: str, record: Any) -> ModelUpdate:
+def model_update_from_record(vehicle_id: str, record: Any, learner_id: str = "",
+                             epoch_us: int = 0) -> ModelUpdate:
     """A registry ``ModelRecord`` (version, parent_version, created_t_us, model, metrics) as
-    the bus message, checksum filled in."""
+    the bus message of learner ``learner_id``'s run ``epoch_us``, checksum filled in (the
+    bus signs it)."""
     model = record.model
     return ModelUpdate.create(int(record.created_t_us), vehicle_id, int(record.version),
                               None if record.parent_version is None
                               else int(record.parent_version),
                               tuple(model.feature_names), tuple(model.output_names),
                               np.asarray(model.coef, dtype=float),
-                              flatten_metrics(record.metrics or {}))
+                              flatten_metrics(record.metrics or {}),
+                              learner_id=learner_id, epoch_us=epoch_us)
 
 
 def _plan_positions(x_plan: Any) -> np.ndarray | tuple:
@@ -234,20 +240,26 @@ class LearnerPublisher:
     """
 
     def __init__(self, bus: Any, vehicle_id: str, learner: Any = None, *,
-                 serve_latest: bool = True) -> None:
+                 serve_latest: bool = True, role: str = "builtin") -> None:
         self.bus = bus
         self.vehicle_id = validate_vehicle_id(vehicle_id)
         self.learner = learner
+        # This learner run's identity: the gate orders versions within it (a restart is a
+        # new epoch, so an old run's high version cannot block it).
+        self.learner_id = f"{self.vehicle_id}/{role}"
+        self.epoch_us = time.time_ns() // 1000
         self._lock = threading.Lock()
         self.latest: ModelUpdate | None = None
         self._t_us = 0
         self._seen: dict[str, int] = {}
         self._alive: bool | None = None
         self.counters = dict.fromkeys(("updates", "events", "publish_failures"), 0)
+        self._progress_n = 0
         if learner is not None:
             cur = getattr(learner, "current", None)
             if cur is not None:
-                self.latest = model_update_from_record(vehicle_id, cur)
+                self.latest = model_update_from_record(vehicle_id, cur, self.learner_id,
+                                                       self.epoch_us)
             learner.add_callback(self.on_update)
         if serve_latest and hasattr(bus, "serve_latest"):
             bus.serve_latest("model", lambda: self.latest, self.vehicle_id)
@@ -259,6 +271,18 @@ class LearnerPublisher:
         if not self.bus.publish(topic, msg):
             with self._lock:
                 self.counters["publish_failures"] += 1
+
+    def progress(self) -> bool:
+        """Report the learner's watermark (``LearnerThread.progress``) as a ``progress``
+        event: every sample up to its time processed, every version up to its version
+        published. False when nothing new was processed since the last report."""
+        n, t_us, version = self.learner.progress()
+        if t_us is None or n <= self._progress_n:
+            return False
+        self._progress_n = n
+        self._send("learner", LearnerEvent(int(t_us), self.vehicle_id, "progress", "",
+                                           version))
+        return True
 
     def event(self, kind: str, reason: str = "", version: int | None = None,
               latency_s: float | None = None, t_us: int | None = None) -> LearnerEvent:
@@ -280,7 +304,9 @@ class LearnerPublisher:
 
     def on_update(self, record: Any) -> None:
         """LearnerThread callback (learner thread): publish the accepted model and an event."""
-        msg = model_update_from_record(self.vehicle_id, record)
+        msg = model_update_from_record(self.vehicle_id, record, self.learner_id, self.epoch_us)
+        # Its time is the fit time (what the flight stack's hand-off schedules from).
+        msg = dataclasses.replace(msg, t_us=fit_time_us(record, self.learner))
         self.latest = msg
         self.note_sample(msg.t_us)
         self._send("model", msg)

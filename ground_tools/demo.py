@@ -61,6 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="proposed", choices=list(KIND_NAMES),
                    help="controller kind (default: proposed, the paper's; learned-dob: "
                         "docs/results.md)")
+    p.add_argument("--learner", default="builtin", choices=["builtin", "external"],
+                   help="the daemon's learner thread, or a 'dfav-fc learner' process per "
+                        "vehicle (lockstep flies the same either way)")
     p.add_argument("--vehicles", type=int, default=1, help="vehicle/daemon pairs")
     p.add_argument("--zenoh-port", type=int, default=0,
                    help="loopback port of the Zenoh hub the first daemon hosts (default: a "
@@ -103,6 +106,7 @@ class Demo:
         self.bus: Bus | None = None
         self.stopping = threading.Event()   # fly threads end when it is set
         self.deadline = time.monotonic() + float(getattr(args, "timeout", DEFAULT_TIMEOUT_S))
+        self.learner = getattr(args, "learner", "builtin")
 
     # ------------------------------------------------------------------ processes
     def _spawn(self, name: str, cmd: list[str]) -> subprocess.Popen:
@@ -140,8 +144,13 @@ class Demo:
                                       "--vehicle", f"127.0.0.1:{sim_port}",
                                       "--ground-bind", f"127.0.0.1:{gnd_port}",
                                       "--vehicle-id", vid, "--learned-models", "apply",
+                                      "--learner", self.learner,
                                       "--flight-log", str(self.out / f"flight-{vid}.npz"),
                                       *(zen if i == 0 else role)])
+            if self.learner == "external":
+                self._spawn(f"learner-{vid}", [py, "-m", "dfav_fc.cli", "learner",
+                                               "--vehicle-id", vid, "--zenoh-connect",
+                                               f"tcp/127.0.0.1:{self.zenoh_port}"])
             self.runs.append(run)
         cfg = BusConfig(mode="peer", listen=(),
                         connect=(f"tcp/127.0.0.1:{self.zenoh_port}",))
@@ -245,6 +254,12 @@ class Demo:
         link = None
         step = "connect"
         try:
+            if self.learner == "external":
+                # Up before the flight (its subscription reached the daemon before its
+                # token did), so it sees every sample: the flight is then the thread's.
+                step = "wait for the learner process"
+                if not (self.bus and self.bus.wait_for_role("learner", run.vid, 120.0)):
+                    raise g.GcsError(g.EXIT_TIMEOUT, "no learner process on the bus")
             link = g.Link(ns)
             link.connect()
             # In lockstep the vehicle's time holds while it is on the ground: arming and the
@@ -319,6 +334,7 @@ class Demo:
         from ground_tools.metrics import flight_tracking
 
         out = {"case": self.args.case, "controller": self.args.controller,
+               "learner": self.learner,
                "trajectory": f"{self.args.trajectory} ({self.args.form})",
                "recording": (None if getattr(self, "recording", None) is None
                              else str(self.recording)),

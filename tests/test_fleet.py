@@ -107,7 +107,7 @@ def test_configured_vehicle_adopts_a_foreign_model_through_the_gate(fleet_bus, s
         v = ctrl_b.model_version + 1
         msg = model_for(A, stacks[0].loop.controller, v)
         assert bus_a.publish("model", msg)                # on dfav/dfav1/model
-        assert wait_until(lambda: link.rx.counters()["accepted"] == 1)
+        assert wait_until(lambda: link.rx.counters()["forwarded"] == 1)
         assert ctrl_b.model_version == v - 1              # applied only between steps
         stacks[1].take_models(1.0)
         assert ctrl_b.model_version == v                  # B now flies A's model
@@ -116,7 +116,7 @@ def test_configured_vehicle_adopts_a_foreign_model_through_the_gate(fleet_bus, s
         assert c["adopted"] == 1 and c["foreign_vehicle"] == 0
 
         # Same gate as an own update: a replay is stale, a tampered one fails its checksum,
-        # a non-finite / out-of-bound one is refused.
+        # an out-of-bound one is refused; one signed with another key never gets in.
         assert bus_a.publish("model", msg)
         bad = dataclasses.replace(model_for(A, stacks[0].loop.controller, v + 1), checksum="0" * 64)
         assert bus_a.publish("model", bad)
@@ -126,12 +126,17 @@ def test_configured_vehicle_adopts_a_foreign_model_through_the_gate(fleet_bus, s
         huge = ModelUpdate.create(huge.t_us, A, huge.version, None, huge.feature_names,
                                   huge.output_names, coef)
         assert bus_a.publish("model", huge)
-        assert wait_until(lambda: link.rx.counters()["received"] >= 4)
+        forged = model_for(A, stacks[0].loop.controller, v + 3).signed(b"k" * 32)
+        assert bus_a.publish("model", forged)
+        assert wait_until(lambda: link.rx.counters()["received"] >= 5)
         c = link.rx.counters()
-        assert c["stale"] == 1 and c["bad_checksum"] == 1 and c["out_of_bounds"] == 1
-        assert c["accepted"] == 1
+        assert c["bad_checksum"] == 1 and c["bad_signature"] == 1 and c["forwarded"] == 3
+        gate = stacks[1].gate.counters
+        before = dict(gate)
         stacks[1].take_models(1.05)
         assert ctrl_b.model_version == v
+        assert gate["refused_stale"] - before["refused_stale"] == 1
+        assert gate["refused_bounds"] - before["refused_bounds"] == 1
 
         # Vehicles not listed stay foreign, even with a valid update.
         assert link.rx.offer(model_for("dfav3", stacks[0].loop.controller, v + 3)) == \
@@ -150,7 +155,7 @@ def test_wildcard_adopts_any_vehicle_and_own_updates_count_once(fleet_bus, stack
         assert bus_a.wait_for_role("controller", B)
         v = ctrl_b.model_version + 1
         assert bus_a.publish("model", model_for("dfav7", stacks[0].loop.controller, v))
-        assert wait_until(lambda: link.rx.counters()["accepted"] == 1)
+        assert wait_until(lambda: link.rx.counters()["forwarded"] == 1)
         stacks[1].take_models(2.0)
         assert ctrl_b.model_version == v
         # B's own key, which '*' also matches, is not B's learner's path (its built-in
@@ -158,7 +163,7 @@ def test_wildcard_adopts_any_vehicle_and_own_updates_count_once(fleet_bus, stack
         assert bus_a.publish("model", model_for(B, stacks[0].loop.controller, v + 1))
         time.sleep(0.5)
         c = link.rx.counters()
-        assert c["received"] == 1 and c["adopted"] == 1 and c["stale"] == 0
+        assert c["received"] == 1 and c["adopted"] == 1 and c["forwarded"] == 1
         stacks[1].take_models(2.05)
         assert ctrl_b.model_version == v
         # A malformed payload on B's own key is counted once.

@@ -358,3 +358,20 @@ def test_fuzz_byte_mutations(i, edits):
         elif op == "d" and p < len(buf):
             del buf[p]
     _decode_or_schema_error(bytes(buf))
+
+
+def test_model_update_signature_binds_every_field():
+    key = bytes(range(32))
+    msg = ModelUpdate.create(5, VID, 3, 2, ["1", "a"], ["ax"], [[0.5], [-1.0]], {"s": 1.0},
+                             learner_id=f"{VID}/external", epoch_us=123)
+    assert not msg.signature and not msg.verify_signature(key)
+    signed = msg.signed(key)
+    assert signed.verify_signature(key) and not signed.verify_signature(b"\x00" * 32)
+    back = decode(encode(signed), ModelUpdate)
+    assert back == signed and back.verify_signature(key) and back.source == (f"{VID}/external",
+                                                                             123)
+    for change in ({"version": 4}, {"epoch_us": 124}, {"learner_id": "x"}, {"t_us": 6},
+                   {"metrics": {"s": 2.0}}):
+        assert not dataclasses.replace(signed, **change).verify_signature(key), change
+    with pytest.raises(SchemaError):
+        dataclasses.replace(signed, signature="zz" * 32)

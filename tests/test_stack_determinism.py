@@ -36,3 +36,30 @@ def test_lockstep_flight_is_identical_under_load():
     assert quiet["trace"]["model_version"] == busy["trace"]["model_version"]
     np.testing.assert_array_equal(np.asarray(quiet["trace"]["x"]),
                                   np.asarray(busy["trace"]["x"]))
+
+
+def _demo(learner: str, out) -> dict:
+    import json
+
+    res = subprocess.run([sys.executable, "-m", "ground_tools.cli", "demo", "--quick",
+                          "--no-viewer", "--json", "--learner", learner, "--out", str(out)],
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout)["vehicles"][0]
+
+
+def test_learner_process_flies_as_the_thread_even_under_load(tmp_path):
+    """The daemon in lockstep with ``--learner external`` (a ``dfav-fc learner`` process
+    over Zenoh, waited for through its progress reports) flies bit for bit the flight of
+    the built-in learner thread, with a CPU-bound process beside it."""
+    thread = _demo("builtin", tmp_path / "thread")
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        process = _demo("external", tmp_path / "process")
+    finally:
+        hog.kill()
+        hog.wait()
+    assert thread["model_updates_accepted"] >= 2, thread     # learning is what is tested
+    assert process["mae_m"] == thread["mae_m"]
+    assert process["model_versions_flown"] == thread["model_versions_flown"]
+    assert process["samples"] == thread["samples"]

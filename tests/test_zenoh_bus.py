@@ -121,93 +121,131 @@ def test_typed_round_trip_and_counters(buses):
 # --------------------------------------------------------------------------- model updates
 
 
+def gate_for(ctrl):
+    """The flight stack's path: a hand-off in front of the one model gate."""
+    from dfav_fc.core.model_gate import ModelGate
+    from dfav_fc.handoff import HandoffConfig, ModelHandoff
+
+    gate = ModelGate(ctrl, NAMES)
+    return gate, ModelHandoff(gate, HandoffConfig(lockstep=False))
+
+
 def test_model_update_applied_without_rebuild(buses, loop):
     hub, spoke = buses
     ctrl = loop.controller
     builds = ProblemOne.builds
-    rx = ModelUpdateReceiver(hub, ctrl)
+    gate, handoff = gate_for(ctrl)
+    rx = ModelUpdateReceiver(hub, handoff)
     hub.announce("controller")
-    assert rx.n_coef == ctrl.n_coef == len(NAMES) * 6
     v = ctrl.model_version + 1
     assert spoke.wait_for_role("controller")
     msg = update(v, None)
     assert spoke.publish("model", msg)                    # learner side -> controller side
-    assert wait_until(rx.has_pending)
+    assert wait_until(lambda: rx.counters()["forwarded"] == 1)
     assert ctrl.model_version == v - 1                    # nothing applied behind our back
-    applied = rx.apply_pending(ctrl)                      # the control thread, between steps
-    assert applied == msg
+    # The control thread, between steps: an own learner's model takes effect at its fit
+    # time (t_us) + the hand-off budget.
+    assert handoff.before_step(msg.t_us * 1e-6) is None
+    assert handoff.before_step(msg.t_us * 1e-6 + 0.1) == v
     assert ctrl.model_version == v
     np.testing.assert_array_equal(ctrl.coef, flatten_coefficients(msg.coef))
     out = loop.step(0.0, loop.reference.window(0.0, 1, 0.05).x_ref[0])
     assert np.all(np.isfinite(out.action.u))
     assert ProblemOne.builds == builds                    # a parameter change, no rebuild
-    assert rx.apply_pending(ctrl) is None                 # nothing left
+    assert handoff.before_step(1.0) is None               # nothing left
     c = rx.counters()
-    assert c["accepted"] == 1 and c["applied"] == 1 and sum(
-        c[k] for k in ("stale", "foreign_vehicle", "bad_checksum", "wrong_features")) == 0
+    assert c["received"] == c["forwarded"] == 1 and gate.counters["applied"] == 1
     rx.close()
 
 
-def test_receiver_ignores_and_counts_bad_updates(buses, loop):
+def test_receiver_refuses_unauthentic_and_the_gate_bad_updates(buses, loop):
+    """The receiver refuses what is not authentic (checksum, signature, vehicle); the gate
+    refuses the rest (stale, library, outputs, values), each counted under its reason."""
     hub, spoke = buses
     ctrl = loop.controller
     ctrl.set_coefficients(np.zeros(ctrl.n_coef), max(ctrl.model_version, 3))
     v0 = ctrl.model_version
-    rx = ModelUpdateReceiver(hub, ctrl)
+    gate, handoff = gate_for(ctrl)
+    rx = ModelUpdateReceiver(hub, handoff)
     hub.announce("controller")
     assert spoke.wait_for_role("controller")
     other = Bus(BusConfig.spoke(int(hub.config.listen[0].rsplit(":", 1)[1])), "t2")
     try:
         assert other.wait_for_role("controller", VID)
-        sent = [
-            ("stale", update(v0)),                                      # == current
-            ("stale", update(v0 - 1)),
-            ("wrong_features", update(v0 + 5, names=tuple(reversed(NAMES)))),
-            ("wrong_shape", update(v0 + 6, outputs=OUTPUT_NAMES[:5],
-                                   coef=np.zeros((len(NAMES), 5)))),
-            ("wrong_features", update(v0 + 7, names=NAMES[:10], coef=np.zeros((10, 6)))),
-            ("out_of_bounds", update(v0 + 8, coef=np.full((len(NAMES), 6), 1e6))),
+        to_gate = [
+            ("refused_stale", update(v0)),                                  # == current
+            ("refused_stale", update(v0 - 1)),
+            ("refused_features", update(v0 + 5, names=tuple(reversed(NAMES)))),
+            ("refused_shape", update(v0 + 6, outputs=OUTPUT_NAMES[:5],
+                                     coef=np.zeros((len(NAMES), 5)))),
+            ("refused_features", update(v0 + 7, names=NAMES[:10], coef=np.zeros((10, 6)))),
+            ("refused_bounds", update(v0 + 8, coef=np.full((len(NAMES), 6), 1e6))),
         ]
-        for item in sent:
+        for item in to_gate:
             assert spoke.publish("model", item[1])
         # Another vehicle's learner publishes on dfav/t2/model: never reaches t1's receiver.
         assert other.publish("model", update(v0 + 9, vid="t2"))
-        # t2's update pushed onto t1's key, a corrupted checksum, a NaN payload.
-        spoke.put_raw("model", schema.encode(update(v0 + 10, vid="t2")))
-        doc = json.loads(schema.encode(update(v0 + 11)))
+        key = hub.model_key
+        # t2's update pushed onto t1's key, a corrupted checksum, a NaN payload, an
+        # unsigned update and one signed with another key.
+        spoke.put_raw("model", schema.encode(update(v0 + 10, vid="t2").signed(key)))
+        doc = json.loads(schema.encode(update(v0 + 11).signed(key)))
         doc["data"]["coefficients"][0][2] = 42.0
         spoke.put_raw("model", json.dumps(doc).encode())
         doc["data"]["coefficients"][0][2] = float("nan")
         spoke.put_raw("model", json.dumps(doc).encode())
-        n = len(sent) + 3
+        spoke.put_raw("model", schema.encode(update(v0 + 12)))
+        spoke.put_raw("model", schema.encode(update(v0 + 13).signed(b"x" * 32)))
+        n = len(to_gate) + 5
         assert wait_until(lambda: rx.counters()["received"] >= n)
-        time.sleep(0.1)
         c = rx.counters()
-        expect = {}
-        for item in sent:
+        assert c["foreign_vehicle"] == 1 and c["bad_checksum"] == 1 and c["non_finite"] == 1
+        assert c["unsigned"] == 1 and c["bad_signature"] == 1
+        assert c["received"] == n and c["forwarded"] == len(to_gate)
+        assert handoff.before_step(1.0) is None
+        expect: dict[str, int] = {}
+        for item in to_gate:
             expect[item[0]] = expect.get(item[0], 0) + 1
         for k, count in expect.items():
-            assert c[k] == count, (k, c)
-        assert c["foreign_vehicle"] == 1 and c["bad_checksum"] == 1 and c["non_finite"] == 1
-        assert c["received"] == n and c["accepted"] == 0
-        assert not rx.has_pending() and rx.apply_pending(ctrl) is None
-        assert ctrl.model_version == v0
+            assert gate.counters[k] == count, (k, gate.counters)
+        assert gate.counters["applied"] == 0 and ctrl.model_version == v0
         # A newer good update supersedes an unapplied one; only the newest is applied.
         assert spoke.publish("model", update(v0 + 20, v0 or None))
         assert spoke.publish("model", update(v0 + 21, v0 + 20))
-        assert wait_until(lambda: rx.counters()["accepted"] == 2)
-        assert rx.apply_pending(ctrl).version == v0 + 21
-        assert ctrl.model_version == v0 + 21 and rx.counters()["superseded"] == 1
+        assert wait_until(lambda: rx.counters()["forwarded"] == len(to_gate) + 2)
+        assert handoff.before_step(1.0) == v0 + 21
+        assert ctrl.model_version == v0 + 21 and gate.counters["applied"] == 1
     finally:
         other.close()
         rx.close()
+
+
+def test_versions_are_ordered_within_a_learner_run(loop):
+    """A forged or stale high version of an earlier run cannot block the running learner:
+    versions are ordered per (learner id, epoch), and a new epoch supersedes the old."""
+    from dfav_fc.core.model_gate import ModelGate
+
+    ctrl = loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    gate = ModelGate(ctrl, NAMES)
+    coef = update(1).coef
+    old, new = ("t1/external", 100), ("t1/external", 200)
+    assert gate.offer(2**31 - 1, NAMES, coef, source=old)
+    assert gate.apply_pending(0.0) == 2**31 - 1
+    assert not gate.offer(5, NAMES, coef, source=old)            # stale within its run
+    assert gate.counters["refused_stale"] == 1
+    assert gate.offer(1, NAMES, coef * 2, source=new)            # the restarted learner
+    assert gate.apply_pending(0.1) == 1 and ctrl.model_version == 1
+    assert not gate.offer(2**31 - 2, NAMES, coef, source=old)    # the old run is over
+    assert gate.offer(2, NAMES, coef * 3, source=new)
+    assert gate.apply_pending(0.2) == 2
 
 
 def test_offer_and_apply_across_threads_never_half_applied(loop):
     """The learner thread offers while the control thread steps: every step sees exactly
     one complete published coefficient vector."""
     ctrl = loop.controller
-    rx = ModelUpdateReceiver(None, ctrl, vehicle_id=VID)
+    _, handoff = gate_for(ctrl)
     v0 = ctrl.model_version
     msgs = {v0 + i: update(v0 + i, scale=1e-3 * i) for i in range(1, 40)}
     flats = {v: flatten_coefficients(m.coef) for v, m in msgs.items()}
@@ -215,15 +253,17 @@ def test_offer_and_apply_across_threads_never_half_applied(loop):
 
     def learner():
         for m in msgs.values():
-            rx.offer(m)
+            handoff.offer(m.version, m.feature_names, m.coef, output_names=m.output_names)
             time.sleep(0.0005)
         done.set()
 
     th = threading.Thread(target=learner)
     th.start()
     seen = set()
-    while not (done.is_set() and not rx.has_pending()):
-        rx.apply_pending(ctrl)
+    t = 0.0
+    while not (done.is_set() and ctrl.model_version == v0 + 39):
+        t += 0.02
+        handoff.before_step(t)
         if ctrl.model_version in flats:
             np.testing.assert_array_equal(ctrl.coef, flats[ctrl.model_version])
             seen.add(ctrl.model_version)
@@ -247,9 +287,11 @@ def test_late_joiner_fetches_the_current_model(buses, loop):
     v = loop.controller.model_version + 100
     msg = update(v)
     lp.latest = msg                                   # as after an accepted update
-    rx = ModelUpdateReceiver(hub, loop.controller, fetch_latest_s=3.0)
-    try:
-        assert rx.has_pending() and rx.apply_pending(loop.controller) == msg
+    _, handoff = gate_for(loop.controller)
+    rx = ModelUpdateReceiver(hub, handoff, fetch_latest_s=3.0)
+    try:                                              # the responder signed its reply
+        assert rx.counters()["forwarded"] == 1
+        assert handoff.before_step(1.0) == v
     finally:
         rx.close()
 
@@ -271,7 +313,8 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
     hub.subscribe("model", models.append)
     ctrl = loop.controller
     ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)      # a fresh vehicle: physics only
-    rx = ModelUpdateReceiver(hub, ctrl)
+    _, handoff = gate_for(ctrl)
+    rx = ModelUpdateReceiver(hub, handoff)
     v_before = ctrl.model_version
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     proc = subprocess.Popen(
@@ -290,9 +333,9 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
 
         def hook(meas, out):
             tele.publish_step(out.t_s, meas.x, out, meas, model_version=ctrl.model_version)
-            got = rx.apply_pending(ctrl)                  # between two steps, as the daemon
+            got = handoff.before_step(out.t_s)            # between two steps, as the daemon
             if got is not None:
-                applied.append((out.t_s, got.version))
+                applied.append((out.t_s, got))
             time.sleep(0.001)                             # the learner keeps up easily
 
         # A feasible helix excites the data enough for the learner's gate (a hover does
@@ -301,16 +344,16 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
                                                VehicleParams(), offset_ned_m=(0.0, 0.0, -50.0)))
         log = run_lockstep(loop, plant_config(1, seed=0), 12.0, step_hook=hook)
         assert np.all(np.isfinite(np.asarray(log.x)))
-        assert wait_until(lambda: models and (applied or rx.has_pending()), 30.0), \
+        assert wait_until(lambda: models and rx.counters()["forwarded"] >= len(models), 30.0), \
             (events, rx.counters())
-        if not applied:
-            got = rx.apply_pending(ctrl)
-            applied.append((None, got.version))
+        if not applied or applied[-1][1] != models[-1].version:
+            applied.append((None, handoff.before_step(13.0)))
         assert ctrl.model_version == applied[-1][1] == models[-1].version > v_before
         np.testing.assert_array_equal(ctrl.coef, flatten_coefficients(models[-1].coef))
         assert ProblemOne.builds == builds
+        assert wait_until(lambda: any(e.kind == "update_accepted" for e in events), 10.0)
         accepted = [e for e in events if e.kind == "update_accepted"]
-        assert accepted and accepted[0].version == models[0].version
+        assert accepted[0].version == models[0].version
         assert models[0].feature_names == NAMES and models[0].verify_checksum()
         assert tele.counters["measurements"] == 240 and tele.counters["build_errors"] == 0
     finally:
@@ -326,24 +369,3 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
     assert summary["input"]["measurements"] >= 200
     assert summary["learner"]["current_version"] >= 1
     assert (tmp_path / "registry" / "latest.json").exists()   # persisted for a restart
-
-
-def test_receiver_hands_over_to_the_watchdog_sink(buses, loop):
-    """With the daemon's ModelGate, bus updates go through its watchdog path."""
-    from dfav_fc.core.model_gate import ModelGate
-
-    hub, spoke = buses
-    ctrl = loop.controller
-    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
-    sink = ModelGate(ctrl, NAMES)
-    rx = ModelUpdateReceiver(hub, ctrl, sink=sink)
-    hub.announce("controller")
-    assert spoke.wait_for_role("controller")
-    builds = ProblemOne.builds
-    assert spoke.publish("model", update(1))
-    assert wait_until(lambda: rx.counters()["accepted"] == 1)
-    assert not rx.has_pending()                       # held by the sink, not the receiver
-    assert sink.apply_pending(0.0) == 1 and ctrl.model_version == 1
-    np.testing.assert_array_equal(ctrl.coef, flatten_coefficients(update(1).coef))
-    assert ProblemOne.builds == builds
-    rx.close()

@@ -27,14 +27,12 @@ on top of it), or single keys in ``overrides`` (``--zenoh-set KEY=JSON5``), appl
         ("transport/link/tls/enable_mtls", "true"),
         ("access_control", '{"enabled": true, "default_permission": "deny", ...}')))
 
-``ModelUpdateReceiver`` is the controller's side of model updates: it filters what arrives
-on ``dfav/<id>/model`` (stale version, another vehicle, bad checksum, a library or shape the
-controller does not have, non-finite or out-of-bound coefficients), keeps the newest good
-one as *pending*, and the control-loop thread swaps it in between two steps with
-``apply_pending(controller)``, so no solve ever sees half an update. With ``adopt_from``
-(opt-in, ``dfav-fc run --adopt-from dfav2,dfav3`` or ``'*'``) it also listens on those
-vehicles' ``dfav/<other>/model`` and passes their updates through the same checks; without
-it, an update naming another vehicle is refused and counted as ``foreign_vehicle``.
+Model updates are signed: ``Bus.publish`` signs every ``ModelUpdate`` with the model key
+(HMAC-SHA256, ``dfav_fc.adapters.model_key``; ``--model-key FILE``), and
+``ModelUpdateReceiver``, the controller's side, refuses and counts one that is unsigned or
+wrongly signed. The receiver only decodes, authenticates and routes (its own vehicle, and
+with ``adopt_from`` those named: ``dfav-fc run --adopt-from dfav2,dfav3`` or ``'*'``); the
+flight stack's one model gate (``dfav_fc.core.model_gate``) checks the model itself.
 """
 
 from __future__ import annotations
@@ -51,7 +49,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from dfav_fc.schema import (
@@ -89,6 +86,7 @@ class BusConfig:
     connect_retry_max_ms: int = 1000
     config_file: str | None = None
     overrides: tuple[tuple[str, str], ...] = ()
+    model_key_file: str | None = None     # None: dfav_fc.adapters.model_key's default
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -167,6 +165,9 @@ def add_bus_arguments(p: argparse.ArgumentParser, role: str = "spoke") -> None:
                    help="one Zenoh config key, applied last (repeatable)")
     g.add_argument("--zenoh-multicast", action="store_true",
                    help="enable multicast scouting (off by default: it leaves the host)")
+    g.add_argument("--model-key", default=None, metavar="FILE",
+                   help="key signing model updates on the bus: 64 hex digits or a passphrase "
+                        "(default ~/.config/dfav/model.key, created on first use)")
     p.set_defaults(_zenoh_role=role)
 
 
@@ -187,7 +188,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         raise ValueError(f"zenoh config file not found: {args.zenoh_config}")
     return BusConfig(mode=args.zenoh_mode, listen=listen, connect=connect,
                      multicast_scouting=args.zenoh_multicast, config_file=args.zenoh_config,
-                     overrides=tuple(overrides))
+                     overrides=tuple(overrides), model_key_file=args.model_key)
 
 
 # --------------------------------------------------------------------------- bus
@@ -232,6 +233,8 @@ class Bus:
         self._subs: list[Subscription] = []
         self._queryables: list[Any] = []
         self._closed = False
+        self._model_key: bytes | None = None
+        self.reliable_topics = set(_RELIABLE_TOPICS)    # before their first publish
         try:
             self._session = zenoh.open(self.config.to_zenoh())
         except zenoh.ZError as exc:
@@ -248,6 +251,15 @@ class Bus:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    @property
+    def model_key(self) -> bytes:
+        """The model signing key (read, or created, on first use; ``ModelKeyError``)."""
+        if self._model_key is None:
+            from dfav_fc.adapters.model_key import load_model_key
+
+            self._model_key = load_model_key(self.config.model_key_file)
+        return self._model_key
 
     def close(self) -> None:
         with self._lock:
@@ -298,7 +310,7 @@ class Bus:
     def _publisher(self, k: str, topic: str) -> Any:
         pub = self._publishers.get(k)
         if pub is None:
-            cc = (zenoh.CongestionControl.BLOCK if topic in _RELIABLE_TOPICS
+            cc = (zenoh.CongestionControl.BLOCK if topic in self.reliable_topics
                   else zenoh.CongestionControl.DROP)
             pub = self._session.declare_publisher(
                 k, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=cc)
@@ -313,7 +325,7 @@ class Bus:
         if cls is None or not isinstance(msg, cls):
             raise SchemaError(f"topic {topic!r} carries {cls.__name__ if cls else 'nothing'}, "
                               f"got {type(msg).__name__}", "type")
-        payload = encode(msg)
+        payload = self._wire(msg)
         k = key(msg.vehicle_id, topic)
         try:
             with self._lock:
@@ -327,6 +339,12 @@ class Bus:
             return False
         self._count("published")
         return True
+
+    def _wire(self, msg: Message) -> bytes:
+        """The encoding of ``msg``; a model update signed with the model key first."""
+        if isinstance(msg, ModelUpdate) and not msg.signature:
+            msg = msg.signed(self.model_key)
+        return encode(msg)
 
     # ---------------------------------------------------------------- presence
     def announce(self, role: str, vehicle_id: str | None = None) -> None:
@@ -448,7 +466,7 @@ class Bus:
             try:
                 msg = latest()
                 if msg is not None:
-                    query.reply(k, encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON)
+                    query.reply(k, self._wire(msg), encoding=zenoh.Encoding.APPLICATION_JSON)
             except Exception:  # noqa: BLE001
                 self._count("callback_errors")
                 log.exception("query handler for %s failed", k)
@@ -479,89 +497,47 @@ class Bus:
 # --------------------------------------------------------------------------- model updates
 
 
-@dataclass(frozen=True)
-class _Pending:
-    msg: ModelUpdate
-    coef_flat: np.ndarray
-
-
-RECEIVER_COUNTERS = ("received", "accepted", "applied", "stale", "foreign_vehicle",
-                     "bad_checksum", "wrong_features", "wrong_shape", "non_finite",
-                     "out_of_bounds", "decode_errors", "superseded", "apply_errors",
-                     "sink_refused", "adopted")
+RECEIVER_COUNTERS = ("received", "forwarded", "adopted", "foreign_vehicle", "unsigned",
+                     "bad_signature", "bad_checksum", "non_finite", "decode_errors")
 
 
 class ModelUpdateReceiver:
-    """Filters model updates for one controller and hands the newest good one over.
+    """Model updates from the bus to the flight stack: decode, authenticate, route.
 
-    Thread model: ``offer`` runs on Zenoh's thread (or the learner's, in process), does all
-    validation and the column-major flattening, and stores the result as *pending* under a
-    lock; ``apply_pending`` runs on the control-loop thread between two steps and is just
-    ``controller.set_coefficients(flat, version)``: a parameter change, no rebuild.
-
-    Everything the receiver needs from the controller (coefficient count, expected library
-    names, current version) is read once in the constructor, on the caller's thread.
-
-    With ``sink`` (a ``dfav_fc.core.model_gate.ModelGate``: the watchdog that rolls a
-    badly flying model back), accepted updates are handed to ``sink.offer`` instead of
-    being kept here, and the control loop calls ``sink.apply_pending(t_s)`` and
-    ``sink.monitor(...)`` as for the in-process learner; updates the sink refuses are
-    counted as ``sink_refused``.
+    Subscribes to our own ``dfav/<id>/model`` (``own``: an external learner) and to the
+    ``adopt_from`` vehicles'. An update is forwarded to ``sink.offer`` (the stack's
+    ``ModelHandoff``, in front of its one ``ModelGate``) with its source (learner id and
+    epoch) only if it decodes, passes its checksum, carries a valid signature under the
+    bus's model key, and names a vehicle we take models from. Everything about the model
+    itself (library, shape, values, version order) is the gate's to check. Runs on Zenoh's
+    threads; ``sink.offer`` must be thread-safe (the hand-off is).
     """
 
-    def __init__(self, bus: Bus | None, controller: Any = None, *,
-                 vehicle_id: str | None = None, feature_names: Sequence[str] | None = None,
-                 output_names: Sequence[str] | None = None, n_coef: int | None = None,
-                 current_version: int | None = None, max_abs_coef: float = 1e4,
-                 fetch_latest_s: float | None = None, sink: Any = None,
-                 adopt_from: str | Sequence[str] | None = None, own: bool = True) -> None:
+    def __init__(self, bus: Bus, sink: Any, *, vehicle_id: str | None = None,
+                 fetch_latest_s: float | None = None,
+                 adopt_from: str | Sequence[str] | None = None, own: bool = True,
+                 key: bytes | None = None) -> None:
         """``own=False``: only the ``adopt_from`` vehicles' models (the built-in learner
-        hands ours over in-process; the bus copy must not come back)."""
-        from dfav_fc.core.library import OUTPUT_NAMES
-
-        if vehicle_id is None:
-            vehicle_id = bus.vehicle_id if bus is not None else None
-        if vehicle_id is None:
-            raise ValueError("vehicle_id needed without a bus")
-        self.vehicle_id = validate_vehicle_id(vehicle_id)
-        # Other vehicles whose updates this controller may adopt (same gate as its own).
+        hands ours over in-process; the bus copy must not come back). ``key``: the model
+        key (default: the bus's)."""
+        self.vehicle_id = validate_vehicle_id(vehicle_id or bus.vehicle_id)
         self.adopt_from = tuple(i for i in parse_adopt_from(adopt_from) if i != self.vehicle_id)
-        if feature_names is None and controller is not None:
-            lib = getattr(getattr(controller.problem, "discrepancy", None), "library", None)
-            feature_names = None if lib is None else lib.names
-        if feature_names is None:
-            raise ValueError("feature names unknown: pass feature_names or a controller whose "
-                             "problem has a LibraryDiscrepancy")
-        self.feature_names = tuple(feature_names)
-        self.output_names = tuple(output_names or OUTPUT_NAMES)
-        self.n_coef = int(n_coef if n_coef is not None else
-                          controller.n_coef if controller is not None else
-                          len(self.feature_names) * len(self.output_names))
-        if self.n_coef != len(self.feature_names) * len(self.output_names):
-            raise ValueError(f"controller takes {self.n_coef} coefficients, the library has "
-                             f"{len(self.feature_names)} x {len(self.output_names)}")
-        self.max_abs_coef = float(max_abs_coef)
         self.sink = sink
-        if current_version is None:
-            current_version = int(getattr(controller, "model_version", 0) or 0)
-        self._version = int(current_version)        # newest version accepted or applied
+        self._key = key if key is not None else bus.model_key
         self._lock = threading.Lock()
-        self._pending: _Pending | None = None
         self._counters = dict.fromkeys(RECEIVER_COUNTERS, 0)
-        self.last_applied: ModelUpdate | None = None
         self.last_reject: str | None = None
         self._sub = None
         self._adopt_subs: list[Subscription] = []
-        if bus is not None:
-            if own:
-                self._sub = bus.subscribe("model", self.offer, self.vehicle_id,
-                                          on_error=self._on_error)
-            for other in self.adopt_from:
-                self._adopt_subs.append(bus.subscribe("model", self._offer_adopted, other,
-                                                      on_error=self._on_adopted_error))
-            if fetch_latest_s and own:
-                for msg in bus.query_latest("model", self.vehicle_id, fetch_latest_s):
-                    self.offer(msg)   # type: ignore[arg-type]
+        if own:
+            self._sub = bus.subscribe("model", self.offer, self.vehicle_id,
+                                      on_error=self._on_error)
+        for other in self.adopt_from:
+            self._adopt_subs.append(bus.subscribe("model", self._offer_adopted, other,
+                                                  on_error=self._on_adopted_error))
+        if fetch_latest_s and own:
+            for msg in bus.query_latest("model", self.vehicle_id, fetch_latest_s):
+                self.offer(msg)
 
     def close(self) -> None:
         if self._sub is not None:
@@ -578,6 +554,7 @@ class ModelUpdateReceiver:
 
     def _offer_adopted(self, msg: Message) -> None:
         # A '*' subscription also delivers our own updates, which the own one already does.
+        # Without one (own=False: the built-in learner), our own copy must not come back.
         if getattr(msg, "vehicle_id", None) != self.vehicle_id:
             self.offer(msg)
 
@@ -586,110 +563,45 @@ class ModelUpdateReceiver:
         if k != key(self.vehicle_id, "model") or self._sub is None:
             self._on_error(k, exc)
 
-    def _count(self, name: str, reason: str | None = None) -> None:
-        self._counters[name] += 1
-        if reason is not None:
-            self.last_reject = reason
+    def _count(self, name: str, reason: str | None = None) -> str:
+        with self._lock:
+            self._counters["received"] += 1
+            self._counters[name] += 1
+            if reason is not None:
+                self.last_reject = reason
+        return name
 
     def counters(self) -> dict[str, int]:
         with self._lock:
             return dict(self._counters)
 
-    @property
-    def version(self) -> int:
-        with self._lock:
-            return self._version
-
-    def has_pending(self) -> bool:
-        with self._lock:
-            return self._pending is not None
-
     def _on_error(self, k: str, exc: SchemaError) -> None:
         name = {"checksum": "bad_checksum", "vehicle": "foreign_vehicle",
                 "nonfinite": "non_finite"}.get(exc.kind, "decode_errors")
-        with self._lock:
-            self._counters["received"] += 1
-            self._count(name, f"{k}: {exc}")
+        self._count(name, f"{k}: {exc}")
 
     def offer(self, msg: Message) -> str:
-        """Validate one update; returns 'pending' or the counter name it was rejected under."""
+        """One decoded update; returns 'forwarded' or the counter it was refused under."""
+        if not isinstance(msg, ModelUpdate):
+            return self._count("decode_errors", f"not a model update: {type(msg).__name__}")
+        what = f"{msg.vehicle_id} v{msg.version}"
+        if not self.adopts(msg.vehicle_id):
+            return self._count("foreign_vehicle", f"{what}: a vehicle we do not adopt from")
+        if not msg.verify_checksum():
+            return self._count("bad_checksum", f"{what}: checksum mismatch")
+        if not msg.signature:
+            return self._count("unsigned", f"{what}: unsigned")
+        if not msg.verify_signature(self._key):
+            return self._count("bad_signature", f"{what}: signature does not verify "
+                               "under our model key")
+        # Our own learner's models take effect at their fit time (msg.t_us) + the hand-off
+        # budget; a fleet's when they arrive.
+        own = msg.vehicle_id == self.vehicle_id
+        self.sink.offer(msg.version, msg.feature_names, msg.coef,
+                        output_names=msg.output_names, source=msg.source,
+                        **({"t_fit_us": msg.t_us} if own else {}))
         with self._lock:
             self._counters["received"] += 1
-            verdict = self._check(msg)
-            if verdict != "pending":
-                self._count(verdict, f"v{getattr(msg, 'version', '?')}: {verdict}")
-                return verdict
-            assert isinstance(msg, ModelUpdate)
-            from dfav_fc.core.library import flatten_coefficients
-
-            if self.sink is not None:
-                if not self.sink.offer(msg.version, msg.feature_names, msg.coef):
-                    self._count("sink_refused", f"v{msg.version}: "
-                                f"{getattr(self.sink, 'last_refusal', 'refused by sink')}")
-                    return "sink_refused"
-                self._version = msg.version
-                self._counters["accepted"] += 1
-                self._counters["adopted"] += msg.vehicle_id != self.vehicle_id
-                return "pending"
-            try:
-                flat = flatten_coefficients(msg.coef)
-            except ValueError as exc:
-                self._count("wrong_shape", f"v{msg.version}: {exc}")
-                return "wrong_shape"
-            if self._pending is not None:
-                self._counters["superseded"] += 1
-            self._pending = _Pending(msg, flat)
-            self._version = msg.version
-            self._counters["accepted"] += 1
+            self._counters["forwarded"] += 1
             self._counters["adopted"] += msg.vehicle_id != self.vehicle_id
-            return "pending"
-
-    def _check(self, msg: Message) -> str:
-        if not isinstance(msg, ModelUpdate):
-            return "decode_errors"
-        if not self.adopts(msg.vehicle_id):
-            return "foreign_vehicle"
-        if msg.version <= self._version:
-            return "stale"
-        if not msg.verify_checksum():
-            return "bad_checksum"
-        if msg.feature_names != self.feature_names:
-            return "wrong_features"
-        if msg.output_names != self.output_names:
-            return "wrong_shape"
-        coef = msg.coef
-        if coef.size != self.n_coef:
-            return "wrong_shape"
-        if not np.all(np.isfinite(coef)):
-            return "non_finite"
-        if coef.size and float(np.max(np.abs(coef))) > self.max_abs_coef:
-            return "out_of_bounds"
-        return "pending"
-
-    def apply_pending(self, controller: Any) -> ModelUpdate | None:
-        """On the control-loop thread, between steps: swap in the pending update, if any."""
-        with self._lock:
-            pending, self._pending = self._pending, None
-        if pending is None:
-            return None
-        if pending.msg.version <= int(getattr(controller, "model_version", 0) or 0):
-            with self._lock:
-                self._count("stale", f"v{pending.msg.version}: controller already newer")
-            return None
-        try:
-            controller.set_coefficients(pending.coef_flat, pending.msg.version)
-        except (ValueError, TypeError) as exc:
-            with self._lock:
-                self._count("apply_errors", f"v{pending.msg.version}: {exc}")
-            return None
-        with self._lock:
-            self._counters["applied"] += 1
-            self.last_applied = pending.msg
-        return pending.msg
-
-    def status(self) -> dict[str, Any]:
-        with self._lock:
-            return {"version": self._version, "pending": self._pending is not None,
-                    "last_applied": None if self.last_applied is None
-                    else self.last_applied.version,
-                    "last_reject": self.last_reject, "counters": dict(self._counters)}
+        return "forwarded"

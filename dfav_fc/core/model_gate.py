@@ -4,8 +4,16 @@ Pure (no threads, no clock): the flight stack's hand-off (``dfav_fc.handoff``) c
 ``offer`` and ``apply_pending`` on the control thread, between two control steps (never
 during a solve), whatever the model's source: the built-in learner thread, an external
 learner over Zenoh, the lockstep harness, a registry resume or a fleet's model. Only the
-newest pending model is kept; models with the wrong features or shape, non-finite values
-or a version not newer than the current one are refused and counted.
+newest pending model is kept; models with the wrong features or outputs, the wrong shape,
+non-finite or out-of-bound values, or a version not newer than the newest of their source
+are refused and counted. The transport adapters only decode and authenticate.
+
+A model's *source* is its learner's identity and epoch (``(learner_id, epoch_us)``, the
+learner process's start): versions are ordered within one learner, and a new epoch of the
+same learner (a restart) supersedes the old one whatever its version numbers. So a stale
+high version of an earlier run can never block the running learner. Models without a
+source (the built-in learner, a registry resume) are ordered by version against the
+flying model.
 
 A watchdog guards the flight against a model that passed the learner's gate but flies
 badly (closed-loop data confound the controller's feedback with the dynamics): for
@@ -33,59 +41,95 @@ class WatchdogConfig:
     cooldown_s: float = 2.0
 
 
+Source = tuple[str, int]          # (learner_id, epoch_us); ("", 0) = no source given
+NO_SOURCE: Source = ("", 0)
+MAX_ABS_COEF = 1e4                # the learner's own gate bound (LearnerConfig.max_abs_coef)
+
+
 class ModelGate:
     def __init__(self, controller: Controller, feature_names: tuple[str, ...],
-                 watchdog: WatchdogConfig | None = WatchdogConfig()) -> None:
+                 watchdog: WatchdogConfig | None = WatchdogConfig(), *,
+                 output_names: tuple[str, ...] | None = None,
+                 max_abs_coef: float = MAX_ABS_COEF) -> None:
+        from dfav_fc.core.library import OUTPUT_NAMES
+
         self.controller = controller
         self.feature_names = tuple(feature_names)
+        self.output_names = tuple(output_names or OUTPUT_NAMES)
+        if not (np.isfinite(max_abs_coef) and max_abs_coef > 0):
+            raise ValueError(f"max_abs_coef must be finite and > 0, got {max_abs_coef}")
+        self.max_abs_coef = float(max_abs_coef)
         self.watchdog = watchdog
-        self._pending: tuple[int, np.ndarray] | None = None
+        self._pending: tuple[int, np.ndarray, Source] | None = None
         self.counters = {"offered": 0, "applied": 0, "refused_features": 0,
-                         "refused_stale": 0, "refused_values": 0, "refused_bad": 0,
-                         "rollbacks": 0}
+                         "refused_shape": 0, "refused_stale": 0, "refused_values": 0,
+                         "refused_bounds": 0, "refused_bad": 0, "rollbacks": 0}
         self.last_refusal = ""
         self.events: list[tuple[float, str]] = []
-        self._bad_versions: set[int] = set()
-        self._proven: tuple[int, np.ndarray] = (controller.model_version,
-                                                controller.coef.copy())
-        self._since_proven: set[int] = set()
+        # Newest (epoch, version) offered per learner id; versions rolled back, per source.
+        self._newest: dict[str, tuple[int, int]] = {}
+        self._bad_versions: set[tuple[Source, int]] = set()
+        self._flying: Source = NO_SOURCE
+        self._proven: tuple[int, np.ndarray, Source] = (controller.model_version,
+                                                        controller.coef.copy(), NO_SOURCE)
+        self._since_proven: set[tuple[Source, int]] = set()
         self._applied_at: float | None = None
         self._pause_until = -np.inf
         self._err_before = 0.0
         self._t = 0.0
 
-    def offer(self, version: int, feature_names: tuple[str, ...], coef: np.ndarray) -> bool:
-        """Queue a model (n_features, 6) for the next control step; False if refused."""
+    def _refuse(self, counter: str, reason: str) -> bool:
+        self.counters[counter] += 1
+        self.last_refusal = reason
+        return False
+
+    def offer(self, version: int, feature_names: tuple[str, ...], coef: np.ndarray, *,
+              output_names: tuple[str, ...] | None = None,
+              source: Source | None = None) -> bool:
+        """Queue a model (n_features, n_outputs) for the next control step; False if
+        refused (``counters`` and ``last_refusal`` say why)."""
         self.counters["offered"] += 1
+        version = int(version)
+        src: Source = NO_SOURCE if source is None else (str(source[0]), int(source[1]))
         if tuple(feature_names) != self.feature_names:
-            self.counters["refused_features"] += 1
-            self.last_refusal = "feature names differ from the controller's library"
-            return False
-        if version in self._bad_versions:
-            self.counters["refused_bad"] += 1
-            self.last_refusal = f"version {version} was rolled back"
-            return False
-        newest = self._pending[0] if self._pending else self.controller.model_version
-        if version <= newest:
-            self.counters["refused_stale"] += 1
-            self.last_refusal = f"stale version {version} <= {newest}"
-            return False
+            return self._refuse("refused_features",
+                                "feature names differ from the controller's library")
+        if output_names is not None and tuple(output_names) != self.output_names:
+            return self._refuse("refused_shape", f"outputs {tuple(output_names)[:8]} are not "
+                                f"{self.output_names}")
+        if (src, version) in self._bad_versions:
+            return self._refuse("refused_bad", f"version {version} was rolled back")
+        if src == NO_SOURCE:
+            newest = self._pending[0] if self._pending and self._pending[2] == src else \
+                self.controller.model_version
+            if version <= newest:
+                return self._refuse("refused_stale", f"stale version {version} <= {newest}")
+        else:
+            seen = self._newest.get(src[0])
+            if seen is not None and (src[1], version) <= seen:
+                return self._refuse("refused_stale", f"stale version {version} (epoch "
+                                    f"{src[1]}) of {src[0]!r}: newest is {seen[1]} (epoch "
+                                    f"{seen[0]})")
         try:
             flat = flatten_coefficients(np.asarray(coef, dtype=float))
         except ValueError as exc:
-            self.counters["refused_values"] += 1
-            self.last_refusal = str(exc)
-            return False
-        if flat.size != self.controller.n_coef or not np.all(np.isfinite(flat)):
-            self.counters["refused_values"] += 1
-            self.last_refusal = "wrong size or non-finite coefficients"
-            return False
-        self._pending = (int(version), flat)
+            return self._refuse("refused_shape", str(exc))
+        if flat.size != self.controller.n_coef:
+            return self._refuse("refused_shape", f"{flat.size} coefficients, the controller "
+                                f"takes {self.controller.n_coef}")
+        if not np.all(np.isfinite(flat)):
+            return self._refuse("refused_values", "non-finite coefficients")
+        if flat.size and float(np.max(np.abs(flat))) > self.max_abs_coef:
+            return self._refuse("refused_bounds", f"a coefficient beyond +-{self.max_abs_coef:g}")
+        if src != NO_SOURCE:
+            self._newest[src[0]] = (src[1], version)
+        self._pending = (version, flat, src)
         return True
 
     def offer_record(self, record) -> bool:
         """Callback form for ``LearnerThread`` (receives a ``ModelRecord``)."""
-        return self.offer(record.version, record.model.feature_names, record.model.coef)
+        return self.offer(record.version, record.model.feature_names, record.model.coef,
+                          output_names=tuple(record.model.output_names))
 
     def apply_pending(self, t_s: float | None = None) -> int | None:
         """Apply the newest pending model; returns its version, or None if nothing new."""
@@ -96,7 +140,8 @@ class ModelGate:
         if pending is None:
             return None
         self.controller.set_coefficients(pending[1], pending[0])
-        self._since_proven.add(pending[0])
+        self._flying = pending[2]
+        self._since_proven.add((pending[2], pending[0]))
         self._applied_at = t
         self.counters["applied"] += 1
         return pending[0]
@@ -108,7 +153,8 @@ class ModelGate:
         if wd is None or not np.isfinite(position_error_m):
             return False
         if self._applied_at is not None and t_s - self._applied_at > wd.watch_s:
-            self._proven = (self.controller.model_version, self.controller.coef.copy())
+            self._proven = (self.controller.model_version, self.controller.coef.copy(),
+                            self._flying)
             self._since_proven.clear()
             self._applied_at = None
         if self._applied_at is None:
@@ -120,8 +166,10 @@ class ModelGate:
             self._bad_versions.update(bad)
             self._since_proven.clear()
             self.controller.set_coefficients(self._proven[1], self._proven[0])
+            self._flying = self._proven[2]
             self.counters["rollbacks"] += 1
-            self.events.append((t_s, f"models {bad} rolled back to v{self._proven[0]}: "
+            self.events.append((t_s, f"models {[v for _, v in bad]} rolled back to "
+                                     f"v{self._proven[0]}: "
                                      f"position error {position_error_m:.2f} m"))
             self._applied_at = None
             self._pause_until = t_s + wd.cooldown_s
