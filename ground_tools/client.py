@@ -1,8 +1,11 @@
-"""The ground side of MAVLink for tests, benches and tools: one pymavlink client on its own
-UDP socket (optionally signing), plus the take-off helper the integration tests share.
+"""The one ground side of MAVLink: a pymavlink client on its own UDP socket (optionally
+signing), used by ``dfav-gcs`` (``gcs_commands.Link`` wraps it), the demo, benches, soaks,
+fuzzing and the tests; plus the take-off helper the integration tests share.
 
-``dfav-gcs`` (``ground_tools/gcs_commands.py``) speaks through pymavlink's ``mavutil``
-connection strings instead; see docs/architecture.md.
+Connection strings as pymavlink's ``mavutil`` (what MAVProxy users type): ``udpout:HOST:PORT``
+sends to the daemon's ground link; ``udpin:HOST:PORT`` (or ``udp:``) listens for a daemon
+that pushes to us (``dfav-fc run --ground-out``) and answers whoever sent. Host names are
+resolved once, at start. The daemon speaks UDP only, so nothing else is accepted.
 """
 
 from __future__ import annotations
@@ -23,17 +26,60 @@ from dfav_fc.adapters.mavlink_link import signing_timestamp_now  # noqa: E402
 HOME_ALT_AMSL_M = 488.0
 
 
-class GroundClient:
-    """A minimal pymavlink ground station on its own UDP socket (optionally signing)."""
+def resolve_udp(host: str, port: int) -> tuple[str, int]:
+    """(IPv4 address, port) of ``host`` (a name or an address); ValueError if unknown."""
+    if not 0 <= int(port) <= 65535:
+        raise ValueError(f"port {port} outside 0-65535")
+    try:
+        info = socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise ValueError(f"cannot resolve {host!r}: {exc.strerror}") from None
+    return info[0][4][0], int(port)
 
-    def __init__(self, daemon_addr: tuple[str, int], sysid: int = 255, compid: int = 190,
-                 signing_key: bytes | None = None, target_system: int = 1) -> None:
+
+def parse_connection(text: str) -> tuple[str, tuple[str, int]]:
+    """``udpout:HOST:PORT`` -> ('out', addr); ``udpin:``/``udp:HOST:PORT`` -> ('in', addr)."""
+    scheme, _, rest = text.strip().partition(":")
+    rest = rest.removeprefix("//")
+    host, _, port = rest.rpartition(":")
+    kinds = {"udpout": "out", "udpin": "in", "udp": "in"}
+    if scheme not in kinds or not host or not port.isdigit():
+        raise ValueError(f"connection {text!r}: expected udpout:HOST:PORT (send to the "
+                         "daemon's ground link) or udpin:HOST:PORT (listen for a daemon that "
+                         "pushes to us); the daemon speaks UDP only")
+    return kinds[scheme], resolve_udp(host, int(port))
+
+
+class _Writer:
+    """pymavlink's ``MAVLink.file``: ``mav.*_send`` go out on the client's socket."""
+
+    def __init__(self, client: GroundClient) -> None:
+        self.client = client
+
+    def write(self, buf: bytes) -> None:
+        self.client.send_raw(bytes(buf))
+
+
+class GroundClient:
+    """A minimal pymavlink ground station on its own UDP socket (optionally signing).
+
+    ``daemon_addr``: where to send (udpout). Without it (``bind``: udpin) the client
+    listens and answers the first system that sent it something."""
+
+    def __init__(self, daemon_addr: tuple[str, int] | None, sysid: int = 255,
+                 compid: int = 190, signing_key: bytes | None = None, target_system: int = 1,
+                 bind: tuple[str, int] | None = None) -> None:
+        if daemon_addr is None and bind is None:
+            raise ValueError("a ground client needs the daemon's address or one to listen on")
         self.daemon_addr = daemon_addr
         self.target_system = target_system
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        if bind is None:
+            loopback = daemon_addr[0].startswith("127.")
+            bind = ("127.0.0.1" if loopback else "0.0.0.0", 0)
+        self.sock.bind(bind)
         self.sock.setblocking(False)
-        self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav = mavlink2.MAVLink(_Writer(self), srcSystem=sysid, srcComponent=compid)
         if signing_key is not None:
             self.mav.signing.secret_key = signing_key
             self.mav.signing.link_id = 1
@@ -47,6 +93,12 @@ class GroundClient:
         self.last: dict[str, mavlink2.MAVLink_message] = {}
         self._last_hb = 0.0
 
+    @classmethod
+    def from_connection(cls, text: str, **kw) -> GroundClient:
+        """A client for a ``mavutil``-style connection string (see the module doc)."""
+        kind, addr = parse_connection(text)
+        return cls(addr, **kw) if kind == "out" else cls(None, bind=addr, **kw)
+
     def close(self) -> None:
         self.sock.close()
 
@@ -59,7 +111,8 @@ class GroundClient:
         return buf
 
     def send_raw(self, buf: bytes) -> None:
-        self.sock.sendto(buf, self.daemon_addr)
+        if self.daemon_addr is not None:     # udpin: nothing to answer until one spoke
+            self.sock.sendto(buf, self.daemon_addr)
 
     def heartbeat(self) -> None:
         self.send(self.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID,
@@ -75,9 +128,13 @@ class GroundClient:
             return out
         while True:
             try:
-                data, _ = self.sock.recvfrom(65535)
+                data, src = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 break
+            except ConnectionRefusedError:      # ICMP for an earlier datagram: no daemon yet
+                continue
+            if self.daemon_addr is None:
+                self.daemon_addr = src
             p = self.parser
             p.buf, p.buf_index = bytearray(), 0
             for m in p.parse_buffer(data) or []:

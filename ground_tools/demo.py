@@ -15,7 +15,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,6 +27,7 @@ import numpy as np
 from dfav_fc import schema
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
 from dfav_fc.core.kinds import NAMES as KIND_NAMES
+from ground_tools import launcher
 
 DEFAULT_TIMEOUT_S = 600.0   # a 20 s helix takes 1-3 min here; several vehicles take longer
 STOP_GRACE_S = 3.0          # SIGINT to the children, then SIGKILL: all gone within ~5 s
@@ -36,12 +36,6 @@ EXIT_FAILED, EXIT_TIMEOUT, EXIT_INTERRUPTED = 1, 5, 130
 
 class DemoTimeout(RuntimeError):
     """The demo's --timeout ran out."""
-
-
-def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -98,9 +92,8 @@ class Demo:
         self.args = args
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.zenoh_port = int(getattr(args, "zenoh_port", 0) or 0) or _free_port(
-            socket.SOCK_STREAM)
-        self.procs: list[subprocess.Popen] = []
+        self.zenoh_port = int(getattr(args, "zenoh_port", 0) or 0) or launcher.free_tcp_port()
+        self.group = launcher.ProcessGroup(self.out)
         self.runs: list[VehicleRun] = []
         self.lock = threading.Lock()
         self.bus: Bus | None = None
@@ -109,48 +102,36 @@ class Demo:
         self.learner = getattr(args, "learner", "builtin")
 
     # ------------------------------------------------------------------ processes
-    def _spawn(self, name: str, cmd: list[str]) -> subprocess.Popen:
-        log = open(self.out / f"{name}.log", "w")  # noqa: SIM115 (closed with the process)
-        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                             start_new_session=True)
-        p._dfav_log = log  # type: ignore[attr-defined]
-        self.procs.append(p)
-        return p
-
     def start(self) -> None:
         a = self.args
         py = sys.executable
         zen = ["--zenoh-port", str(self.zenoh_port)]
         for i in range(a.vehicles):
             vid = f"dfav{i + 1}"
-            sim_port, fc_port, gnd_port = _free_port(), _free_port(), _free_port()
+            sim_port, fc_port, gnd_port = (launcher.free_udp_port() for _ in range(3))
             run = VehicleRun(vid, i + 1, gnd_port, trajectory=self.trajectory_of(i))
             for f in (self.out / f"flight-{vid}.npz", self.out / f"truth-{vid}.npz"):
                 f.unlink(missing_ok=True)     # written anew by the processes at exit
-            self._spawn(f"sim-{vid}", [py, "-m", "sim_bridge.cli", "run", "--clock", "lockstep",
-                                       "--case", str(a.case), "--seed", str(a.seed + i),
-                                       "--fault-time", str(a.fault_time), "--start", "ground",
-                                       "--draw", getattr(a, "draw", "flyable"),
-                                       "--truth-log", str(self.out / f"truth-{vid}.npz"),
-                                       "--bind", f"127.0.0.1:{sim_port}",
-                                       "--peer", f"127.0.0.1:{fc_port}"])
+            lo = "127.0.0.1"
+            self.group.spawn(f"sim-{vid}", launcher.sim_command(
+                (lo, sim_port), (lo, fc_port), "--case", str(a.case), "--seed",
+                str(a.seed + i), "--fault-time", str(a.fault_time),
+                "--draw", getattr(a, "draw", "flyable"),
+                "--truth-log", str(self.out / f"truth-{vid}.npz")))
             # The first daemon hosts the loopback hub; the others listen on their own port
             # and connect to it.
-            role = [] if i == 0 else ["--zenoh-listen", f"tcp/127.0.0.1:{_free_port(1)}",
+            role = [] if i == 0 else ["--zenoh-listen",
+                                      f"tcp/127.0.0.1:{launcher.free_tcp_port()}",
                                       "--zenoh-connect", f"tcp/127.0.0.1:{self.zenoh_port}"]
-            self._spawn(f"fc-{vid}", [py, "-m", "dfav_fc.cli", "run", "--clock", "lockstep",
-                                      "--controller", a.controller, "--sysid", str(i + 1),
-                                      "--vehicle-bind", f"127.0.0.1:{fc_port}",
-                                      "--vehicle", f"127.0.0.1:{sim_port}",
-                                      "--ground-bind", f"127.0.0.1:{gnd_port}",
-                                      "--vehicle-id", vid, "--learned-models", "apply",
-                                      "--learner", self.learner,
-                                      "--flight-log", str(self.out / f"flight-{vid}.npz"),
-                                      *(zen if i == 0 else role)])
+            self.group.spawn(f"fc-{vid}", launcher.daemon_command(
+                (lo, fc_port), (lo, sim_port), (lo, gnd_port), "--clock", "lockstep",
+                "--controller", a.controller, "--sysid", str(i + 1), "--vehicle-id", vid,
+                "--learned-models", "apply", "--learner", self.learner,
+                "--flight-log", str(self.out / f"flight-{vid}.npz"),
+                *(zen if i == 0 else role)))
             if self.learner == "external":
-                self._spawn(f"learner-{vid}", [py, "-m", "dfav_fc.cli", "learner",
-                                               "--vehicle-id", vid, "--zenoh-connect",
-                                               f"tcp/127.0.0.1:{self.zenoh_port}"])
+                self.group.spawn(f"learner-{vid}",
+                                 launcher.learner_command(vid, self.zenoh_port))
             self.runs.append(run)
         cfg = BusConfig(mode="peer", listen=(),
                         connect=(f"tcp/127.0.0.1:{self.zenoh_port}",))
@@ -170,8 +151,8 @@ class Demo:
                     "--zenoh-connect", f"tcp/127.0.0.1:{self.zenoh_port}"]
             has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
             self.recording = None if has_display else rrd
-            self._spawn("viewer", view + ([] if has_display else ["--save", str(rrd),
-                                                                  "--no-spawn"]))
+            self.group.spawn("viewer", view + ([] if has_display else ["--save", str(rrd),
+                                                                      "--no-spawn"]))
 
     def trajectory_of(self, i: int) -> str:
         names = [t.strip() for t in (self.args.trajectories or "").split(",") if t.strip()]
@@ -202,19 +183,7 @@ class Demo:
         """Stop every child (SIGINT, SIGKILL after ``STOP_GRACE_S``) and the bus; seconds."""
         t0 = time.monotonic()
         self.stopping.set()
-        for p in self.procs:
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGINT)
-        deadline = t0 + STOP_GRACE_S
-        for p in self.procs:
-            try:
-                p.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-            p._dfav_log.close()  # type: ignore[attr-defined]
+        self.group.stop(STOP_GRACE_S)
         if self.bus is not None:
             # A Zenoh close waits for its peers; bounded, so Ctrl-C always ends the demo.
             closer = threading.Thread(target=self.bus.close, daemon=True)
@@ -286,7 +255,7 @@ class Demo:
             raise RuntimeError(f"{run.vid}: {step} failed: {exc}") from None
         finally:
             if link is not None:
-                link.conn.close()
+                link.close()
 
     def fly(self) -> None:
         a = self.args
@@ -412,7 +381,7 @@ def main(args: argparse.Namespace) -> int:
         code = EXIT_FAILED
     finally:
         stop_s = demo.stop()
-        print(f"demo: stopped {len(demo.procs)} processes in {stop_s:.1f} s", file=sys.stderr)
+        print(f"demo: stopped {len(demo.group.procs)} processes in {stop_s:.1f} s", file=sys.stderr)
     s = demo.summary()
     s["exit_code"] = code
     if args.json:

@@ -9,6 +9,7 @@ printed), 5 when a flight goal is not reached in time. Long operations show prog
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import math
 import os
@@ -16,10 +17,10 @@ import sys
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
 from dfav_fc.ground import MAV_CMD_DFAV_FLY_TRAJECTORY, TRAJECTORY_FORMS, TRAJECTORY_IDS  # noqa: E402
+from ground_tools.client import GroundClient  # noqa: E402
 
 EXIT_OK, EXIT_UNREACHABLE, EXIT_REFUSED, EXIT_TIMEOUT = 0, 3, 4, 5
 PX4_OFFBOARD = 6 << 16
@@ -49,33 +50,42 @@ def add_common(p: argparse.ArgumentParser) -> None:
 
 
 class Link:
-    """One MAVLink connection to the daemon, as a ground station (sysid 255, compid 190)."""
+    """One MAVLink connection to the daemon, as a ground station (sysid 255, compid 190):
+    the commands' view of the one ground client (``ground_tools.client.GroundClient``)."""
 
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
-        self.conn = mavutil.mavlink_connection(args.connect, source_system=255,
-                                               source_component=190, dialect="common")
+        key = None
         if args.signing_key_file:
             from dfav_fc.adapters.mavlink_link import load_signing_key
-            self.conn.setup_signing(load_signing_key(args.signing_key_file), sign_outgoing=True)
-        self.texts: list[str] = []
-        self.last: dict[str, object] = {}
+            key = load_signing_key(args.signing_key_file)
+        try:
+            self.client = GroundClient.from_connection(
+                args.connect, signing_key=key, target_system=args.target_system)
+        except (ValueError, OSError) as exc:
+            raise GcsError(EXIT_UNREACHABLE, str(exc)) from None
+        self.mav = self.client.mav
+        self._inbox: collections.deque = collections.deque()
+
+    @property
+    def texts(self) -> list[str]:
+        """Every (reassembled) STATUSTEXT received so far."""
+        return self.client.statustexts
+
+    @property
+    def last(self) -> dict:
+        return self.client.last
+
+    def close(self) -> None:
+        self.client.close()
 
     def heartbeat(self) -> None:
-        self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        self.client.heartbeat()
 
     def recv(self, timeout: float):
-        msg = self.conn.recv_match(blocking=True, timeout=timeout)
-        if msg is None:
-            return None
-        t = msg.get_type()
-        self.last[t] = msg
-        if t == "STATUSTEXT":
-            if getattr(msg, "id", 0) and getattr(msg, "chunk_seq", 0) > 0 and self.texts:
-                self.texts[-1] += msg.text      # a long text's next 50-byte chunk
-            else:
-                self.texts.append(msg.text)
-        return msg
+        if not self._inbox:
+            self._inbox.extend(self.client.poll(timeout))
+        return self._inbox.popleft() if self._inbox else None
 
     def drain(self, seconds: float) -> None:
         """Take in whatever arrives for ``seconds`` (e.g. the chunks of a reason)."""
@@ -108,9 +118,9 @@ class Link:
         n_texts = len(self.texts)
         for attempt in range(3):
             if frame is None:
-                self.conn.mav.command_long_send(self.args.target_system, 1, cmd, attempt, *p)
+                self.mav.command_long_send(self.args.target_system, 1, cmd, attempt, *p)
             else:
-                self.conn.mav.command_int_send(self.args.target_system, 1, frame, cmd, 0, 0,
+                self.mav.command_int_send(self.args.target_system, 1, frame, cmd, 0, 0,
                                                *p[:4], int(p[4]), int(p[5]), p[6])
             ack = self.wait_for("COMMAND_ACK", self.args.timeout / 3, lambda m: m.command == cmd)
             if ack is not None:
@@ -203,7 +213,7 @@ def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
         mask |= 1 << 10
 
     def send() -> None:
-        link.conn.mav.set_position_target_local_ned_send(
+        link.mav.set_position_target_local_ned_send(
             0, args.target_system, 1, mav.MAV_FRAME_LOCAL_NED, mask, *target, 0, 0, 0,
             0, 0, 0, yaw, 0)
 
@@ -319,10 +329,10 @@ def cmd_params(link: Link, args: argparse.Namespace) -> dict:
         count = 0
         for _attempt in range(3):
             if not got:
-                link.conn.mav.param_request_list_send(ts, 1)
+                link.mav.param_request_list_send(ts, 1)
             else:                       # what was lost, by index
                 for i in [i for i in range(count) if i not in got][:20]:
-                    link.conn.mav.param_request_read_send(ts, 1, b"", i)
+                    link.mav.param_request_read_send(ts, 1, b"", i)
             while True:
                 m = link.wait_for("PARAM_VALUE", args.timeout)
                 if m is None:
@@ -343,7 +353,7 @@ def cmd_params(link: Link, args: argparse.Namespace) -> dict:
         raise GcsError(EXIT_REFUSED, f"params {args.action} needs a NAME")
     if args.action == "get":
         for _attempt in range(3):
-            link.conn.mav.param_request_read_send(ts, 1, name.encode("ascii"), -1)
+            link.mav.param_request_read_send(ts, 1, name.encode("ascii"), -1)
             m = link.wait_for("PARAM_VALUE", args.timeout / 3, lambda m: m.param_id == name)
             if m is not None:
                 row = _param_row(m, units)
@@ -355,7 +365,7 @@ def cmd_params(link: Link, args: argparse.Namespace) -> dict:
         raise GcsError(EXIT_REFUSED, "params set needs NAME VALUE")
     n_texts = len(link.texts)
     for _attempt in range(3):
-        link.conn.mav.param_set_send(ts, 1, name.encode("ascii"), args.value,
+        link.mav.param_set_send(ts, 1, name.encode("ascii"), args.value,
                                      mav.MAV_PARAM_TYPE_REAL32)
         m = link.wait_for("PARAM_VALUE", args.timeout / 3, lambda m: m.param_id == name)
         if m is not None:
@@ -437,7 +447,7 @@ def main(args: argparse.Namespace) -> int:
         return EXIT_UNREACHABLE
     finally:
         if link is not None:
-            link.conn.close()
+            link.close()
     if args.json:
         print(json.dumps(result))
     else:

@@ -1,6 +1,9 @@
-"""The processes of one flight on loopback: the virtual vehicle and the daemon, optionally
-with a passive lockstep tap between them (:class:`LockstepTap`: forwards every datagram,
-then stamps triggers and answers). Integration tests, benches and soaks start flights here.
+"""The processes of a flight on loopback, in one place: the command lines of the virtual
+vehicle, the daemon and the external learner (:func:`sim_command`, :func:`daemon_command`,
+:func:`learner_command`), a group of logged child processes that stops as one
+(:class:`ProcessGroup`), and :class:`Stack`, one vehicle + daemon with an optional passive
+lockstep tap between them (:class:`LockstepTap`: forwards every datagram, then stamps
+triggers and answers). The demo, integration tests, benches and soaks start flights here.
 """
 
 from __future__ import annotations
@@ -31,11 +34,16 @@ MSG_ID_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 HOME_ALT_AMSL_M = 488.0
 
 
-def free_udp_port() -> int:
-    """A port the kernel just handed out (bind to 0, read it, release it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def free_udp_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A loopback port the kernel just handed out (bind to 0, read it, release it), UDP or
+    (``socket.SOCK_STREAM``) TCP: for a child process that binds it itself."""
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    return free_udp_port(socket.SOCK_STREAM)
 
 
 def _msgid(buf: bytes) -> int | None:
@@ -189,9 +197,72 @@ class LockstepTap:
         return (ts[-1] - ts[0]) * 1e-6 / wall if wall > 0 else math.nan
 
 
-# ---------------------------------------------------------------------- ground client
+# ---------------------------------------------------------------------- command lines
 def _cmd(module: str) -> list[str]:
     return [sys.executable, "-m", module]
+
+
+def _addr(a: tuple[str, int]) -> str:
+    return f"{a[0]}:{a[1]}"
+
+
+def sim_command(bind: tuple[str, int], peer: tuple[str, int], *extra: str,
+                clock: str = "lockstep") -> list[str]:
+    """``dfav-sim run`` on ``bind`` talking to the daemon at ``peer``, on the ground."""
+    return _cmd("sim_bridge.cli") + ["run", "--clock", clock, "--start", "ground",
+                                     "--bind", _addr(bind), "--peer", _addr(peer), *extra]
+
+
+def daemon_command(vehicle_bind: tuple[str, int], vehicle: tuple[str, int],
+                   ground_bind: tuple[str, int], *extra: str) -> list[str]:
+    """``dfav-fc run`` with its vehicle and ground links."""
+    return _cmd("dfav_fc.cli") + ["run", "--vehicle-bind", _addr(vehicle_bind),
+                                  "--vehicle", _addr(vehicle), "--ground-bind",
+                                  _addr(ground_bind), *extra]
+
+
+def learner_command(vehicle_id: str, zenoh_port: int, *extra: str) -> list[str]:
+    """``dfav-fc learner`` for ``vehicle_id`` on the loopback hub at ``zenoh_port``."""
+    return _cmd("dfav_fc.cli") + ["learner", "--vehicle-id", vehicle_id, "--zenoh-connect",
+                                  f"tcp/127.0.0.1:{int(zenoh_port)}", *extra]
+
+
+class ProcessGroup:
+    """Child processes with their output in ``log_dir/<name>.log``, each in its own process
+    group, stopped together: SIGINT, then SIGKILL after ``grace_s``."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.procs: list[subprocess.Popen] = []
+        self._logs: list = []
+
+    def spawn(self, name: str, cmd: list[str]) -> subprocess.Popen:
+        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 (closed in stop)
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                             start_new_session=True)
+        self.procs.append(p)
+        self._logs.append(log)
+        return p
+
+    def stop(self, grace_s: float = 3.0) -> float:
+        """Stop every child; the seconds it took."""
+        t0 = time.monotonic()
+        for p in self.procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGINT)
+        deadline = t0 + grace_s
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        for log in self._logs:
+            log.close()
+        return time.monotonic() - t0
 
 
 class Stack:
@@ -213,15 +284,11 @@ class Stack:
         wants_bus = any(a.startswith("--zenoh") or a in ("--learner", "--registry",
                                                           "--vehicle-id")
                         for a in daemon_args)
-        self.daemon_cmd = _cmd("dfav_fc.cli") + [
-            "run", "--vehicle-bind", f"127.0.0.1:{self.daemon_vehicle_port}",
-            "--vehicle", f"{vehicle_addr[0]}:{vehicle_addr[1]}",
-            "--ground-bind", f"127.0.0.1:{self.ground_port}", *daemon_args,
-            *([] if wants_bus else ["--no-bus"])]
-        self.sim_cmd = _cmd("sim_bridge.cli") + [
-            "run", "--clock", "lockstep", "--start", "ground", "--bind",
-            f"127.0.0.1:{self.sim_port}", "--peer", f"{sim_peer[0]}:{sim_peer[1]}",
-            "--log-level", "warning", *sim_args]
+        self.daemon_cmd = daemon_command(("127.0.0.1", self.daemon_vehicle_port), vehicle_addr,
+                                         self.ground_addr, *daemon_args,
+                                         *([] if wants_bus else ["--no-bus"]))
+        self.sim_cmd = sim_command(("127.0.0.1", self.sim_port), sim_peer, "--log-level",
+                                   "warning", *sim_args)
         self.cwd = cwd
         self.log_dir = Path(tempfile.mkdtemp(prefix="dfav-stack-"))
         self.ready_timeout_s = ready_timeout_s
