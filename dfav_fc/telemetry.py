@@ -128,8 +128,6 @@ def step_messages(vehicle_id: str, t_s: float, x: Any, out: Any, *, model_versio
     then already has the step's reference)."""
     t_us = to_t_us(t_s)
     act = out.action
-    if reference_preview is not None and hasattr(reference_preview, "x_ref"):
-        reference_preview = reference_preview.x_ref
     ref = ReferenceMsg.from_x(t_us, vehicle_id, out.x_ref, reference_source[:MAX_NAME_CHARS],
                               reference_preview, preview_dt_s)
     state = StateMsg.from_x(t_us, vehicle_id, x)
@@ -261,7 +259,7 @@ class LearnerPublisher:
                 self.latest = model_update_from_record(vehicle_id, cur, self.learner_id,
                                                        self.epoch_us)
             learner.add_callback(self.on_update)
-        if serve_latest and hasattr(bus, "serve_latest"):
+        if serve_latest:
             bus.serve_latest("model", lambda: self.latest, self.vehicle_id)
 
     def note_sample(self, t_us: int) -> None:

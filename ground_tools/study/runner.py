@@ -105,8 +105,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         library = loop.controller.problem.discrepancy.library
         learner = LearnerThread(params, STACK_LEARNER, library=library)
         if initial is not None:
-            # Identified on ideal states: recalibrate the detector on the stack's sensors,
-            # as the daemon does for a registry model.
+            # Identified on another flight (its own sensor noise): recalibrate the
+            # detector on this one's, as the daemon does for a registry model.
             learner.adopt(initial, calibrate=True)
         stack.attach_learner(learner, initial=initial)
         learner.start()
