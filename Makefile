@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint venv clean demo demo-quick bench
+.PHONY: test lint venv clean demo demo-quick bench netns
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -63,3 +63,7 @@ RELAY_HOLD_SECONDS ?= 60
 
 relay: $(STAMP)
 	DFAV_LONG_RELAY=1 DFAV_RELAY_HOLD_S=$(RELAY_HOLD_SECONDS) $(BIN)/python -m pytest -q -s tests/test_link_faults.py
+
+# The compose topology from Linux network namespaces (needs root; also part of make test).
+netns: $(STAMP)
+	$(BIN)/python -m pytest -q tests/test_netns_topology.py

@@ -1,5 +1,6 @@
 """Static checks of docker/ (no Docker engine runs here): what the files say must hold."""
 
+import json
 import re
 import shlex
 import tomllib
@@ -7,11 +8,21 @@ from pathlib import Path
 
 import pytest
 import yaml
+import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
 DOCKERFILE = (ROOT / "docker" / "Dockerfile").read_text()
 SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+_ROUTER_CONF = zenoh.Config.from_file(str(ROOT / "docker" / "zenoh-router.json5"))
+
+
+def router(key: str):
+    """A key of the router's configuration, read by Zenoh's own JSON5 parser."""
+    return json.loads(_ROUTER_CONF.get_json(key))
+
+
+
 _VAR = re.compile(r"\$\{([A-Z0-9_]+)(:-([^}]*))?\}")
 
 
@@ -69,6 +80,9 @@ def _binds(service: str) -> set[int]:
     for flag in ("--web-port", "--grpc-port"):
         if flag in cmd:
             ports.add(int(cmd[cmd.index(flag) + 1]))
+    if "-c" in cmd:                   # the router: its listen endpoints are in its config
+        for ep in router("listen/endpoints"):
+            ports.add(int(ep.rsplit(":", 1)[1]))
     return ports
 
 
@@ -102,3 +116,24 @@ def test_dockerfile_is_slim_non_root_and_copies_what_exists():
                 assert (ROOT / src).exists(), f"COPY source {src} missing"
     for cmd in ("dfav-fc", "dfav-sim", "dfav-gcs"):
         assert cmd in SCRIPTS
+
+
+def test_the_bus_is_tls_with_access_control_and_the_files_are_mounted():
+    """Every session on the compose bus is a TLS client with a certificate; the router
+    listens on TLS only, with mutual TLS and default-deny access control (exercised for
+    real in tests/test_zenoh_tls_acl.py); the mounted files exist."""
+    assert all(ep.startswith("tls/") for ep in router("listen/endpoints"))
+    assert router("transport/link/tls/enable_mtls") is True
+    assert router("access_control/enabled") is True
+    assert router("access_control/default_permission") == "deny"
+    zenoh_svc = COMPOSE["services"]["zenoh"]
+    assert "./zenoh-router.json5:/etc/zenoh/router.json5:ro" in zenoh_svc["volumes"]
+    assert (ROOT / "docker" / "make-certs.sh").stat().st_mode & 0o111
+    for name in ("fc", "viewer"):
+        cmd = [expand(a) for a in COMPOSE["services"][name]["command"]]
+        assert cmd[cmd.index("--zenoh-connect") + 1] == "tls/zenoh:7447", name
+        sets = " ".join(cmd[i + 1] for i, a in enumerate(cmd) if a == "--zenoh-set")
+        for key in ("root_ca_certificate", "connect_certificate", "connect_private_key",
+                    "enable_mtls=true"):
+            assert key in sets, (name, key)
+        assert "./certs:/certs:ro" in COMPOSE["services"][name]["volumes"], name
