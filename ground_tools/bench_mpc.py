@@ -1,6 +1,12 @@
 """``dfav-fc bench mpc``: the default solver and the paper's IPOPT configuration, side by side.
 
-Both fly the same fixed scenario (Case 2 wind on the feasible helix, seed 0, MPC-CFC) on the
+The reference is IPOPT on the exact NLP (exact Hessian, full convergence, warm-started from
+the shifted solution and its multipliers) with compiled derivative functions
+(``MpcConfig(ipopt_derivatives="compiled")``: generated C in the disk cache), reported as
+``reference`` with ``"derivatives": "compiled"``; the uncompiled SX virtual machine of the
+same NLP is ``reference_plain``. The paper's own 18.62 ms per step is printed beside both.
+
+All fly the same fixed scenario (Case 2 wind on the feasible helix, seed 0, MPC-CFC) on the
 identical Problem 1, in one run. Every control action is an MPC solve here (the terminal
 LQR shortcut of Algorithm 1 is off), so the figures are solver figures, not LQR figures.
 """
@@ -30,12 +36,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--case", type=int, default=2, choices=[0, 1, 2, 3])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sqp-iter", type=int, default=1, help="SQP iterations per step (1 = RTI)")
-    p.add_argument("--no-reference", action="store_true", help="skip the IPOPT reference")
+    p.add_argument("--no-reference", action="store_true", help="skip the IPOPT references")
+    p.add_argument("--no-plain", action="store_true",
+                   help="skip the uncompiled IPOPT reference (the slowest run)")
 
 
-def _fly(solver: str, args: argparse.Namespace) -> dict:
+def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled") -> dict:
     params = VehicleParams()
-    mpc = MpcConfig(horizon=args.horizon, solver=solver, sqp_iter=args.sqp_iter)
+    mpc = MpcConfig(horizon=args.horizon, solver=solver, sqp_iter=args.sqp_iter,
+                    ipopt_derivatives=derivatives)
     cfg = ControllerConfig(kind="cfc", mpc=mpc, use_terminal_lqr=False)
     ref = TrajectoryReference(make_trajectory("helix", "feasible"), params,
                               offset_ned_m=(0.0, 0.0, -50.0))
@@ -49,9 +58,11 @@ def _fly(solver: str, args: argparse.Namespace) -> dict:
         lt = prob.last_timing
         parts.append((lt.get("linearise_s", 0.0), lt.get("qp_s", 0.0)))
 
+    label = solver if solver == "sqp" else f"ipopt ({derivatives})"
+
     def progress(frac: float) -> None:
         if not args.json and sys.stderr.isatty():
-            print(f"\r  {solver}: {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
+            print(f"\r  {label}: {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
 
     log = run_lockstep(loop, plant_config(args.case, seed=args.seed), args.duration,
                        step_hook=hook if solver == "sqp" else None, progress=progress)
@@ -63,6 +74,7 @@ def _fly(solver: str, args: argparse.Namespace) -> dict:
     solve = a["solve_ms"]
     out = {
         "solver": "sqp-rti+hpipm" if solver == "sqp" else "ipopt",
+        "derivatives": "compiled" if prob.compiled else "plain",
         "horizon": args.horizon,
         "sqp_iter": args.sqp_iter if solver == "sqp" else None,
         "actions": int(act.size),
@@ -93,18 +105,22 @@ def run(args: argparse.Namespace) -> dict:
                           f"{args.duration} s, terminal LQR off",
               "default": _fly("sqp", args)}
     if not args.no_reference:
-        result["reference"] = _fly("ipopt", args)
+        result["reference"] = _fly("ipopt", args, "compiled")
         result["speedup_median"] = result["reference"]["median_ms"] / result["default"][
             "median_ms"]
+        if not args.no_plain:
+            result["reference_plain"] = _fly("ipopt", args, "plain")
+            result["speedup_median_plain"] = (result["reference_plain"]["median_ms"]
+                                              / result["default"]["median_ms"])
     result["paper_mean_ms"] = 18.62
     return result
 
 
 def _print_table(r: dict) -> None:
     print(f"scenario: {r['scenario']}")
-    cols = ["solver", "horizon", "median_ms", "p99_ms", "max_ms", "mean_ms",
+    cols = ["solver", "derivatives", "horizon", "median_ms", "p99_ms", "max_ms", "mean_ms",
             "iterations_median", "setup_s", "mae_m"]
-    rows = [r["default"]] + ([r["reference"]] if "reference" in r else [])
+    rows = [r["default"]] + [r[k] for k in ("reference", "reference_plain") if k in r]
     print("  ".join(f"{c:>17s}" for c in cols))
     for row in rows:
         print("  ".join(f"{row[c]:>17.4g}" if isinstance(row[c], float) else f"{row[c]!s:>17s}"
@@ -113,8 +129,11 @@ def _print_table(r: dict) -> None:
         print("default breakdown (median ms):", {k: round(v, 3) for k, v in
                                                  r["default"]["breakdown_median_ms"].items()})
     if "speedup_median" in r:
-        print(f"speedup (reference median / default median): {r['speedup_median']:.1f}x; "
-              f"paper's IPOPT mean: {r['paper_mean_ms']} ms")
+        plain = (f", {r['speedup_median_plain']:.1f}x against the uncompiled one"
+                 if "speedup_median_plain" in r else "")
+        print(f"speedup (compiled IPOPT reference median / default median): "
+              f"{r['speedup_median']:.1f}x{plain}; the paper's CasADi + IPOPT: "
+              f"{r['paper_mean_ms']} ms per step (its machine)")
 
 
 def main(args: argparse.Namespace) -> int:

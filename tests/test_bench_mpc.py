@@ -2,6 +2,7 @@
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 
@@ -19,3 +20,33 @@ def test_bench_mpc_json_has_side_by_side_figures():
         assert r[side]["horizon"] == 20
     assert r["default"]["solver"] != r["reference"]["solver"] == "ipopt"
     assert math.isfinite(r["speedup_median"]) and r["speedup_median"] > 0
+    assert r["reference_plain"]["derivatives"] == "plain"
+    assert r["reference"]["derivatives"] == ("compiled" if shutil.which("gcc") or
+                                             shutil.which("cc") else "plain")
+    assert r["paper_mean_ms"] == 18.62
+
+
+def test_compiled_ipopt_solves_the_same_nlp_as_the_expanded_one():
+    """The fair reference (a map of one stage, compiled derivatives) is the same Problem 1
+    as the expanded SX NLP: same solution, same iterations, from the same start."""
+    import numpy as np
+
+    from dfav_fc.core.mpc import MpcConfig, ProblemOne
+    from dfav_fc.core.params import VehicleParams
+    from dfav_fc.core.trim import trim_hover
+
+    params = VehicleParams()
+    tr = trim_hover(params)
+    x0 = np.array(tr.x, float)
+    x0[[0, 1, 2]] += (1.0, -0.5, 0.3)
+    xref = np.tile(np.array(tr.x, float), (7, 1))
+    uref = np.tile(np.array(tr.u, float), (6, 1))
+    sols = {}
+    for der in ("compiled", "plain"):
+        prob = ProblemOne(MpcConfig(horizon=6, solver="ipopt", ipopt_derivatives=der), params)
+        sols[der] = prob.solve(x0, xref, uref)
+        assert sols[der].success, sols[der].status
+    a, b = sols["compiled"], sols["plain"]
+    np.testing.assert_allclose(a.x_plan, b.x_plan, atol=1e-6)
+    np.testing.assert_allclose(a.u_plan, b.u_plan, atol=1e-6)
+    assert a.iterations == b.iterations

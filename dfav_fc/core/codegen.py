@@ -77,3 +77,33 @@ def compile_function(fn: ca.Function, key: str, cache_dir: Path | None = None,
             return Compiled(fn, False, False, None)
         os.replace(out, so)
     return Compiled(ca.external(name, str(so)), True, False, so)
+
+
+def compile_dependencies(solver: ca.Function, key: str, cache_dir: Path | None = None,
+                         flags: tuple[str, ...] = ("-O2",)) -> Compiled | None:
+    """An ``nlpsol``'s functions (objective, constraints and their derivatives, the exact
+    Hessian of the Lagrangian) generated to C and compiled into the disk cache; the shared
+    object's path for ``ca.nlpsol(name, plugin, path, opts)``. None without a compiler."""
+    cache_dir = cache_dir or default_cache_dir()
+    name = solver.name()
+    so = cache_dir / f"{name}_{problem_hash(key)}.so"
+    if so.exists():
+        return Compiled(solver, True, True, so)
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if cc is None:
+        return None
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            solver.generate_dependencies(f"{name}.c")
+        finally:
+            os.chdir(cwd)
+        out = Path(tmp) / "out.so"
+        res = subprocess.run([cc, *flags, "-fPIC", "-shared", str(Path(tmp) / f"{name}.c"),
+                              "-o", str(out), "-lm"], capture_output=True, text=True)
+        if res.returncode != 0:
+            return None
+        os.replace(out, so)
+    return Compiled(solver, True, False, so)

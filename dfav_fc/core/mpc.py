@@ -110,6 +110,11 @@ class MpcConfig:
     qp_iter_max: int = 40
     ipopt_max_iter: int = 200
     ipopt_tol: float = 1e-8
+    # 'plain': the NLP expanded to one SX graph, evaluated by CasADi's virtual machine
+    # (exact Hessian: the paper's configuration as first written); 'compiled': the same NLP
+    # as a map of one stage function over the horizon, its derivatives (exact Hessian
+    # included) generated to C and compiled once into the disk cache - a fair reference.
+    ipopt_derivatives: str = "plain"
     compile: bool = True
 
     def __post_init__(self) -> None:
@@ -125,6 +130,9 @@ class MpcConfig:
             raise ValueError(f"solver must be 'sqp' or 'ipopt', got {self.solver!r}")
         if self.sqp_iter < 1:
             raise ValueError("sqp_iter must be >= 1")
+        if self.ipopt_derivatives not in ("plain", "compiled"):
+            raise ValueError("ipopt_derivatives must be 'plain' or 'compiled', got "
+                             f"{self.ipopt_derivatives!r}")
 
     @property
     def horizon_s(self) -> float:
@@ -185,6 +193,8 @@ class ProblemOne:
         self.cache_hit = False
         if config.solver == "sqp":
             self._build_sqp()
+        elif config.ipopt_derivatives == "compiled":
+            self._build_ipopt_compiled()
         else:
             self._build_ipopt()
         self.build_time_s = time.perf_counter() - t0
@@ -437,15 +447,67 @@ class ProblemOne:
         cost = 0.5 * ca.bilin(h, w, w) + ca.dot(grad, w)
         p = ca.vertcat(x0, ca.vec(xref), ca.vec(uref), d, coef)
         nlp = {"x": w, "f": cost, "g": ca.vertcat(*rows), "p": p}
-        opts = {"expand": True, "print_time": False, "error_on_fail": False,
-                "ipopt": {"print_level": 0, "sb": "yes", "tol": self.config.ipopt_tol,
-                          "max_iter": self.config.ipopt_max_iter,
-                          "warm_start_init_point": "yes", "mu_init": 1e-3}}
-        self._nlp = ca.nlpsol("dfav_ipopt", "ipopt", nlp, opts)
+        self._nlp = ca.nlpsol("dfav_ipopt", "ipopt", nlp, {"expand": True,
+                                                            **self._ipopt_options()})
         self._g_lo, self._g_hi = np.array(lo), np.array(hi)
         lbx, ubx = self._var_bounds(x0)
         self._bounds = ca.Function("bounds", [x0], [lbx, ubx])
         self._cost = ca.Function("cost", [w, xref, uref], [cost])
+
+    def _ipopt_options(self) -> dict:
+        return {"print_time": False, "error_on_fail": False,
+                "ipopt": {"print_level": 0, "sb": "yes", "tol": self.config.ipopt_tol,
+                          "max_iter": self.config.ipopt_max_iter,
+                          "warm_start_init_point": "yes", "mu_init": 1e-3}}
+
+    def _build_ipopt_compiled(self) -> None:
+        """The NLP of :meth:`_build_ipopt`, built as a map of one SX stage function (its
+        rows do not depend on the stage index; only their bounds do), so the generated
+        derivative code is one stage's, not the horizon's expanded graph (35 MB of C at
+        N = 20, which did not compile in minutes). The nlpsol's functions are generated
+        and compiled once into the disk cache (``codegen.compile_dependencies``)."""
+        from dfav_fc.core.codegen import compile_dependencies
+
+        n, nc = self.n, self.n_coef
+        xk, xk1, xr1 = (ca.SX.sym(nm, NX) for nm in ("xk", "xk1", "xr1"))
+        uek = ca.SX.sym("uek", NUE)
+        d, coef = ca.SX.sym("d", 6), ca.SX.sym("coef", nc)
+        r, lo0, hi0 = self._stage_rows(xk1, uek, xr1, 0, None)
+        rows = ca.vertcat(self._next_sx(xk, uek[:NU], d, coef) - xk1, r)
+        stage = ca.Function("ipopt_stage", [xk, uek, xk1, xr1, d, coef], [rows])
+        w = ca.MX.sym("w", self.nw)
+        x0 = ca.MX.sym("x0", NX)
+        xref = ca.MX.sym("xref", NX, n + 1)
+        uref = ca.MX.sym("uref", NU, n)
+        dm, cm = ca.MX.sym("d", 6), ca.MX.sym("coef", nc)
+        z = ca.reshape(w[:n * (NX + NUE)], NX + NUE, n)
+        xs, ues = z[:NX, :], z[NX:, :]
+        xnext = ca.horzcat(z[:NX, 1:], w[n * (NX + NUE):]) if n > 1 else w[n * (NX + NUE):]
+        g = stage.map(n)(xs, ues, xnext, xref[:, 1:], ca.repmat(dm, 1, n),
+                         ca.repmat(cm, 1, n))
+        lo, hi = [], []
+        for k in range(n):
+            lo += [0.0] * NX + lo0
+            hi += [0.0] * NX + hi0[:-1] + [float(self._c2[k])]
+        # The quadratic cost of the SQP path: constant Hessian, reference-dependent gradient.
+        xr_s, ur_s = ca.SX.sym("xr", NX, n + 1), ca.SX.sym("ur", NU, n)
+        h, grad_sx = self._hessian_gradient(xr_s, ur_s)
+        grad = ca.Function("grad", [xr_s, ur_s], [grad_sx])(xref, uref)
+        cost = 0.5 * ca.bilin(ca.DM(h), w, w) + ca.dot(grad, w)
+        p = ca.vertcat(x0, ca.vec(xref), ca.vec(uref), dm, cm)
+        nlp = {"x": w, "f": cost, "g": ca.vec(g), "p": p}
+        opts = self._ipopt_options()
+        plain = ca.nlpsol("dfav_ipopt_c", "ipopt", nlp, opts)
+        so = compile_dependencies(plain, self.problem_key() + "|ipopt-compiled")
+        if so is None:             # no compiler: the same NLP, uncompiled
+            self._nlp, self.compiled = plain, False
+        else:
+            self._nlp = ca.nlpsol("dfav_ipopt_c", "ipopt", str(so.path), opts)
+            self.compiled, self.cache_hit = True, so.cache_hit
+        self._g_lo, self._g_hi = np.array(lo), np.array(hi)
+        x0s = ca.SX.sym("x0", NX)
+        lbx, ubx = self._var_bounds(x0s)
+        self._bounds = ca.Function("bounds", [x0s], [lbx, ubx])
 
     # ------------------------------------------------------------------ solve
     def reset_warm_start(self) -> None:
