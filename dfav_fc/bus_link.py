@@ -116,7 +116,8 @@ class BusLink:
     def status(self) -> dict:
         gate = self.stack.gate
         handoff = self.stack.handoff
-        out = {"sink": dict(gate.counters) if gate is not None else {},
+        out = {"sink": ({**gate.counters, "gust_refits": gate.gust_refits}
+                        if gate is not None else {}),
                "handoff": handoff.status() if handoff is not None else {},
                "bus": self.bus.counters(), **self.counters,
                "receiver": self.rx.counters() if self.rx is not None else {},

@@ -26,6 +26,7 @@ import numpy as np
 
 from dfav_fc.core.discrepancy import Measurement
 from dfav_fc.core.estimator import Estimator, EstimatorConfig, StateEstimate
+from dfav_fc.core.governance import GovernanceConfig
 from dfav_fc.core.model_gate import ModelGate
 from dfav_fc.core.modes import (
     CONTROL,
@@ -57,6 +58,9 @@ class StackConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     handoff_budget_s: float = 0.1
     apply_models: bool = True           # False: shadow mode (learn, check, never fly)
+    # Learning governance of the gate (dfav_fc.core.governance); None: off (the gate's
+    # post-update position watchdog only).
+    governance: GovernanceConfig | None = field(default_factory=GovernanceConfig)
     controller_config: object = None    # ControllerConfig (kind/horizon/solver above win)
 
     def __post_init__(self) -> None:
@@ -81,8 +85,9 @@ class StackCommand:
 class FlightLog:
     """Per control step while the controller flies: the stack's own record of a flight."""
 
+    # gust_refits, model_rollbacks: the gate's running counts (dfav_fc.core.governance)
     FIELDS = ("t_us", "x_est", "x_ref", "u", "mode", "commander_mode", "model_version",
-              "compute_ms")
+              "compute_ms", "gust_refits", "model_rollbacks")
 
     def __init__(self) -> None:
         self.rows: dict[str, list] = {k: [] for k in self.FIELDS}
@@ -136,6 +141,7 @@ class FlightStack:
         self.load = 0.0
         self._t_last = 0.0
         self._last_sample_us = -1
+        self._gov_feed = None              # (DiscrepancyEstimator, Library): gate's samples
 
     # ------------------------------------------------------------------ set-up
     def build_controller(self) -> None:
@@ -158,7 +164,14 @@ class FlightStack:
         ctrl = Controller(ctrl_cfg, params, limits, LibraryDiscrepancy(default_library(params)))
         self.loop = ControlLoop(ctrl, HoldReference((0.0, 0.0, 0.0), 0.0, params), params,
                                 limits, cfg.period_us * 1e-6)
-        self.gate = ModelGate(ctrl, ctrl.problem.discrepancy.library.names)
+        library = ctrl.problem.discrepancy.library
+        self.gate = ModelGate(ctrl, library.names, governance=cfg.governance)
+        from dfav_fc.core.kinds import kind
+
+        if cfg.governance is not None and kind(cfg.controller).coefficients:
+            from dfav_fc.core.discrepancy import DiscrepancyEstimator
+
+            self._gov_feed = (DiscrepancyEstimator(params), library)
         self.handoff = ModelHandoff(self.gate, HandoffConfig(budget_s=cfg.handoff_budget_s,
                                                              lockstep=cfg.lockstep))
 
@@ -204,7 +217,8 @@ class FlightStack:
     def on_imu(self, t_us: int, acc_frd_m_s2, gyro_frd_rad_s, mag_frd_gauss) -> bool:
         ok = self.estimator.on_highres_imu(t_us, acc_frd_m_s2, gyro_frd_rad_s, mag_frd_gauss)
         if ok and self._last_cmd is not None and (self.learner is not None
-                                                  or self.sample_sinks):
+                                                  or self.sample_sinks
+                                                  or self._gov_feed is not None):
             self._learner_sample(t_us, acc_frd_m_s2, gyro_frd_rad_s)
         return ok
 
@@ -230,6 +244,13 @@ class FlightStack:
         self._last_sample_us = t_us
         m = Measurement(t_us, est.x, np.asarray(self.loop.u_applied, dtype=float),
                         np.asarray(acc, dtype=float), np.asarray(gyro, dtype=float))
+        if self._gov_feed is not None:
+            # The gate's own Eq. 12 samples, on this thread: its verdicts are a function of
+            # the vehicle's data alone (lockstep-deterministic), whatever the learner does.
+            ds = self._gov_feed[0].update(m)
+            if ds is not None:
+                self.gate.observe_sample(ds.t_us, self._gov_feed[1].evaluate_one(ds.x, ds.u),
+                                         ds.target)
         if self.learner is not None:
             self.handoff.on_sample(m)
         for sink in self.sample_sinks:
@@ -269,7 +290,8 @@ class FlightStack:
                 t_us=int(round(now_s * 1e6)), x_est=est.x.copy(), x_ref=out.x_ref.copy(),
                 u=out.u_achieved.copy(), mode=out.action.mode,
                 commander_mode=c.mode.value, model_version=self.loop.controller.model_version,
-                compute_ms=dt_ms)
+                compute_ms=dt_ms, gust_refits=self.gate.gust_refits,
+                model_rollbacks=self.gate.counters["rollbacks"])
         # Fixed-size ring of the newest step times: constant memory however long it runs.
         self._compute_ms[self._n_compute % COMPUTE_RING] = dt_ms
         self._n_compute += 1
@@ -381,7 +403,7 @@ class FlightStack:
             "fallback_reasons": dict(self.fallback_reasons),
             "commander": dict(self.commander.counters),
             "estimator": self.estimator.stats(),
-            "model_gate": None if self.gate is None else dict(self.gate.counters),
+            "model_gate": None if self.gate is None else self.gate.status(),
             "handoff": None if self.handoff is None else self.handoff.status(),
             "model_version": None if self.loop is None else self.loop.controller.model_version,
         }

@@ -359,12 +359,22 @@ class Demo:
                     "model_updates_accepted": tr["model_changes"],
                     "model_versions_flown": tr["versions"],
                     "models_published": len(run.models),
+                    # updates the gate's governance did not fly: not better on data they
+                    # were not fitted on, or superseded while they waited (gust chasing)
+                    "gust_refits": _last_int(flight.get("gust_refits")),
+                    "model_rollbacks": _last_int(flight.get("model_rollbacks")),
                     "compute_median_ms": float(np.median(comp)) if comp.size else None,
                     "compute_p99_ms": float(np.percentile(comp, 99)) if comp.size else None,
                     "modes": {str(m): int(np.count_nonzero(modes == m))
                               for m in sorted(set(modes.tolist()))},
                 })
         return out
+
+
+def _last_int(a) -> int | None:
+    """The last value of a running count in the flight log (None: not logged)."""
+    a = np.asarray(a if a is not None else np.zeros(0))
+    return int(a[-1]) if a.size else None
 
 
 def _print(s: dict) -> None:
@@ -374,6 +384,9 @@ def _print(s: dict) -> None:
         print(f"  {v['vehicle_id']}: position MAE {mae or 'n/a'} over {v['samples']} samples")
         print(f"    first divergence detected at: {v['first_divergence_at_s']} s; divergences "
               f"{v['divergences']}; model updates flown: {v['model_updates_accepted']}")
+        if v.get("gust_refits") is not None:
+            print(f"    refits not flown (gust-driven): {v['gust_refits']}; rollbacks: "
+                  f"{v['model_rollbacks']}")
         if v["compute_median_ms"] is not None:
             print(f"    time per control action: median {v['compute_median_ms']:.2f} ms, "
                   f"p99 {v['compute_p99_ms']:.2f} ms; modes {v['modes']}")

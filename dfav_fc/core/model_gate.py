@@ -21,6 +21,14 @@ badly (closed-loop data confound the controller's feedback with the dynamics): f
 ``factor`` times its level before the update, the last *proven* model (one that flew a
 whole watch window untroubled; physics alone at first) is restored, every version applied
 since is refused from then on, and updates pause for ``cooldown_s``.
+
+With ``governance`` (``dfav_fc.core.governance``, on in the flight stack) the gate also
+gets the discrepancy samples (``observe_sample``) and governs for as long as a model
+flies: a model that predicts worse than physics over the sliding window is rolled back to
+physics (and refused from then on), a new model replaces the flying one only once data it
+was not fitted on show it better by a margin, and replacements keep a minimum dwell unless
+the flying model diverged badly. Refused and superseded updates are the gust-driven
+refits, counted.
 """
 
 from __future__ import annotations
@@ -30,6 +38,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from dfav_fc.core.controller import Controller
+from dfav_fc.core.governance import (
+    GovernanceConfig,
+    PredictionWindow,
+    mse_per_output,
+    score,
+    worst_ratio,
+)
 from dfav_fc.core.library import flatten_coefficients
 
 
@@ -50,7 +65,8 @@ class ModelGate:
     def __init__(self, controller: Controller, feature_names: tuple[str, ...],
                  watchdog: WatchdogConfig | None = WatchdogConfig(), *,
                  output_names: tuple[str, ...] | None = None,
-                 max_abs_coef: float = MAX_ABS_COEF) -> None:
+                 max_abs_coef: float = MAX_ABS_COEF,
+                 governance: GovernanceConfig | None = None) -> None:
         from dfav_fc.core.library import OUTPUT_NAMES
 
         self.controller = controller
@@ -63,7 +79,9 @@ class ModelGate:
         self._pending: tuple[int, np.ndarray, Source] | None = None
         self.counters = {"offered": 0, "applied": 0, "refused_features": 0,
                          "refused_shape": 0, "refused_stale": 0, "refused_values": 0,
-                         "refused_bounds": 0, "refused_bad": 0, "rollbacks": 0}
+                         "refused_bounds": 0, "refused_bad": 0, "rollbacks": 0,
+                         "refused_not_better": 0, "superseded": 0, "dwell_waits": 0,
+                         "urgent_replacements": 0, "prediction_rollbacks": 0}
         self.last_refusal = ""
         self.events: list[tuple[float, str]] = []
         # Newest (epoch, version) offered per learner id; versions rolled back, per source.
@@ -77,6 +95,29 @@ class ModelGate:
         self._pause_until = -np.inf
         self._err_before = 0.0
         self._t = 0.0
+        self.governance = governance
+        self._window = PredictionWindow(governance.window_samples if governance else 1)
+        self._sample_us = -1                 # newest discrepancy sample seen
+        self._pending_since_us = -1          # samples newer than this judge the pending one
+        self._pending_dwelled = False
+        self._flying_since_us = -1           # samples newer than this judge the flying one
+        self._replaced_at = -np.inf          # vehicle time of the last replacement
+        self.last_verdict: dict = {}
+
+    @property
+    def gust_refits(self) -> int:
+        """Updates that never flew: not better on data they were not fitted on, or
+        superseded while they waited (a refit chasing a transient)."""
+        return self.counters["refused_not_better"] + self.counters["superseded"]
+
+    def status(self) -> dict:
+        return {**self.counters, "gust_refits": self.gust_refits,
+                "last_verdict": dict(self.last_verdict)}
+
+    def observe_sample(self, t_us: int, row: np.ndarray, target: np.ndarray) -> None:
+        """One Eq. 12 discrepancy sample (library row, measured target), in time order."""
+        if self.governance is not None and self._window.add(t_us, row, target):
+            self._sample_us = int(t_us)
 
     def _refuse(self, counter: str, reason: str) -> bool:
         self.counters[counter] += 1
@@ -123,7 +164,11 @@ class ModelGate:
             return self._refuse("refused_bounds", f"a coefficient beyond +-{self.max_abs_coef:g}")
         if src != NO_SOURCE:
             self._newest[src[0]] = (src[1], version)
+        if self._pending is not None:
+            self.counters["superseded"] += 1
         self._pending = (version, flat, src)
+        self._pending_since_us = self._sample_us
+        self._pending_dwelled = False
         return True
 
     def offer_record(self, record) -> bool:
@@ -136,9 +181,14 @@ class ModelGate:
         t = self._t if t_s is None else t_s
         if t < self._pause_until:
             return None
-        pending, self._pending = self._pending, None
-        if pending is None:
+        if self._pending is None:
             return None
+        if (self.governance is not None and self.governance.judge_updates
+                and not self._judge_pending(t)):
+            return None
+        pending, self._pending = self._pending, None
+        self._replaced_at = t
+        self._flying_since_us = self._sample_us
         self.controller.set_coefficients(pending[1], pending[0])
         self._flying = pending[2]
         self._since_proven.add((pending[2], pending[0]))
@@ -146,9 +196,86 @@ class ModelGate:
         self.counters["applied"] += 1
         return pending[0]
 
+    def _judge_pending(self, t: float) -> bool:
+        """Governance of a replacement: True to apply the pending model now; a model that
+        is not better on the samples after its arrival is refused (``_pending`` cleared)."""
+        gov = self.governance
+        theta, y = self._window.since(self._pending_since_us, gov.max_wait_samples)
+        if y.shape[0] < gov.holdout_samples:
+            return False
+        mse_new = mse_per_output(theta, y, self._pending[1])
+        mse_fly = mse_per_output(theta, y, self.controller.coef)
+        mse_phys = mse_per_output(theta, y, None)
+        score_new, score_fly = score(mse_new, gov.output_scale), score(mse_fly, gov.output_scale)
+        urgent = score_fly > gov.urgent_ratio * score_new
+        worst = worst_ratio(mse_new, mse_phys, gov.output_scale)
+        verdict = {"version": self._pending[0], "t_s": round(t, 3), "n": int(y.shape[0]),
+                   "score_new": round(score_new, 3), "score_flying": round(score_fly, 3),
+                   "worst_output_vs_physics": round(worst, 3),
+                   "rmse_new": np.round(np.sqrt(mse_new), 3).tolist(),
+                   "rmse_flying": np.round(np.sqrt(mse_fly), 3).tolist(),
+                   "rmse_physics": np.round(np.sqrt(mse_phys), 3).tolist()}
+        better = (score_new < (1.0 - gov.replace_margin) * score_fly
+                  and worst <= gov.output_limit_ratio)
+        if not better:
+            self.last_verdict = {**verdict, "decision": "refused: not better"}
+            self.counters["refused_not_better"] += 1
+            self._pending = None
+            return False
+        if not urgent and t - self._replaced_at < gov.min_dwell_s:
+            if not self._pending_dwelled:
+                self.counters["dwell_waits"] += 1
+                self._pending_dwelled = True
+            self.last_verdict = {**verdict, "decision": "waits: dwell"}
+            return False
+        if urgent and t - self._replaced_at < gov.min_dwell_s:
+            self.counters["urgent_replacements"] += 1
+        self.last_verdict = {**verdict, "decision": "applied"}
+        return True
+
+    def _prediction_watchdog(self, t_s: float) -> bool:
+        """The flying model against physics over the sliding window; True on rollback."""
+        gov = self.governance
+        coef = self.controller.coef
+        if not np.any(coef):
+            return False
+        theta, y = self._window.since(self._flying_since_us, gov.window_samples)
+        if y.shape[0] < gov.holdout_samples:
+            return False
+        mse_model, mse_phys = mse_per_output(theta, y, coef), mse_per_output(theta, y, None)
+        ratio = score(mse_model, gov.output_scale) / max(score(mse_phys, gov.output_scale),
+                                                        1e-12)
+        worst = worst_ratio(mse_model, mse_phys, gov.output_scale)
+        # A full window for a verdict by the margin; a model already ``urgent_ratio`` times
+        # worse than physics (or one output ``output_limit_ratio`` times) is not given the
+        # whole window to fly the vehicle off.
+        limit = 1.0 + gov.worse_margin if y.shape[0] >= gov.min_window_samples else \
+            gov.urgent_ratio
+        if ratio <= limit and worst <= gov.output_limit_ratio:
+            return False
+        version = self.controller.model_version
+        self._bad_versions.add((self._flying, version))
+        self._bad_versions.update(self._since_proven)
+        self._since_proven.clear()
+        self.controller.set_coefficients(np.zeros_like(coef), 0)
+        self._flying = NO_SOURCE
+        self._proven = (0, np.zeros_like(coef), NO_SOURCE)
+        self.counters["rollbacks"] += 1
+        self.counters["prediction_rollbacks"] += 1
+        self.events.append((t_s, f"model v{version} rolled back to physics: its prediction "
+                                 f"error is {ratio:.2f} x physics' (worst output "
+                                 f"{worst:.2f} x) over the last {y.shape[0]} samples"))
+        self._applied_at = None
+        self._pause_until = t_s + (self.watchdog.cooldown_s if self.watchdog else 0.0)
+        self._pending = None
+        self._flying_since_us = self._sample_us
+        return True
+
     def monitor(self, t_s: float, position_error_m: float) -> bool:
         """Feed the tracking error each period; True when it rolled a model back."""
         self._t = t_s
+        if self.governance is not None and self._prediction_watchdog(t_s):
+            return True
         wd = self.watchdog
         if wd is None or not np.isfinite(position_error_m):
             return False
@@ -174,5 +301,6 @@ class ModelGate:
             self._applied_at = None
             self._pause_until = t_s + wd.cooldown_s
             self._pending = None
+            self._flying_since_us = self._sample_us
             return True
         return False

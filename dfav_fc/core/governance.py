@@ -1,0 +1,140 @@
+"""Learning governance: a learned model flies only while it predicts better than physics.
+
+Why. A discrepancy model fitted on closed-loop data explains the data *of the controller
+that flew them*. The feedback makes the control inputs functions of the state (hover:
+``u12 ~ -K theta - K' q``), so an error of the vane effectiveness (the vane inputs are not
+in the learner's library) is fitted as a state term, e.g. a pitch "spring"
+``q_dot ~ -154 sin(theta)`` learned on 1.5 s of hover data where theta varied by 0.7 deg.
+Flown, the model changes the controller's feedback, the relation it was fitted on no longer
+holds, and the loop degrades slowly: the vehicle drifted off and fell 6-10 s after the
+update (docs/learner.md, "Governance"). A position-error watchdog of a few seconds after
+each update cannot see that. The model's own one-step prediction error can: it grows as
+soon as the relation breaks, long before the position does.
+
+So, per IMU-rate discrepancy sample (Eq. 12: measured target, library row), computed on
+the control thread from the same measurements the learner gets (deterministic in
+lockstep):
+
+* **watchdog for as long as a model flies**: over a sliding window of the newest samples,
+  the flying model's mean squared prediction error is compared with the physics
+  baseline's (zero discrepancy: what the controller predicts without the model). The
+  score sums the outputs' errors in units of ``output_scale`` (what matters for the
+  position). When the model's score is worse by ``worse_margin``, or any one output is
+  ``output_limit_ratio`` times worse (each output floored by its scale, so outputs the
+  model leaves alone compare 1:1), the flight returns to physics and the version is
+  refused from then on. Before a full window, only a model already ``urgent_ratio`` times
+  worse is rolled back;
+* **replacement only if better** (``judge_updates``, off by default: see there): a new
+  model waits in the gate until ``holdout_samples`` samples newer than its arrival (data
+  it was not fitted on) show its score beats the flying model's by ``replace_margin`` (and
+  no output ``output_limit_ratio`` times worse than physics); an update that does not is
+  refused (counted: it fitted a transient, a gust);
+* **dwell**: successive replacements are at least ``min_dwell_s`` apart, unless the
+  divergence is large (the flying model's error is ``urgent_ratio`` times the new one's on
+  those samples: a wing fault), so a gust cannot make the model chase it.
+
+Pure: no threads, no clock; the gate (``dfav_fc.core.model_gate``) owns one.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+N_OUT = 6
+
+
+@dataclass(frozen=True)
+class GovernanceConfig:
+    # Replacement judged on post-arrival data, with the dwell (items b, c). Off by default:
+    # measured, it refused the wing-fault recovery and cost tracking (docs/learner.md).
+    judge_updates: bool = False
+    window_samples: int = 200          # sliding window of the flying-model watchdog (2 s)
+    min_window_samples: int = 50       # samples the flying model must have before a verdict
+    worse_margin: float = 0.25         # roll back when model MSE > (1 + margin) x physics'
+    holdout_samples: int = 25          # post-arrival samples a new model is judged on
+    replace_margin: float = 0.05       # a new model must lower the MSE by this (relative)
+    max_wait_samples: int = 150        # newest post-arrival samples a waiting model is judged on
+    min_dwell_s: float = 2.0           # between two replacements ...
+    urgent_ratio: float = 4.0          # ... unless the flying model is this much worse
+    # Per output (m/s^2 x3, rad/s^2 x3): the prediction error that matters about as much
+    # for the position as 0.05 m/s^2 of acceleration (about the sensors' noise). A roll or
+    # pitch acceleration error tilts the thrust through the attitude loop (~0.2 s: 1 rad/s^2
+    # ~ 0.2 m/s^2); a yaw error does not tilt it at all. Errors are compared in these
+    # units, summed over the outputs, and each output's error is floored by its scale.
+    output_scale: tuple[float, ...] = (0.05, 0.05, 0.05, 0.25, 0.25, 2.0)
+    output_limit_ratio: float = 100.0  # any one output this much worse than physics: out
+    def __post_init__(self) -> None:
+        if not 10 <= self.min_window_samples <= self.window_samples <= 100_000:
+            raise ValueError("need 10 <= min_window_samples <= window_samples <= 100000")
+        if not 1 <= self.holdout_samples <= self.max_wait_samples <= self.window_samples:
+            raise ValueError("need 1 <= holdout_samples <= max_wait_samples <= window_samples")
+        for name in ("worse_margin", "replace_margin", "min_dwell_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+                raise ValueError(f"{name} must be in [0, 100], got {v}")
+        for name in ("urgent_ratio", "output_limit_ratio"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 1.0 <= v <= 1e6):
+                raise ValueError(f"{name} must be in [1, 1e6], got {v}")
+        if len(self.output_scale) != N_OUT or not all(
+                math.isfinite(f) and f > 0 for f in self.output_scale):
+            raise ValueError(f"output_scale needs {N_OUT} finite values > 0")
+
+
+class PredictionWindow:
+    """The newest discrepancy samples (t_us, library row, target), for model comparisons."""
+
+    def __init__(self, capacity: int) -> None:
+        self._rows: collections.deque[tuple[int, np.ndarray, np.ndarray]] = \
+            collections.deque(maxlen=int(capacity))
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def add(self, t_us: int, row: np.ndarray, target: np.ndarray) -> bool:
+        row = np.asarray(row, dtype=float)
+        target = np.asarray(target, dtype=float)
+        if not (np.all(np.isfinite(row)) and np.all(np.isfinite(target))):
+            return False
+        if self._rows and int(t_us) <= self._rows[-1][0]:
+            return False
+        self._rows.append((int(t_us), row, target))
+        return True
+
+    def since(self, t_us: int, n_max: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, targets) of the samples newer than ``t_us`` (the newest ``n_max``)."""
+        sel = [r for r in self._rows if r[0] > t_us]
+        if n_max is not None:
+            sel = sel[-n_max:]
+        if not sel:
+            return np.zeros((0, 0)), np.zeros((0, N_OUT))
+        return np.array([r[1] for r in sel]), np.array([r[2] for r in sel])
+
+    def clear(self) -> None:
+        self._rows.clear()
+
+
+def mse_per_output(theta: np.ndarray, y: np.ndarray, coef_flat: np.ndarray | None
+                   ) -> np.ndarray:
+    """Mean squared one-step prediction error per output; ``None`` = physics alone."""
+    if y.shape[0] == 0:
+        return np.full(N_OUT, np.nan)
+    if coef_flat is None:
+        return np.mean(y**2, axis=0)
+    coef = np.asarray(coef_flat, dtype=float).reshape(N_OUT, -1).T   # (n_features, 6)
+    return np.mean((y - theta @ coef) ** 2, axis=0)
+
+
+def score(mse: np.ndarray, output_scale: np.ndarray) -> float:
+    """One number per model: the outputs' MSEs in units of their scale, summed."""
+    return float(np.sum(mse / np.asarray(output_scale, dtype=float) ** 2))
+
+
+def worst_ratio(mse_a: np.ndarray, mse_b: np.ndarray, output_scale: np.ndarray) -> float:
+    """max over outputs of (MSE_a + floor^2) / (MSE_b + floor^2): how much worse a is."""
+    f2 = np.asarray(output_scale, dtype=float) ** 2
+    return float(np.max((mse_a + f2) / (mse_b + f2)))

@@ -1,0 +1,200 @@
+"""Learning governance: a learned model flies only while it predicts better than physics.
+
+The unit tests drive the one model gate with Eq. 12 samples of a known discrepancy. The
+flight test is the hover of ``test_process_faults``' learner-kill test, in process and in
+lockstep (deterministic): a learner fed from 7.33 s of hover on fits its 150-sample
+baseline, whose pitch row (``q_dot ~ -154 sin(theta) + 7 q``, the vane-effectiveness error
+aliased onto the state by the feedback) flew the vehicle off ~10 s after the update.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dfav_fc.core.governance import GovernanceConfig, PredictionWindow, mse_per_output
+from dfav_fc.core.library import default_library, flatten_coefficients
+from dfav_fc.core.model_gate import ModelGate
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.setpoints import HoldReference
+from sim_bridge.lockstep import make_loop
+
+NAMES = default_library(VehicleParams()).names
+N_F = len(NAMES)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    return make_loop("proposed", HoldReference((0.0, 0.0, -50.0)), VehicleParams())
+
+
+def _offset_model(az_m_s2: float) -> np.ndarray:
+    coef = np.zeros((N_F, 6))
+    coef[NAMES.index("1"), 2] = az_m_s2
+    return coef
+
+
+def _feed(gate: ModelGate, t0_s: float, t1_s: float, az_m_s2: float, rng) -> float:
+    """100 Hz samples whose true discrepancy is a constant az offset, plus noise; the
+    control loop's monitor every 50 ms. Returns the time reached."""
+    row = np.zeros(N_F)
+    row[NAMES.index("1")] = 1.0
+    t = t0_s
+    while t < t1_s - 1e-9:
+        target = np.zeros(6)
+        target[2] = az_m_s2
+        target += rng.normal(0.0, [0.03, 0.03, 0.1, 0.5, 0.5, 0.3])
+        gate.observe_sample(int(round(t * 1e6)), row, target)
+        t += 0.01
+        if round(t * 100) % 5 == 0:
+            gate.monitor(t, 0.0)
+    return t
+
+
+def test_config_bounds():
+    GovernanceConfig()
+    for bad in ({"min_window_samples": 5}, {"holdout_samples": 0},
+                {"worse_margin": -0.1}, {"urgent_ratio": 0.5},
+                {"output_scale": (0.05,) * 5}, {"output_scale": (0.05,) * 5 + (0.0,)}):
+        with pytest.raises(ValueError):
+            GovernanceConfig(**bad)
+
+
+def test_prediction_window_and_errors():
+    w = PredictionWindow(3)
+    assert w.add(1, np.ones(2), np.zeros(6)) and not w.add(1, np.ones(2), np.zeros(6))
+    assert not w.add(2, np.array([np.nan, 1.0]), np.zeros(6))     # non-finite: refused
+    for t in (2, 3, 4):
+        w.add(t, np.ones(2), np.full(6, 2.0))
+    assert len(w) == 3
+    theta, y = w.since(2)
+    assert theta.shape == (2, 2)
+    coef = np.zeros((2, 6))
+    coef[0, :] = 2.0                                      # predicts the target exactly
+    assert np.allclose(mse_per_output(theta, y, flatten_coefficients(coef)), 0.0)
+    assert np.allclose(mse_per_output(theta, y, None), 4.0)
+
+
+def test_watchdog_runs_for_as_long_as_the_model_flies(loop):
+    """A model that fits flies on; when the vehicle changes 6 s later (beyond the 3 s
+    post-update watch) it predicts worse than physics and goes, and stays refused."""
+    ctrl = loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    gate = ModelGate(ctrl, NAMES, governance=GovernanceConfig())
+    rng = np.random.default_rng(0)
+    t = _feed(gate, 0.0, 1.0, -0.8, rng)
+    assert gate.offer(1, NAMES, _offset_model(-0.8))
+    assert gate.apply_pending(t) == 1
+    t = _feed(gate, t, 7.0, -0.8, rng)                     # it predicts the data: kept
+    assert ctrl.model_version == 1 and gate.counters["prediction_rollbacks"] == 0
+    t_change = t
+    t = _feed(gate, t, 10.0, +0.3, rng)                    # the discrepancy changed
+    assert gate.counters["prediction_rollbacks"] == 1, gate.events
+    assert ctrl.model_version == 0 and not np.any(ctrl.coef)       # physics again
+    t_rb = gate.events[-1][0]
+    assert t_change < t_rb <= t_change + 1.0, gate.events            # within 1 s
+    assert not gate.offer(1, NAMES, _offset_model(-0.8))           # rolled back: refused
+    assert gate.counters["refused_bad"] == 1
+    gate.offer(2, NAMES, _offset_model(0.3))
+    assert gate.apply_pending(t + gate.watchdog.cooldown_s) == 2     # a new version flies
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+
+
+def test_a_model_matching_physics_is_never_rolled_back(loop):
+    """No discrepancy at all: a (useless) small model is within the margin of physics."""
+    ctrl = loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    gate = ModelGate(ctrl, NAMES, governance=GovernanceConfig())
+    rng = np.random.default_rng(1)
+    t = _feed(gate, 0.0, 0.5, 0.0, rng)
+    gate.offer(1, NAMES, _offset_model(0.01))
+    gate.apply_pending(t)
+    _feed(gate, t, 10.0, 0.0, rng)
+    assert gate.counters["prediction_rollbacks"] == 0 and ctrl.model_version == 1
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+
+
+def test_judged_updates_refuse_a_gust_fit_and_keep_the_dwell(loop):
+    """With ``judge_updates``: a refit that is worse on the data after its arrival is
+    refused and counted as a gust refit; a better one waits out the dwell unless the
+    flying model is far off."""
+    ctrl = loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    gov = GovernanceConfig(judge_updates=True, min_dwell_s=2.0)
+    gate = ModelGate(ctrl, NAMES, governance=gov)
+    rng = np.random.default_rng(2)
+    t = _feed(gate, 0.0, 0.5, -0.8, rng)
+    gate.offer(1, NAMES, _offset_model(-0.8))
+    assert gate.apply_pending(t) is None                   # waits for post-arrival data
+    t = _feed(gate, t, t + 0.3, -0.8, rng)
+    assert gate.apply_pending(t) == 1                      # far better than physics
+    t_applied = t
+    gate.offer(2, NAMES, _offset_model(-0.2))              # a fit of a transient
+    t = _feed(gate, t, t + 0.3, -0.8, rng)
+    assert gate.apply_pending(t) is None and gate.counters["refused_not_better"] == 1
+    assert gate.gust_refits == 1 and ctrl.model_version == 1
+    gate.offer(3, NAMES, _offset_model(-0.9))              # the vehicle changed a little
+    t = _feed(gate, t, t + 0.3, -0.9, rng)
+    assert gate.apply_pending(t) is None and gate.counters["dwell_waits"] == 1
+    applied = None
+    while applied is None and t < t_applied + 3.0:
+        t = _feed(gate, t, t + 0.05, -0.9, rng)
+        applied = gate.apply_pending(t)
+    assert applied == 3 and 2.0 <= t - t_applied < 2.1     # once the dwell is over
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+
+
+def _hover(governance) -> tuple[float, dict]:
+    """20 s hover at 2.5 m, Case 1 seed 0 vehicle, learned-dob; the learner sees the
+    samples from 7.33 s on, fits a 150-sample baseline and never recovers (the kill
+    test's ``LEARN_ONCE``). Returns (max distance from the hold point m, gate counters)."""
+    from dfav_fc.core.modes import CommanderConfig
+    from dfav_fc.learner import STACK_LEARNER, LearnerThread
+    from dfav_fc.stack import FlightStack, StackConfig
+    from sim_bridge import harness
+    from sim_bridge.scenario import plant_config
+    from sim_bridge.sensors import SensorConfig
+
+    class LateLearner(LearnerThread):
+        def offer(self, sample, block_s=0.0):
+            return True if sample.t_us < 7_330_000 else super().offer(sample, block_s)
+
+    params = VehicleParams()
+    stack = FlightStack(StackConfig(controller="learned-dob", ground_hold=False,
+                                    commander=CommanderConfig(params=params),
+                                    governance=governance))
+    stack.build_controller()
+    learner = LateLearner(params, dataclasses.replace(
+        STACK_LEARNER, baseline_samples=150, recovery_samples=20000,
+        recovery_max_samples=20000), library=stack.loop.controller.problem.discrepancy.library)
+    stack.attach_learner(learner)
+    learner.start()
+    x0 = np.zeros(12)
+    x0[2] = -2.5
+    vehicle = harness.study_vehicle(plant_config(1, seed=0, fault_time_s=1e3), x0,
+                                    SensorConfig(seed=0))
+    worst = [0.0]
+
+    def start(st, t_s):
+        assert st.commander.arm(t_s).accepted
+        assert st.commander.goto(t_s, (0.0, 0.0, -2.5)).accepted
+
+    def on_step(t_s, cmd, x):
+        worst[0] = max(worst[0], float(np.linalg.norm(x[0:3] - (0.0, 0.0, -2.5))))
+        if worst[0] > 5.0:
+            raise harness.StopFlight()
+
+    try:
+        harness.fly(stack, vehicle, 20.0, on_step=on_step, before_first_step=start)
+    finally:
+        learner.stop()
+    assert learner.status()["counters"]["published"] == 1
+    return worst[0], dict(stack.gate.counters)
+
+
+def test_hover_fitted_model_that_flew_the_vehicle_off_is_rolled_back():
+    lost, counters = _hover(None)           # without governance: the vehicle is lost
+    assert lost > 5.0 and counters["applied"] == 1 and counters["rollbacks"] == 0, counters
+    worst, counters = _hover(GovernanceConfig())
+    assert counters["prediction_rollbacks"] == 1, counters
+    assert worst < 0.2, (worst, counters)
