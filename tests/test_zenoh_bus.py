@@ -344,7 +344,12 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
                                                VehicleParams(), offset_ned_m=(0.0, 0.0, -50.0)))
         log = run_lockstep(loop, plant_config(1, seed=0), 12.0, step_hook=hook)
         assert np.all(np.isfinite(np.asarray(log.x)))
-        assert wait_until(lambda: models and rx.counters()["forwarded"] >= len(models), 30.0), \
+        assert wait_until(lambda: bool(models), 30.0), (events, rx.counters())
+        # The learner may still be fitting the flight's last samples: stop it, so the
+        # models it published are final before the last one is checked.
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+        assert wait_until(lambda: rx.counters()["forwarded"] >= len(models), 30.0), \
             (events, rx.counters())
         if not applied or applied[-1][1] != models[-1].version:
             applied.append((None, handoff.before_step(13.0)))
@@ -357,12 +362,13 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
         assert models[0].feature_names == NAMES and models[0].verify_checksum()
         assert tele.counters["measurements"] == 240 and tele.counters["build_errors"] == 0
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            out, err = proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, err = proc.communicate()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                out, err = proc.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, err = proc.communicate()
         hub.close()
     assert proc.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
