@@ -270,23 +270,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        metavar=s.key.upper(), help=text)
 
 
+def load_toml(path: str) -> dict[str, Any]:
+    """The settings a TOML file gives (checked, keys normalised), and only those."""
+    try:
+        with open(path, "rb") as fh:
+            raw = tomllib.load(fh)
+    except OSError as exc:
+        raise SettingsError(f"cannot read config {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SettingsError(f"{path}: invalid TOML: {exc}") from None
+    out: dict[str, Any] = {}
+    for key, value in raw.items():
+        k = key.replace("-", "_")
+        if k not in BY_KEY:
+            raise SettingsError(f"{path}: unknown key {key!r}; valid: {sorted(BY_KEY)}")
+        out[k] = convert(BY_KEY[k], value, str(path))
+    return out
+
+
 def resolve(args: argparse.Namespace, config_path: str | None = None) -> dict[str, Any]:
     """Defaults <- TOML file <- command line (the flags actually given)."""
     opts = defaults()
     path = config_path if config_path is not None else getattr(args, "config", None)
     if path:
-        try:
-            with open(path, "rb") as fh:
-                raw = tomllib.load(fh)
-        except OSError as exc:
-            raise SettingsError(f"cannot read config {path}: {exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise SettingsError(f"{path}: invalid TOML: {exc}") from None
-        for key, value in raw.items():
-            k = key.replace("-", "_")
-            if k not in BY_KEY:
-                raise SettingsError(f"{path}: unknown key {key!r}; valid: {sorted(BY_KEY)}")
-            opts[k] = convert(BY_KEY[k], value, str(path))
+        opts.update(load_toml(path))
     for k in BY_KEY:
         if hasattr(args, k):
             opts[k] = getattr(args, k)
@@ -327,6 +334,25 @@ def build(opts: dict[str, Any], signing_key: bytes | None = None):
                         signing_key=signing_key, signing_state_file=state,
                         apply_models=opts["learned_models"] == "apply",
                         flight_log=opts["flight_log"])
+
+
+# The settings that shape the controller a study run flies (the MPC's and the controller's
+# own), which ``dfav-gcs eval --config`` and ``dfav-gcs sweep`` take. Not the deadline: a
+# wall-clock budget would make a lockstep run depend on the machine and its load.
+STUDY_KEYS: tuple[str, ...] = tuple(
+    s.key for s in SETTINGS if s.target.split(".")[0] in ("mpc", "controller")
+    and s.key != "deadline")
+
+
+def controller_config(overrides: dict[str, Any]):
+    """The ControllerConfig of the defaults with ``overrides`` (study keys), built by the
+    same mapping as ``dfav-fc run`` (``build``), so a TOML file means the same to both."""
+    bad = sorted(set(overrides) - set(STUDY_KEYS))
+    if bad:
+        raise SettingsError(f"not a controller setting: {bad}; valid: {list(STUDY_KEYS)}")
+    opts = defaults()
+    opts.update({k: convert(BY_KEY[k], v, "override") for k, v in overrides.items()})
+    return build(opts).controller_config
 
 
 def param_value(s: Setting, cfg) -> float:

@@ -101,7 +101,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="N (seeds 0..N-1), or a list '0 4 7' / '0,4,7', or a range '2-5' "
                         "(default 3)")
     p.add_argument("--duration", type=float, default=None, help="simulated s per run (10)")
-    p.add_argument("--horizon", type=int, default=20, help="prediction steps N")
+    p.add_argument("--horizon", type=int, default=None, help="prediction steps N (20)")
     p.add_argument("--solver", choices=["sqp", "ipopt"], default="sqp")
     p.add_argument("--fault-time", type=float, default=5.0, help="case 3 wing fault time (s)")
     p.add_argument("--uncertainty", type=float, default=0.3, help="parametric uncertainty")
@@ -131,6 +131,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "from; 0 = learn online from physics alone (default 30)")
     p.add_argument("--replot", action="store_true",
                    help="rebuild tables, figures and docs from OUT/runs without flying")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS|local",
+                   help="fly the runs as Ray tasks: 'local' (the default of a bare --ray) "
+                        "starts a Ray runtime here with --jobs CPUs; HOST:PORT joins a "
+                        "cluster started with 'ray start --head' (docs/deployment.md; "
+                        "needs the [cluster] extra). Without it: the local process pool")
+    p.add_argument("--ray-attempts", type=int, default=3, metavar="N",
+                   help="--ray: submit a run lost with its worker or node at most N times "
+                        "in all (default 3); retries are reported in summary.json")
+    p.add_argument("--config", metavar="TOML", default=None,
+                   help="controller settings from a dfav-fc run config (e.g. a sweep's "
+                        "best.toml): the MPC weights and terminal radius apply to every "
+                        "controller flown; its horizon applies unless --horizon is given; "
+                        "the rest of the file (links, failsafes) does not concern the study")
 
 
 def _command_line() -> str:
@@ -160,19 +173,45 @@ def _save_run(out: Path, sub: str, r: dict[str, Any]) -> None:
     (out / sub / f"{r['id']}.json").write_text(json.dumps(r, default=_json_default))
 
 
-def _fly(specs: list[RunSpec], jobs: int, out: Path, sub: str, what: str
-         ) -> list[dict[str, Any]]:
+def _fly(specs: list[RunSpec], jobs: int, out: Path, sub: str, what: str, ray=None,
+         ray_config=None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The runs (saved as they finish, with progress): on the local pool, or as Ray tasks
+    when ``ray`` is connected; (results in spec order, what the backend did)."""
     (out / sub).mkdir(parents=True, exist_ok=True)
     for old in (out / sub).glob("*.json"):
         old.unlink()
-    print(f"{what}: {len(specs)} runs on {jobs} worker(s)", file=sys.stderr)
+    where = f"{jobs} worker(s)" if ray is None else f"Ray at {ray_config.address}"
+    print(f"{what}: {len(specs)} runs on {where}", file=sys.stderr)
     prog = Progress(len(specs))
 
     def save(r: dict[str, Any]) -> None:
         _save_run(out, sub, r)
         prog.update(r)
 
-    return run_campaign(specs, jobs, on_result=save)
+    if ray is None:
+        return run_campaign(specs, jobs, on_result=save), {"backend": "pool", "jobs": jobs}
+    from ground_tools.study.ray_backend import run_campaign_ray
+
+    results, report = run_campaign_ray(specs, ray, ray_config, on_result=save)
+    return results, report.as_dict()
+
+
+def study_settings(path: str | None) -> tuple[dict[str, Any], int | None]:
+    """The controller settings of a dfav-fc run TOML (``--config``), and its horizon."""
+    if not path:
+        return {}, None
+    from dfav_fc import settings as reg
+
+    raw = reg.load_toml(path)
+    if raw.get("deadline", 0.0):
+        raise SystemExit(f"{path}: 'deadline' > 0 makes a lockstep run depend on the "
+                         f"machine's load; the study flies without one")
+    used = {k: v for k, v in raw.items() if k in reg.STUDY_KEYS}
+    unused = sorted(set(raw) - set(used) - {"horizon", "deadline"})
+    if unused:
+        print(f"--config {path}: not used by the study: {', '.join(unused)}",
+              file=sys.stderr)
+    return used, raw.get("horizon")
 
 
 def draws_count(grid: dict[str, Any]) -> dict[str, int]:
@@ -198,31 +237,52 @@ def main(args: argparse.Namespace) -> int:
         grid = meta["grid"]
         print(f"replot: {len(results)} runs from {out / 'runs'}", file=sys.stderr)
     else:
+        settings, toml_horizon = study_settings(args.config)
+        if args.horizon is None:
+            args.horizon = toml_horizon or 20
         grid = _grid(args)
+        if settings:
+            grid["settings"] = settings
         specs = build_specs(grid, args.traces)
         jobs = max(1, min(args.jobs, len(specs)))
-        wu = warm_up(grid["horizon"], grid["solver"])
+        pairs = tuple(sorted(settings.items()))
+        wu = warm_up(grid["horizon"], grid["solver"], pairs)
         print(f"MPC ready in {wu['setup_s']:.1f} s ("
               f"{'cache hit' if wu['cache_hit'] else 'compiled' if wu['compiled'] else 'built'})",
               file=sys.stderr)
-        results = _fly(specs, jobs, out, "runs",
-                       f"dfav eval: {len(grid['trajectories'])} trajectories x "
-                       f"{len(grid['forms'])} forms x {len(grid['cases'])} cases x "
-                       f"{len(grid['controllers'])} controllers x {len(grid['seeds'])} seeds, "
-                       f"{grid['duration']:g} s each")
+        runtime, ray_config, ray = None, None, None
+        if args.ray:
+            from ground_tools.study.ray_backend import RayConfig, RayRuntime, warm_up_nodes
+
+            ray_config = RayConfig(address=args.ray, cpus=jobs, max_attempts=args.ray_attempts)
+            runtime = RayRuntime(ray_config)
+            ray = runtime.__enter__()
+            warm_up_nodes(ray, grid["horizon"], grid["solver"], pairs)
+        try:
+            results, backend = _fly(
+                specs, jobs, out, "runs",
+                f"dfav eval: {len(grid['trajectories'])} trajectories x "
+                f"{len(grid['forms'])} forms x {len(grid['cases'])} cases x "
+                f"{len(grid['controllers'])} controllers x {len(grid['seeds'])} seeds, "
+                f"{grid['duration']:g} s each", ray, ray_config)
+        finally:
+            if runtime is not None:
+                runtime.__exit__(None, None, None)
         t_fly = time.monotonic() - t0
         do_timing = args.timing_pass == "on" or (args.timing_pass == "auto" and jobs > 1
                                                  and not args.quick)
         timing_results = None
         if do_timing:
-            timing_results = _fly(timing_specs(grid), 1, out, "timing_runs",
-                                  "timing pass (one run at a time)")
+            # On this machine, one run at a time, whatever flew the campaign: the timings
+            # are of one controller alone on one core.
+            timing_results, _ = _fly(timing_specs(grid), 1, out, "timing_runs",
+                                     "timing pass (one run at a time)")
         else:
             for old in (out / "timing_runs").glob("*.json"):
                 old.unlink()
         meta = {"command": _command_line(),
                 "date": _dt.datetime.now().isoformat(timespec="seconds"), "jobs": jobs,
-                "cores": os.cpu_count(),
+                "cores": os.cpu_count(), "backend": backend,
                 "platform": f"{platform.machine()} Python {platform.python_version()}",
                 "n_runs": len(results), "grid": grid, "warm_up": wu,
                 "flying_wall_s": t_fly,
@@ -239,7 +299,7 @@ def main(args: argparse.Namespace) -> int:
                           grid["controllers"], key="mae_late")
     write_table_csv(late_rows, out / "table2_late.csv")
     (out / "summary.json").write_text(json.dumps(
-        summary(results, grid, draws_count(grid)), indent=1) + "\n")
+        summary(results, grid, draws_count(grid), meta.get("backend")), indent=1) + "\n")
     campaign_timing = timing_rows(results, grid["controllers"])
     timing = timing_rows(timing_results, grid["controllers"]) if timing_results else \
         campaign_timing
@@ -255,6 +315,10 @@ def main(args: argparse.Namespace) -> int:
                    late_rows=late_rows)
     lost = sum(r["diverged"] for r in results)
     errors = sum(r["status"] == "error" for r in results)
+    retried = (meta.get("backend") or {}).get("retried")
+    if retried:
+        print(f"Ray: {retried} task(s) submitted again after a lost worker or node "
+              f"(summary.json 'backend')", file=sys.stderr)
     print(f"{len(results)} runs, {lost} lost ({errors} harness errors); wrote "
           f"{out / 'table2.md'}, {out / 'table2.csv'}, {out / 'timing.csv'}, "
           f"{len(figures)} figures" + (f", {args.docs}" if args.docs else "")

@@ -118,6 +118,9 @@ class RunSpec:
     # online from physics alone.
     preflight_s: float = 30.0
     draw: str = "flyable"          # sim_bridge.scenario.draw_params
+    # Controller settings (dfav_fc.settings.STUDY_KEYS: MPC weights, terminal radius) as
+    # sorted (key, value) pairs, from ``eval --config`` or a sweep's trial; () = defaults.
+    settings: tuple[tuple[str, Any], ...] = ()
 
     @property
     def run_id(self) -> str:
@@ -193,6 +196,11 @@ def _grid(args: argparse.Namespace) -> dict[str, Any]:
     return g
 
 
+def settings_pairs(settings: dict[str, Any]) -> tuple[tuple[str, Any], ...]:
+    """A settings dict as RunSpec's hashable, order-independent pairs."""
+    return tuple(sorted(settings.items()))
+
+
 def build_specs(grid: dict[str, Any], traces: str = "first") -> list[RunSpec]:
     specs = []
     for traj in grid["trajectories"]:
@@ -206,7 +214,8 @@ def build_specs(grid: dict[str, Any], traces: str = "first") -> list[RunSpec]:
                             grid["uncertainty"], grid["diverge_m"], grid["late_from_s"],
                             keep_trace=traces == "all" or (traces == "first" and k == 0),
                             preflight_s=float(grid.get("preflight_s", 30.0)),
-                            draw=grid.get("draw", "flyable")))
+                            draw=grid.get("draw", "flyable"),
+                            settings=settings_pairs(grid.get("settings") or {})))
     return specs
 
 

@@ -21,11 +21,20 @@ from ground_tools.metrics import AXES, mae, tracking_errors
 from ground_tools.study.grid import VARIANTS, RunSpec, VehicleLost, initial_state, make_reference
 
 
-def _controller_config(kind: str, horizon: int, solver: str):
+def _controller_config(kind: str, horizon: int, solver: str,
+                       settings: tuple[tuple[str, Any], ...] = ()):
+    import dataclasses
+
     from dfav_fc.core.controller import ControllerConfig
     from dfav_fc.core.mpc import MpcConfig
 
-    return ControllerConfig(kind=kind, mpc=MpcConfig(horizon=horizon, solver=solver))
+    if not settings:
+        return ControllerConfig(kind=kind, mpc=MpcConfig(horizon=horizon, solver=solver))
+    from dfav_fc.settings import controller_config
+
+    base = controller_config(dict(settings))
+    return dataclasses.replace(base, kind=kind, mpc=dataclasses.replace(
+        base.mpc, horizon=horizon, solver=solver))
 
 
 def _stats_ms(v: np.ndarray) -> dict[str, float]:
@@ -63,16 +72,36 @@ def study_stack(spec: RunSpec, params):
     env = Envelope(max_horizontal_m=1e5, max_altitude_m=1e4, min_altitude_m=-1e4,
                    max_speed_m_s=100.0)
     cc = CommanderConfig(envelope=env, params=params)
+    ctrl = (_controller_config(spec.controller, spec.horizon, spec.solver, spec.settings)
+            if spec.settings else None)
     stack = FlightStack(StackConfig(controller=spec.controller, horizon=spec.horizon,
                                     solver=spec.solver, lockstep=True, ground_hold=False,
-                                    commander=cc, apply_models=True))
+                                    commander=cc, apply_models=True,
+                                    controller_config=ctrl))
     stack.build_controller()
     return stack
 
 
-def run_one(spec: RunSpec) -> dict[str, Any]:
+def needs_baseline(spec: RunSpec) -> bool:
+    """Whether the run starts from an identification flight's baseline (a learner kind
+    with a preflight)."""
+    from dfav_fc.core.kinds import kind
+
+    return kind(spec.controller).learner and spec.preflight_s > 0
+
+
+def baseline_key(spec: RunSpec) -> tuple[int, float, float, str]:
+    """What identifies one vehicle's identification flight (``identified_baseline``)."""
+    return (spec.seed, spec.uncertainty, spec.preflight_s, spec.draw)
+
+
+def run_one(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
+            ) -> dict[str, Any]:
     """Fly one run through the shipped flight stack (virtual vehicle's sensors, estimator,
-    commander, learner thread behind the hand-off); never raises for a lost vehicle."""
+    commander, learner thread behind the hand-off); never raises for a lost vehicle.
+
+    ``baseline``: the identification flight's result when the caller already has it (the
+    Ray backend computes it once per vehicle and shares it); None = compute it here."""
     from dfav_fc.core.params import VehicleParams
     from dfav_fc.core.reference import make_trajectory
     from dfav_fc.learner import STACK_LEARNER, LearnerThread
@@ -100,8 +129,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     if stack.wants_learner:
         initial = None
         if spec.preflight_s > 0:
-            initial, preflight = identified_baseline(spec.seed, spec.uncertainty,
-                                                     spec.preflight_s, spec.draw)
+            initial, preflight = baseline or identified_baseline(*baseline_key(spec))
         library = loop.controller.problem.discrepancy.library
         learner = LearnerThread(params, STACK_LEARNER, library=library)
         if initial is not None:
@@ -247,15 +275,17 @@ def _error_result(spec: RunSpec, reason: str, tb: str = "") -> dict[str, Any]:
             "wall_s": 0.0, "learner": None, "trace": None}
 
 
-def _safe_run(spec: RunSpec) -> dict[str, Any]:
+def _safe_run(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
+              ) -> dict[str, Any]:
     """Worker entry: whatever happens, a result comes back."""
     try:
-        return run_one(spec)
+        return run_one(spec, baseline)
     except Exception as exc:  # noqa: BLE001 - set-up failures are reported, not raised
         return _error_result(spec, f"{type(exc).__name__}: {exc}", traceback.format_exc())
 
 
-def warm_up(horizon: int, solver: str) -> dict[str, Any]:
+def warm_up(horizon: int, solver: str, settings: tuple[tuple[str, Any], ...] = ()
+            ) -> dict[str, Any]:
     """Build (or load from the cache) the one compiled problem before workers start."""
     from dfav_fc.core.params import VehicleParams
     from dfav_fc.core.setpoints import HoldReference
@@ -264,7 +294,7 @@ def warm_up(horizon: int, solver: str) -> dict[str, Any]:
     t0 = time.perf_counter()
     p = VehicleParams()
     loop = make_loop("cfc", HoldReference((0.0, 0.0, -50.0), params=p), p,
-                     config=_controller_config("cfc", horizon, solver))
+                     config=_controller_config("cfc", horizon, solver, settings))
     prob = loop.controller.problem
     return {"setup_s": time.perf_counter() - t0, "compiled": bool(prob.compiled),
             "cache_hit": bool(prob.cache_hit)}

@@ -15,7 +15,9 @@ from ground_tools.study.stats import _position_mae, median_ratio_ci
 
 
 def summary(results: list[dict[str, Any]], grid: dict[str, Any],
-            draws: dict[str, int] | None = None) -> dict[str, Any]:
+            draws: dict[str, int] | None = None, backend: dict[str, Any] | None = None
+            ) -> dict[str, Any]:
+    """``backend``: what flew the runs (pool, or Ray with its retried tasks)."""
     idx = index_results(results)
     ctrls = list(grid["controllers"])
     rows = []
@@ -47,7 +49,10 @@ def summary(results: list[dict[str, Any]], grid: dict[str, Any],
                 "pos_mae_mean_m": _num(np.mean(mae)) if mae.size else None,
                 "pos_mae_std_m": _num(np.std(mae, ddof=1)) if mae.size > 1 else None,
                 "paired": paired})
-    return {"draws": draws or {}, "rows": rows}
+    out: dict[str, Any] = {"draws": draws or {}, "rows": rows}
+    if backend is not None:
+        out["backend"] = backend
+    return out
 
 
 def _num(v: float) -> float | None:
