@@ -25,6 +25,8 @@ COMMANDS = {
     "view": ("ground_tools.viewer", "live Rerun view of the Zenoh bus, or record it to .rrd"),
     "demo": ("ground_tools.demo", "the whole system on loopback: fly, summarise, record"),
     "eval": ("ground_tools.evaluation", "reproduce the paper's study: Table 2, Figs. 5-9"),
+    "sweep": ("ground_tools.sweep", "choose controller settings with Ray Tune on training "
+              "seeds, re-fly them on held-out seeds"),
 }
 
 

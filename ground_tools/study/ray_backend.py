@@ -188,25 +188,32 @@ def _lost_reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
 
 
+def submit_baselines(ray, specs: list[RunSpec], baselines: dict | None = None) -> dict:
+    """The identification flights these runs need, one Ray task per vehicle (those not in
+    ``baselines`` already); key -> object reference, ``baselines`` updated in place."""
+    baseline_task, _, _ = _remote_functions(ray)
+    out = {} if baselines is None else baselines
+    for s in specs:
+        if needs_baseline(s) and baseline_key(s) not in out:
+            out[baseline_key(s)] = baseline_task.remote(baseline_key(s))
+    return out
+
+
 def run_campaign_ray(specs: list[RunSpec], ray, config: RayConfig,
-                     on_result: Callable[[dict[str, Any]], None] | None = None
+                     on_result: Callable[[dict[str, Any]], None] | None = None,
+                     baselines: dict | None = None
                      ) -> tuple[list[dict[str, Any]], BackendReport]:
     """All runs as Ray tasks (``ray`` connected, see ``RayRuntime``); results in spec
-    order, and what the cluster did."""
+    order, and what the cluster did. ``baselines``: identification flights already in
+    the object store (``submit_baselines``), reused."""
     baseline_task, run_task, _ = _remote_functions(ray)
     report = BackendReport(config.address)
     report.nodes, report.cpus = _cluster_shape(ray)
-    baselines: dict[tuple, Any] = {}
-    base_attempts: dict[tuple, int] = {}
+    baselines = submit_baselines(ray, specs, baselines)
+    base_attempts: dict[tuple, int] = {k: 1 for k in baselines}
 
     def baseline_ref(spec: RunSpec):
-        if not needs_baseline(spec):
-            return None
-        key = baseline_key(spec)
-        if key not in baselines:
-            baselines[key] = baseline_task.remote(key)
-            base_attempts[key] = 1
-        return baselines[key]
+        return baselines[baseline_key(spec)] if needs_baseline(spec) else None
 
     # Slowest first, as the pool (the learner runs carry the learner thread).
     order = sorted(range(len(specs)), key=lambda i: (specs[i].controller != "proposed",
