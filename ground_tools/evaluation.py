@@ -3,8 +3,10 @@
 Every run flies one (trajectory, form, case, controller, seed) through the shipped flight
 stack in the in-process lockstep harness (``sim_bridge.harness``: the virtual vehicle's own
 MAVLink sensor messages, estimator, commander, learner thread; true plant at 500 Hz, control
-at 20 Hz, faster than real time); the runs are spread over worker processes. The parts live
-in ``ground_tools.study``: ``grid`` (what is flown), ``runner`` (flying it), ``results``
+at 20 Hz, faster than real time); the runs are spread over worker processes, or over a Ray
+runtime or cluster with ``--ray`` (same results: the runs are deterministic). The parts live
+in ``ground_tools.study``: ``grid`` (what is flown), ``runner`` (flying it), ``ray_backend``
+(flying it on Ray), ``results``
 (tables), ``stats`` (paired statistics), ``figures``, ``report`` (the generated page, which
 states only computed numbers; their reading is written by hand in docs/results.md). Per run it
 records the Eq. 67 MAE per Table 2 axis, the computation time of every control action, the
