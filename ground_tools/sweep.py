@@ -411,13 +411,9 @@ def main(args: argparse.Namespace) -> int:
         # The compiled problems (one per combination of the MPC's own settings) once per
         # node, before the trials: no two trials compile the same one.
         mpc_keys = [p.key for p in sweep.params if p.key in _mpc_keys()]
-        seen = set()
-        for c in [None, *combos]:
-            s = sweep.settings({k: v for k, v in (c or {}).items() if k in mpc_keys})
-            pairs = settings_pairs(s)
-            if pairs not in seen:
-                seen.add(pairs)
-                warm_up_nodes(ray, g["horizon"], g["solver"], pairs)
+        problems = [settings_pairs(sweep.settings(
+            {k: v for k, v in (c or {}).items() if k in mpc_keys})) for c in [None, *combos]]
+        warm_up_nodes(ray, g["horizon"], g["solver"], more=problems)
         t_warm = time.monotonic() - t0
         baselines = submit_baselines(ray, sweep.specs(None, sweep.train_seeds)
                                      + sweep.specs(None, sweep.test_seeds))

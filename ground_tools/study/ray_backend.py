@@ -172,14 +172,17 @@ def _cluster_shape(ray) -> tuple[int, float]:
     return len(nodes), float(sum(n.get("Resources", {}).get("CPU", 0.0) for n in nodes))
 
 
-def warm_up_nodes(ray, horizon: int, solver: str, settings=()) -> list[dict[str, Any]]:
+def warm_up_nodes(ray, horizon: int, solver: str, settings=(), more=()
+                  ) -> list[dict[str, Any]]:
     """The compiled problem on every node (each keeps its own cache) before the runs, so
-    that no run pays for a compilation; one task pinned to each alive node."""
+    that no run pays for a compilation; one task pinned to each alive node per problem
+    (``settings``, and the other settings pairs in ``more``: a sweep's), all at once."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     _, _, warm_task = _remote_functions(ray)
     refs = [warm_task.options(scheduling_strategy=NodeAffinitySchedulingStrategy(
-        n["NodeID"], soft=False)).remote(horizon, solver, tuple(settings))
+        n["NodeID"], soft=False)).remote(horizon, solver, tuple(s))
+        for s in dict.fromkeys([tuple(settings), *map(tuple, more)])
         for n in ray.nodes() if n.get("Alive")]
     return ray.get(refs)
 
