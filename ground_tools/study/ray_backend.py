@@ -21,6 +21,7 @@ differ from the pool:
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -136,8 +137,9 @@ class RayRuntime:
             self.ray.shutdown()
 
 
+@functools.cache
 def _remote_functions(ray):
-    """The tasks (defined once per process: Ray pickles them by value for the workers)."""
+    """The tasks, defined once per process (Ray exports them to the workers)."""
 
     @ray.remote(num_cpus=1, max_retries=0)
     def baseline_task(key: tuple[int, float, float, str]):
