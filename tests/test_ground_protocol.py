@@ -366,7 +366,11 @@ def test_signed_ground_link_rejects_unsigned_and_replays():
         raw = h.client.send(h.client.command_encode(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1))
         msgs = h.pump(0.1)
         assert acks(msgs, 400) == [0] and h.commander.armed
-        assert all(m.get_signed() or True for m in msgs)
+        # Every answer of the daemon is signed with the link's key (checked on the frame:
+        # the client's parser holds no key, so pymavlink's get_signed() would be False).
+        checker = SignatureChecker(KEY)
+        assert msgs and all(checker.check(m.get_msgbuf(), m.get_srcSystem(),
+                                          m.get_srcComponent()) == "" for m in msgs)
         h.commander.armed = False
         h.client.send_raw(raw)       # replay of the captured signed arm
         msgs = h.pump(0.1)
