@@ -177,14 +177,29 @@ def test_exceptions_are_caught_reported_and_the_thread_survives(stream):
 
 
 def test_thread_stops_cleanly_after_repeated_errors():
-    learner = LearnerThread(P, LearnerConfig(max_consecutive_errors=3)).start()
+    queue_size = 8
+    learner = LearnerThread(P, LearnerConfig(max_consecutive_errors=3,
+                                             queue_size=queue_size)).start()
     bad = Measurement(0, np.zeros(5), np.zeros(4), np.zeros(3), np.zeros(3))
     for _ in range(5):
         learner.offer(bad)
     assert wait_until(lambda: not learner.status()["alive"], 30.0)
     st = learner.status()
     assert st["counters"]["errors"] == 3 and "3 consecutive errors" in st["stopped_reason"]
-    assert learner.offer(bad) in (True, False)         # still non-blocking
+    # Still non-blocking with the thread gone: nobody consumes, the queue fills up, and
+    # offer() refuses (and counts) instead of waiting. The join only bounds a hang.
+    dropped0 = st["counters"]["dropped_queue_full"]
+    results: list[bool] = []
+    t = threading.Thread(target=lambda: results.extend(learner.offer(bad)
+                                                       for _ in range(queue_size + 4)))
+    t.start()
+    t.join(timeout=30.0)
+    assert not t.is_alive(), "offer() blocked on the full queue of a stopped learner"
+    n_ok = results.count(True)
+    assert 1 <= n_ok <= queue_size and results == [True] * n_ok + [False] * (len(results) - n_ok)
+    c = learner.status()
+    assert c["queue_depth"] == queue_size
+    assert c["counters"]["dropped_queue_full"] - dropped0 == len(results) - n_ok
     learner.stop()                                       # idempotent join
 
 
