@@ -8,8 +8,11 @@ run round-robin with hypothesis until the time budget is spent:
 * ``daemon_vehicle`` / ``daemon_ground``: the daemon's own parse path
   (``MavlinkLink.handle_datagram``) and then its handlers (``Daemon._on_vehicle``,
   ``GroundServer.on_message``), fed random datagrams and mutated pymavlink-encoded frames;
-  nothing may raise, ``rx_datagrams`` must count every datagram;
-* ``vehicle``: ``VirtualVehicle.handle_datagram`` (dfav-sim's parse path + actuator checks);
+  nothing may raise, no handler error may be counted, ``rx_datagrams`` must count every
+  datagram. The daemon has its real controller and is kept flying: after every fuzzed
+  datagram one clean control step runs, and its answer must be in bounds;
+* ``vehicle``: ``VirtualVehicle.handle_datagram`` (dfav-sim's parse path + actuator checks):
+  every datagram is parsed or counted, every actuator message accepted or rejected;
 * ``daemon_toml`` / ``sim_toml``: the TOML config loaders of ``dfav-fc run`` and
   ``dfav-sim run`` (random TOML-ish text and random valid TOML tables): a config error
   (the exit-code-2 path) or a config, never another exception;
@@ -220,19 +223,76 @@ def _schema_target() -> Target:
 
 
 _DAEMON: Any = None
+PERIOD_US = 50_000                     # the daemon's default control period
+HOVER_Z_NED_M = -2.0                   # where the fuzz daemon flies (as the seeds say)
+
+
+class _CleanVehicle:
+    """Well-formed frames of a vehicle hovering at ``HOVER_Z_NED_M``: what the fuzz daemon
+    needs to keep flying between two fuzzed datagrams."""
+
+    def __init__(self) -> None:
+        self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=200)
+
+    def frames(self, t_us: int) -> list[bytes]:
+        mav, ms = self.mav, t_us // 1000
+        msgs = [mav.local_position_ned_encode(ms, 0.0, 0.0, HOVER_Z_NED_M, 0.0, 0.0, 0.0),
+                mav.attitude_quaternion_encode(ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                mav.highres_imu_encode(t_us, 0.0, 0.0, -9.80665, 0.0, 0.0, 0.0, 0.21, 0.0,
+                                       0.43, 960.0, 0, 0, 20.0, 0x1FFF)]
+        out = []
+        for m in msgs:
+            out.append(m.pack(mav))
+            mav.seq = (mav.seq + 1) % 256
+        return out
+
+
+_CLEAN = _CleanVehicle()
 
 
 def fuzz_daemon() -> Any:
-    """A ``Daemon`` that is never opened (no sockets: sends are dropped) nor given a
-    controller (a trigger steps the commander and sends hover trim): the decoders and the
-    handlers are what is under test, not the MPC."""
+    """A ``Daemon`` that is never opened (no sockets: sends are dropped) with its real
+    controller built (the compiled MPC): between fuzzed datagrams it is kept armed and
+    flying (:func:`control_step`), so every answer it gives after a fuzzed input comes from
+    the controller, and the send-path checks on it can fail."""
     global _DAEMON
     if _DAEMON is None:
         from dfav_fc.daemon import Daemon, DaemonConfig
 
         logging.getLogger("dfav_fc").setLevel(logging.CRITICAL)
         _DAEMON = Daemon(DaemonConfig(vehicle_addr=VEHICLE_ADDR))
+        _DAEMON.build_controller()
     return _DAEMON
+
+
+def _feed(d: Any, frames: list[bytes]) -> None:
+    for frame in frames:
+        for m in d.vehicle_link.handle_datagram(frame, VEHICLE_ADDR):
+            d._on_vehicle(m, VEHICLE_ADDR)
+
+
+def control_step(d: Any) -> Any:
+    """The next control-grid trigger with clean sensor frames, through the daemon's own
+    parse path and handlers: one control step. Re-arms (in the air, where it holds) a daemon
+    that a fuzzed input or a failsafe disarmed. The answer it sent (HIL_ACTUATOR_CONTROLS),
+    or None when this trigger got none (e.g. refused as out of sequence)."""
+    last = d._last_trigger_us
+    t_us = PERIOD_US if last is None else last + PERIOD_US
+    n0 = d.counters["actuator_messages"]
+    _feed(d, _CLEAN.frames(t_us))
+    if not d.commander.armed and d.commander.state_valid:
+        d.commander.arm(d.control_now_s())
+    return d._last_answer if d.counters["actuator_messages"] > n0 else None
+
+
+def check_answer(msg: Any) -> None:
+    """What the vehicle would receive: 16 finite channels, fan in [0, 1], the rest in
+    [-1, 1], all zero when disarmed (the vehicle's own decoder, plus the disarmed rule)."""
+    from dfav_fc.core.actuator_codec import decode_controls, is_armed
+
+    decode_controls(msg.controls)          # raises ValueError naming the channel
+    if not is_armed(msg.mode):
+        assert all(v == 0.0 for v in msg.controls), f"disarmed but {list(msg.controls)}"
 
 
 def _daemon_vehicle_target() -> Target:
@@ -245,8 +305,12 @@ def _daemon_vehicle_target() -> Target:
             d._on_vehicle(m, VEHICLE_ADDR)
         d._check_vehicle_silence(time.monotonic())
         assert link.counters["rx_datagrams"] == n0 + 1
+        answer = control_step(d)
+        if answer is not None:
+            check_answer(answer)
         assert d.counters["vehicle_handler_errors"] == errors0, "a handler raised"
         assert d.counters.get("actuator_bounds_violations", 0) == 0
+        assert d.stack.counters.get("control_errors", 0) == 0, "the controller raised"
 
     return Target("daemon_vehicle", datagrams(mavlink_seeds()), check)
 
@@ -256,10 +320,18 @@ def _daemon_ground_target() -> Target:
         d = fuzz_daemon()
         link = d.ground_link
         n0 = link.counters["rx_datagrams"]
+        errors0 = d.ground.counters["handler_errors"]
         for m in link.handle_datagram(data, GROUND_ADDR):
             d.ground.on_message(m, GROUND_ADDR)
         d.ground.service()
         assert link.counters["rx_datagrams"] == n0 + 1
+        assert d.ground.counters["handler_errors"] == errors0, "a ground handler raised"
+        # Fuzzed commands (arm, take-off, goto, modes, params) then meet the controller.
+        answer = control_step(d)
+        if answer is not None:
+            check_answer(answer)
+        assert d.counters.get("actuator_bounds_violations", 0) == 0
+        assert d.stack.counters.get("control_errors", 0) == 0, "the controller raised"
 
     return Target("daemon_ground", datagrams(mavlink_seeds()), check)
 
@@ -271,17 +343,24 @@ def _vehicle_target() -> Target:
     def check(data: bytes) -> None:
         global _VEHICLE
         if _VEHICLE is None:
-            from sim_bridge.vehicle import VirtualVehicle
+            from sim_bridge.vehicle import VehicleConfig, VirtualVehicle
 
             logging.getLogger("sim_bridge").setLevel(logging.CRITICAL)
-            _VEHICLE = VirtualVehicle()
+            # Realtime clock: every actuator message reaches the decoder and the plant's
+            # input check (in lockstep, with no trigger sent, all would be 'stale').
+            _VEHICLE = VirtualVehicle(VehicleConfig(clock="realtime"))
         v = _VEHICLE
         before = v.stats()
         v.handle_datagram(data, ("127.0.0.1", 14561))
         after = v.stats()
         seen = (sum(after["received"].values()) + after["parse_errors"]
                 - sum(before["received"].values()) - before["parse_errors"])
-        assert seen >= 0
+        assert seen >= 1 or not data, "a datagram was neither parsed nor counted"
+        hil = "HIL_ACTUATOR_CONTROLS"
+        n_hil = after["received"].get(hil, 0) - before["received"].get(hil, 0)
+        decided = (after["actuators_accepted"] + after["actuators_rejected"]
+                   - before["actuators_accepted"] - before["actuators_rejected"])
+        assert decided == n_hil, "an actuator message was neither accepted nor rejected"
         assert after["plant_errors"] == before["plant_errors"]
 
     return Target("vehicle", datagrams(mavlink_seeds()), check)

@@ -32,13 +32,30 @@ def test_mavlink_fuzz_reaches_the_handlers_and_is_counted(targets):
     rest are counted by reason (the daemon's link counters increase)."""
     d = fuzz.fuzz_daemon()
     v0 = dict(d.vehicle_link.counters)
+    solved0 = sum(d.stack.modes.values())
     targets["daemon_vehicle"].run(300)
     c = d.vehicle_link.counters
+    # The daemon flies its real controller through the fuzz: the answers checked in bounds
+    # after the fuzzed inputs were computed by it (MPC or terminal LQR), not hover trim.
+    assert sum(d.stack.modes.values()) - solved0 >= 150, dict(d.stack.actions)
     assert c["rx_datagrams"] - v0.get("rx_datagrams", 0) >= 150
     assert c["rx_messages"] > v0.get("rx_messages", 0)
     rejected = sum(n for k, n in c.items() if k.startswith("rejected_"))
     assert rejected > sum(n for k, n in v0.items() if k.startswith("rejected_"))
     assert d.counters.get("vehicle_handler_errors", 0) == 0
+    assert d.stack.counters.get("control_errors", 0) == 0
+
+
+def test_ground_fuzz_meets_the_controller(targets):
+    """Fuzzed ground commands (arm, take-off, goto, modes, params) reach their handlers
+    without a handler error, and the controller keeps flying after them."""
+    d = fuzz.fuzz_daemon()
+    g0 = d.ground_link.counters["rx_messages"]
+    solved0 = sum(d.stack.modes.values())
+    targets["daemon_ground"].run(200)
+    assert d.ground_link.counters["rx_messages"] > g0
+    assert d.ground.counters.get("handler_errors", 0) == 0
+    assert sum(d.stack.modes.values()) - solved0 >= 100, dict(d.stack.actions)
 
 
 @pytest.mark.parametrize("cli,text", [
