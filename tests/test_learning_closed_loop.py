@@ -1,11 +1,9 @@
 """Proposed controller (physics + adaptive SINDy) in the in-process lockstep loop."""
 
-import time
-
 import numpy as np
 import pytest
 
-from dfav_fc.core.library import N_OUT
+from dfav_fc.core.library import N_OUT, flatten_coefficients
 from dfav_fc.core.mpc import ProblemOne
 from dfav_fc.core.params import VehicleParams
 from dfav_fc.core.setpoints import HoldReference
@@ -76,15 +74,22 @@ def test_learner_thread_feeds_the_loop_without_blocking_it():
     try:
         log = run_lockstep(loop, plant_config(1, seed=1), 8.0, measurement_rate_hz=100,
                            on_measurement=il.on_measurement, before_step=il.before_step)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and il.learner.status()["current_version"] is None:
-            time.sleep(0.05)
+        assert len(log.t_s) == 160
+        # Every sample was offered and queued (none dropped: the queue holds the flight);
+        # a condition, with a wall time-out that only bounds a hang.
+        assert il.learner.wait_processed(800, 120.0), il.learner.status()
         st = il.learner.status()
         assert st["alive"] and st["current_version"] is not None, st
-        assert il.sink.apply_pending(8.0) is not None or loop.controller.model_version > 0
-        offered = st["counters"]["offered"]
-        assert offered == 800  # every sample offered; offer() never blocked the loop
-        assert len(log.t_s) == 160
+        assert st["counters"]["offered"] == 800 and st["counters"]["dropped_queue_full"] == 0
+        # What the thread published reached the controller through the gate: after the
+        # pending model (if any is still pending) is taken, the controller flies exactly the
+        # learner's newest model, coefficients included.
+        il.sink.apply_pending(8.0)
+        assert loop.controller.model_version == st["current_version"], il.sink.counters
+        assert il.sink.counters["applied"] >= 1
+        cur = il.learner.current
+        np.testing.assert_array_equal(loop.controller.coef,
+                                      flatten_coefficients(cur.model.coef))
     finally:
         il.learner.stop()
 
@@ -144,9 +149,13 @@ def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild(wi
     Measured: the learned model's one-step prediction error (the six outputs, each over the
     baseline noise, RMS over 0.5 s windows), against the same error of the model frozen at
     the fault. ``calm``: the fault without Case 3's turbulence, where the fault dominates
-    the error (40x) and the test shows the recovery. ``case3_wind``: Case 3 as specified;
-    there the prediction error of any wind-blind model is ~40x its calm-air level before the
-    fault and the fault barely shows in it, so only the criterion itself is checked.
+    the error (40x) and the test shows the recovery: the error rises above twice its
+    pre-fault level and the recovery is counted from there (a window starting at the fault
+    instant, before the error rose, would pass at +0 s). ``case3_wind``: Case 3 as
+    specified; there the prediction error of any wind-blind model is ~40x its calm-air level
+    before the fault and the fault does not raise it to twice that (measured: 1.4x), so
+    there is no recovery to time: what is checked is that the error stays below 2x, that the
+    updates are flown, and that the adapted model predicts better than the frozen one.
     """
     import dataclasses
 
@@ -184,26 +193,37 @@ def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild(wi
         return float(np.sqrt(np.mean(r[sel, col] ** 2)))
 
     pre = rms(3.0, fault_s, 1)
-    peak = max(rms(a, a + 0.5, 1) for a in np.arange(fault_s, fault_s + 1.0, 0.25))
     starts = np.arange(fault_s, fault_s + 2.0 + 1e-9, 0.25)
-    back = [a for a in starts if rms(a, a + 0.5, 1) < 2 * pre]
+    windows = [rms(a, a + 0.5, 1) for a in starts]
+    peak = max(windows)
+    # Recovery is timed from the first window whose error rose above twice the pre-fault
+    # level: the first later window back below it.
+    risen = [i for i, w in enumerate(windows) if w >= 2 * pre]
+    back = ([float(starts[i]) for i in range(risen[0] + 1, len(starts))
+             if windows[i] < 2 * pre] if risen else [])
     frozen_after = rms(fault_s + 2.0, 10.0, 2)
     adapted_after = rms(fault_s + 2.0, 10.0, 1)
     versions = np.asarray(log.model_version)
     t = np.asarray(log.t_s)
-    print(f"pre-fault {pre:.2f} (noise units), peak {peak / pre:.1f}x; back below 2x at "
+    print(f"pre-fault {pre:.2f} (noise units), peak {peak / pre:.1f}x; rose above 2x at "
+          f"+{(starts[risen[0]] - fault_s) if risen else float('nan'):.2f} s, back below at "
           f"+{(back[0] - fault_s) if back else float('nan'):.2f} s; after +2 s adapted "
-          f"{adapted_after / pre:.2f}x vs frozen {frozen_after / pre:.1f}x; versions "
+          f"{adapted_after / pre:.2f}x vs frozen {frozen_after / pre:.2f}x; versions "
           f"{versions.min()}..{versions.max()}, {il.learner.status()['counters']}")
-    assert back, "not back below twice the pre-fault error within 2 s"
     assert versions[t > fault_s].max() > versions[t <= fault_s].max()   # updates flown
     assert ProblemOne.builds == builds           # as parameter changes, no rebuild
     err = position_error(log)[1]
     assert err.max() < 0.5
     if wind == "calm":
         assert peak > 10 * pre                   # the fault is plainly visible
+        assert risen and back, "not back below twice the pre-fault error within 2 s"
         assert frozen_after > 10 * pre           # without adaptation it stays wrong
         assert adapted_after < 0.25 * frozen_after
+    else:
+        # Measured on this seed (lockstep, deterministic): peak 1.4x, adapted 0.97x of the
+        # frozen model's error after +2 s.
+        assert not risen, "the fault now shows in Case 3's wind: time its recovery"
+        assert adapted_after < frozen_after
 
 
 def test_identification_flight_aborts_a_departing_vehicle_and_retries_smaller():
