@@ -26,7 +26,7 @@ Definitions (also in the generated report):
   nose-down against drag, the flat theta is 0), so errors against it are dominated by that
   offset; they are kept in the run files as ``mae_flat_reference``.
 * Statistics over seeds use the runs that kept the vehicle: ``n_seeds`` is their number,
-  ``diverged`` the number of seeds lost (std: sample std, 0 for one seed).
+  ``diverged`` the number of seeds lost (std: sample std, NaN for one seed).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import pytest
 
 from ground_tools.metrics import AXES
 from ground_tools.study.grid import CSV_COLUMNS, QUICK, TIMING_COLUMNS, RunSpec, parse_seeds
-from ground_tools.study.results import aggregate
+from ground_tools.study.results import aggregate, table_markdown
 from ground_tools.study.runner import run_one
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,7 +50,9 @@ def test_quick_campaign_writes_table_csv_figures_and_docs(tmp_path):
         assert n + lost == len(QUICK["seeds"])
         if n:
             assert math.isfinite(float(r["mae_mean"])) and float(r["mae_mean"]) >= 0
-            assert math.isfinite(float(r["mae_std"]))
+            # one seed: no spread to report (a std of 0 would claim one)
+            std = float(r["mae_std"])
+            assert (math.isfinite(std) and std >= 0) if n >= 2 else math.isnan(std)
         else:
             assert lost > 0   # no statistics only when every seed was lost (flagged)
 
@@ -109,6 +111,11 @@ def test_aggregate_uses_surviving_seeds_and_counts_the_lost():
         assert r["lost_mae_mean"] == pytest.approx(99.0)
     prop = [r for r in rows if r["controller"] == "proposed"]
     assert all(r["n_seeds"] == 0 and r["diverged"] == 0 for r in prop)   # not run
+    one = aggregate([_fake(0, False, 1.5)], ["helix"], ["feasible"], [1], ["cfc"])
+    assert all(r["n_seeds"] == 1 and r["mae_mean"] == 1.5 and math.isnan(r["mae_std"])
+               for r in one)
+    assert "±" not in table_markdown(one, ["cfc"])        # no spread claimed for one seed
+    assert "2.00 ± 1.4" in table_markdown(rows, ["cfc"])
 
 
 def test_seed_arguments():

@@ -454,7 +454,8 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
              f"* A run is **lost** when the position error exceeds {grid['diverge_m']:g} m "
              "(about 5x the largest feasible amplitude: the vehicle is out of control) or "
              "the plant refuses to integrate (non-finite state, invalid input); the table's "
-             "mean ± std (sample std, 0 for one seed) is over the seeds that kept the "
+             "mean ± std (sample std; one seed shows the mean alone, `nan` in the CSV) is "
+             "over the seeds that kept the "
              "vehicle and `lost k/n` counts the others (CSV: `n_seeds` = seeds in the "
              "statistics, `diverged` = seeds lost).",
              "* Every run starts on the reference state with the true plant's hover trim on "

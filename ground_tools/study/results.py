@@ -16,8 +16,9 @@ from ground_tools.study.runner import _stats_ms
 
 
 def _std(v: list[float]) -> float:
-    return float(np.std(v, ddof=1)) if len(v) >= 2 else 0.0 if v else math.nan
-
+    """Sample standard deviation over seeds; NaN below two seeds, where it is undefined
+    (0 would claim that one seed showed no spread)."""
+    return float(np.std(v, ddof=1)) if len(v) >= 2 else math.nan
 
 
 def index_results(results: Iterable[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
@@ -108,7 +109,9 @@ def _cell(r: dict[str, Any]) -> str:
         return (f"lost {r['diverged']}/{total}" + (
             f" ({_fmt(flown)} over the first {r['lost_t_mean_s']:.1f} s)"
             if math.isfinite(flown) else ""))
-    s = f"{_fmt(r['mae_mean'])} ± {_fmt(r['mae_std'], 2)}"
+    s = _fmt(r["mae_mean"])
+    if r["n_seeds"] >= 2:
+        s += f" ± {_fmt(r['mae_std'], 2)}"
     if r["diverged"]:
         s += f" (lost {r['diverged']}/{total})"
     return s
