@@ -229,10 +229,9 @@ class LearnerThread:
             self.config = cfg = dataclasses.replace(
                 cfg, fit=dataclasses.replace(cfg.fit, column_floor=tuple(floor)))
         self._calibration: list[np.ndarray] | None = None   # see adopt()
+        self._resume: str | None = None     # what became of the registry's newest model
         if registry is not None:
-            rec = registry.load_latest()
-            if rec is not None and rec.model.feature_names == self.library.names:
-                self.adopt(rec)
+            self._resume_from(registry.load_latest())
 
     # ------------------------------------------------------------------ control-loop side
 
@@ -305,6 +304,7 @@ class LearnerThread:
                 "stopped_reason": self._stopped_reason,
                 "last_error": self._last_error,
                 "last_gate_reason": self._last_gate,
+                "resume": self._resume,
                 "counters": dict(self._counters),
                 "buffer": self._buffer.counters,
                 "queue_depth": self._queue.qsize(),
@@ -575,6 +575,29 @@ class LearnerThread:
                     self._counters["callback_errors"] += 1
                     self._last_error = f"callback: {exc!r}"
         return True
+
+    def _resume_from(self, rec: ModelRecord | None) -> None:
+        """Start from the registry's newest model if this learner would accept it.
+
+        The registry's checksum says the file is intact, not that the model fits: it must
+        be on this learner's library and inside its coefficient bound (what ``gate``
+        demands of every new model). A refused model is not flown (the learner starts from
+        physics) and ``status()["resume"]`` says why."""
+        if rec is None:
+            return
+        coef = rec.model.coef
+        if rec.model.feature_names != self.library.names:
+            why = "its features differ from the learner's library"
+        elif not np.all(np.isfinite(coef)):
+            why = "non-finite coefficients"
+        elif coef.size and float(np.max(np.abs(coef))) > self.config.max_abs_coef:
+            why = (f"coefficient {float(np.max(np.abs(coef))):.3g} exceeds bound "
+                   f"{self.config.max_abs_coef:.3g}")
+        else:
+            self.adopt(rec)
+            self._resume = f"resumed v{rec.version}"
+            return
+        self._resume = f"v{rec.version} refused: {why}"
 
     def adopt(self, rec: ModelRecord, calibrate: bool = True) -> None:
         """Start from a model identified elsewhere (an identification flight, a registry).

@@ -314,3 +314,114 @@ def test_only_corrupt_records_leave_physics(tmp_path, holdout):
     reg._file(1).write_text("[]")
     fresh = ModelRegistry(tmp_path)
     assert fresh.load_latest() is None and fresh.quarantined == ["model_v000001.json.corrupt"]
+
+
+def test_a_latest_pointer_to_a_missing_file_falls_back_to_the_newest_intact_version(
+        tmp_path, holdout):
+    _, _, truth = holdout
+    reg = ModelRegistry(tmp_path)
+    reg.store(model(truth), None, {}, 1)
+    reg.store(model(truth * 2), 1, {}, 2)
+    (tmp_path / "latest.json").write_text(json.dumps(
+        {"format": "dfav-sparse-model/1", "version": 7, "file": "model_v000007.json"}))
+    fresh = ModelRegistry(tmp_path)
+    rec = fresh.load_latest()
+    assert rec is not None and rec.version == 2
+    np.testing.assert_array_equal(rec.model.coef, truth * 2)
+    assert fresh.quarantined == []                  # nothing was corrupt, only missing
+    assert fresh.store(model(truth * 3), 2, {}, 3).version == 3
+
+
+def test_every_version_corrupt_leaves_physics_and_no_id_is_reused(tmp_path, holdout):
+    _, _, truth = holdout
+    reg = ModelRegistry(tmp_path)
+    for v in range(1, 4):
+        reg.store(model(truth * v), v - 1 or None, {}, v)
+    reg._file(1).write_text("[]")
+    reg._file(2).write_text('{"format": "dfav-sparse-model/1", "version": 2')
+    raw = _record(reg, 3)
+    raw["model"]["coef"][0][0] += 1.0               # checksum mismatch
+    reg._file(3).write_text(json.dumps(raw))        # latest.json still points at it
+    fresh = ModelRegistry(tmp_path)
+    assert fresh.load_latest() is None
+    assert sorted(fresh.quarantined) == [f"model_v00000{v}.json.corrupt" for v in (1, 2, 3)]
+    assert fresh.versions() == []
+    assert fresh.store(model(truth), None, {}, 9).version == 4
+
+
+
+def _learner_registry(tmp_path: Path, coef_scale: float = 0.0, names=None) -> Path:
+    """A registry holding v1..v3 of a model on the learner's library (or ``names``)."""
+    from dfav_fc.core.library import default_library
+    from dfav_fc.core.params import VehicleParams
+
+    lib = tuple(default_library(VehicleParams()).names)
+    names = lib if names is None else names
+    reg = ModelRegistry(tmp_path)
+    coef = np.zeros((len(names), N_OUT))
+    coef[names.index("1") if "1" in names else 0, 2] = 0.1
+    for v in range(1, 4):
+        c = coef.copy()
+        if v == 3:
+            c[0, 0] = coef_scale
+        reg.store(SparseModel(c, names, (0.05,) * N_OUT, np.ones(len(names)),
+                              np.ones(N_OUT), np.full(N_OUT, 0.1), 100), v - 1 or None, {}, v)
+    return tmp_path
+
+
+def test_a_registry_model_on_other_features_is_not_resumed(tmp_path):
+    from dfav_fc.core.params import VehicleParams
+    from dfav_fc.learner import LearnerThread
+
+    reg = ModelRegistry(_learner_registry(tmp_path, names=("1", "a", "b")))
+    learner = LearnerThread(VehicleParams(), registry=reg)
+    st = learner.status()
+    assert learner.current is None and st["current_version"] is None
+    assert st["resume"] == "v3 refused: its features differ from the learner's library"
+
+
+def _resumed_daemon(registry: Path):
+    """The daemon's own start-up path (``_attach_learner``) on ``registry``, models applied,
+    flown (in the air, armed) for 10 control steps through its vehicle-link handlers."""
+    import argparse
+
+    from dfav_fc.daemon import Daemon, DaemonConfig, _attach_learner
+    from ground_tools import fuzz
+
+    d = Daemon(DaemonConfig(vehicle_addr=fuzz.VEHICLE_ADDR, apply_models=True))
+    d.build_controller()
+    learner = _attach_learner(d, argparse.Namespace(learner="builtin",
+                                                    registry=str(registry)))
+    learner.start()
+    try:
+        for _ in range(10):
+            fuzz.control_step(d)
+    finally:
+        d.stack.close()
+    return d, learner
+
+
+def test_the_daemon_flies_a_resumed_model_only_through_the_model_gate(tmp_path):
+    d, learner = _resumed_daemon(_learner_registry(tmp_path))
+    assert learner.status()["resume"] == "resumed v3"
+    gate_counters = d.stack.gate.counters
+    assert gate_counters["offered"] == 1 and gate_counters["applied"] == 1, gate_counters
+    ctrl = d.loop.controller
+    assert ctrl.model_version == 3 and np.any(ctrl.coef)
+    assert d.stack.modes["mpc"] + d.stack.modes["lqr"] >= 9       # flown, not just loaded
+
+
+def test_a_checksum_valid_registry_model_beyond_the_bound_is_not_flown(tmp_path):
+    """The file verifies (its checksum matches), but a coefficient of 1e6 is beyond what
+    any learner accepts (1e4): the learner refuses to resume it and the controller flies
+    physics; handed to the gate anyway (another source), the gate refuses it too."""
+    d, learner = _resumed_daemon(_learner_registry(tmp_path, coef_scale=1e6))
+    st = learner.status()
+    assert st["current_version"] is None
+    assert st["resume"] == "v3 refused: coefficient 1e+06 exceeds bound 1e+04"
+    assert d.stack.gate.counters["offered"] == 0
+    assert d.loop.controller.model_version == 0 and not np.any(d.loop.controller.coef)
+    bad = ModelRegistry(tmp_path).load(3)
+    assert not d.stack.gate.offer_record(bad)
+    assert d.stack.gate.counters["refused_bounds"] == 1
+    assert "beyond" in d.stack.gate.last_refusal
