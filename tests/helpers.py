@@ -96,6 +96,40 @@ class MavproxySession:
                 self.proc.wait()
 
 
+def in_ci() -> bool:
+    """True when the environment says CI (``CI`` set, as GitHub Actions and most CI do)."""
+    import os
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def dev_client_missing(what: str):
+    """A client of the ``dev`` extra is missing: skip on a developer's machine, but fail
+    in CI, which installs ``.[dev]``: there a missing client is a broken set-up, and a skip
+    would hide that the test never ran."""
+    import pytest
+    msg = f"{what} not installed (it is in the dev extra: pip install -e '.[dev]')"
+    if in_ci():
+        pytest.fail(f"{msg}; CI is set, so this fails instead of skipping", pytrace=False)
+    pytest.skip(msg)
+
+
+def require_mavproxy() -> str:
+    """mavproxy.py, or :func:`dev_client_missing`."""
+    exe = mavproxy_exe()
+    if exe is None:
+        dev_client_missing("MAVProxy (mavproxy.py)")
+    return exe
+
+
+def require_module(name: str, minversion: str | None = None):
+    """``import name`` (at least ``minversion``), or :func:`dev_client_missing`."""
+    import pytest
+    try:
+        return pytest.importorskip(name, minversion=minversion)
+    except pytest.skip.Exception:
+        dev_client_missing(f"{name}>={minversion}" if minversion else name)
+
+
 def mavproxy_exe() -> str | None:
     """mavproxy.py of this venv, else the one on PATH, else None."""
     import shutil

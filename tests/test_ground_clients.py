@@ -16,8 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-from helpers import MavproxySession, mavproxy_exe
+from helpers import MavproxySession, require_mavproxy, require_module
 
 from ground_tools.launcher import Stack, free_udp_port
 
@@ -78,7 +77,7 @@ async def _mavsdk_flight(udpin_port: int, ground_port: int) -> dict:
 
 
 def test_mavsdk_connects_arms_flies_offboard_and_disarms():
-    pytest.importorskip("mavsdk", minversion="4.0")
+    require_module("mavsdk", minversion="4.0")
     from mavsdk.asyncio.plugins.telemetry import FlightMode
 
     udpin = free_udp_port()
@@ -116,8 +115,7 @@ def test_mavsdk_connects_arms_flies_offboard_and_disarms():
 
 # ---------------------------------------------------------------------- MAVProxy
 def test_mavproxy_headless_sees_heartbeat_params_and_arms_disarms(tmp_path):
-    if mavproxy_exe() is None:
-        pytest.skip("MAVProxy (mavproxy.py) not installed")
+    require_mavproxy()
     stack = Stack().start()
     mp = MavproxySession(f"udpout:127.0.0.1:{stack.ground_port}", tmp_path)
     try:

@@ -20,8 +20,7 @@ import threading
 import time
 
 import numpy as np
-import pytest
-from helpers import MavproxySession, mavproxy_exe
+from helpers import MavproxySession, require_mavproxy
 from pymavlink.dialects.v20 import common as m2
 
 from dfav_fc.adapters.mavlink_link import LinkConfig, MavlinkLink
@@ -41,8 +40,7 @@ def _fence_lines(lines: list[str]) -> list[str]:
 
 
 def test_mavproxy_prints_no_fence_message_in_a_ground_idle(tmp_path):
-    if mavproxy_exe() is None:
-        pytest.skip("MAVProxy (mavproxy.py) not installed")
+    require_mavproxy()
     realtime = os.environ.get("DFAV_FENCE_IDLE_REALTIME") == "1"
     idle_s = float(os.environ.get("DFAV_FENCE_IDLE_S", "60"))
     clock = ("--clock", "realtime") if realtime else ()
@@ -127,8 +125,7 @@ class _ScriptedVehicle:
 
 
 def test_mavproxy_prints_exactly_one_breach_for_one_metre_beyond_the_fence(tmp_path):
-    if mavproxy_exe() is None:
-        pytest.skip("MAVProxy (mavproxy.py) not installed")
+    require_mavproxy()
     v = _ScriptedVehicle()
     port = v.link.address[1]
     mp = MavproxySession(f"udpout:127.0.0.1:{port}", tmp_path, MODULES)

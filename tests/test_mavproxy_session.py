@@ -7,8 +7,7 @@ from __future__ import annotations
 import math
 import re
 
-import pytest
-from helpers import MavproxySession, mavproxy_exe
+from helpers import MavproxySession, require_mavproxy
 
 from ground_tools.launcher import Stack
 
@@ -42,8 +41,7 @@ def _wait_position(mp: MavproxySession, target, tol_m: float, timeout_s: float):
 
 
 def test_mavproxy_session_modes_params_takeoff_position_land(tmp_path):
-    if mavproxy_exe() is None:
-        pytest.skip("MAVProxy (mavproxy.py) not installed")
+    require_mavproxy()
     # realtime, as a new user runs it: modes last long enough for MAVProxy to announce them
     # (it names the current mode at most every 2 s)
     stack = Stack(daemon_args=("--clock", "realtime"), sim_args=("--clock", "realtime"),
