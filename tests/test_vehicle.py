@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import wait_until
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as m2  # noqa: E402
@@ -112,7 +113,7 @@ class Controller:
                                                     flags)
         self.send_raw(to, self.pack(msg))
 
-    def drive_lockstep(self, to, until_us: int, answer, wall_timeout_s: float = 20.0) -> None:
+    def drive_lockstep(self, to, until_us: int, answer, wall_timeout_s: float = 60.0) -> None:
         """Answer each trigger (IMU at a period boundary) once with answer(t_us) -> controls,
         (controls, armed) or None (no answer yet), until a trigger at until_us arrives."""
         last = -1
@@ -360,22 +361,24 @@ def test_disarmed_means_fan_off(controller):
 
 def test_watchdog_reports_stall_and_recovers(controller, caplog):
     caplog.set_level(logging.INFO, logger="sim_bridge.vehicle")
-    pause = {"since": None}
+    copies: Counter[int] = Counter()
 
     def answer(t_us):
-        if t_us == 500_000:     # the controller "hangs" for 1 s on this step
-            now = time.monotonic()
-            pause["since"] = pause["since"] or now
-            if now - pause["since"] < 1.0:
-                return None
+        # The controller "hangs" on this step until the vehicle has re-sent its trigger
+        # four times: a condition, not a pause. The vehicle re-sends only once its watchdog
+        # (1 s of wall time without an answer, far beyond any answer time of the other
+        # steps) has called the stall.
+        copies[t_us] += 1
+        if t_us == 500_000 and copies[t_us] < 5:
+            return None
         return HOVER
 
-    with running_vehicle(controller, max_sim_time_s=1.0, watchdog_timeout_s=0.3,
+    with running_vehicle(controller, max_sim_time_s=1.0, watchdog_timeout_s=1.0,
                          resend_interval_s=0.1) as v:
-        controller.drive_lockstep(v.address, 1_000_000, answer)
+        controller.drive_lockstep(v.address, 1_000_000, answer, wall_timeout_s=60.0)
     st = v.stats()
     assert st["stalls"] == 1 and not st["stalled"]
-    assert st["trigger_resends"] >= 4
+    assert st["trigger_resends"] >= 4 and copies[500_000] == 5
     assert st["lockstep_steps"] == 20 and st["actuators_accepted"] == 20
     text = caplog.text
     peer = f"{controller.addr[0]}:{controller.addr[1]}"
@@ -388,18 +391,21 @@ def test_watchdog_reports_stall_and_recovers(controller, caplog):
 
 
 def test_slow_vehicle_is_not_a_stall(controller):
-    with running_vehicle(controller, max_sim_time_s=0.15, watchdog_timeout_s=0.2,
+    """The watchdog times the controller's answer, not the vehicle's own work: a period
+    that takes the vehicle longer than the watchdog is no stall. (The watchdog, 1 s, is far
+    beyond the controller's answer time, so a loaded machine does not make one either.)"""
+    with running_vehicle(controller, max_sim_time_s=0.1, watchdog_timeout_s=1.0,
                          resend_interval_s=0.1) as v:
         orig = v.plant.step
 
         def slow(cmd, duration_s):
-            time.sleep(0.1)   # 5 IMU stops per period: 0.5 s of work > the watchdog
+            time.sleep(0.25)  # 5 IMU stops per period: 1.25 s of work > the watchdog
             return orig(cmd, duration_s)
 
         v.plant.step = slow  # type: ignore[method-assign]
-        controller.drive_lockstep(v.address, 150_000, lambda t: HOVER)
+        controller.drive_lockstep(v.address, 100_000, lambda t: HOVER, wall_timeout_s=60.0)
     st = v.stats()
-    assert st["lockstep_steps"] == 3 and st["stalls"] == 0 and st["trigger_resends"] == 0
+    assert st["lockstep_steps"] == 2 and st["stalls"] == 0 and st["trigger_resends"] == 0
 
 
 def test_stale_answers_are_ignored(controller):
@@ -476,11 +482,11 @@ def test_garbage_and_random_frames_do_not_crash(controller):
 
 
 def test_exit_when_idle(controller):
-    with running_vehicle(controller, watchdog_timeout_s=0.2, exit_when_idle=True) as v:
-        controller.drive_lockstep(v.address, 150_000, lambda t: HOVER)
-        deadline = time.monotonic() + 3.0
-        while v.stats()["exit_reason"] == "" and time.monotonic() < deadline:
-            time.sleep(0.05)
+    # 1 s without an answer is idle; the steps before are answered far sooner. The wait
+    # for the exit is a condition; its 30 s only bound a hang.
+    with running_vehicle(controller, watchdog_timeout_s=1.0, exit_when_idle=True) as v:
+        controller.drive_lockstep(v.address, 150_000, lambda t: HOVER, wall_timeout_s=60.0)
+        assert wait_until(lambda: v.stats()["exit_reason"] != "", 30.0)
     st = v.stats()
     assert st["exit_reason"].startswith("idle") and st["lockstep_steps"] == 3
     assert st["stalls"] == 0
@@ -511,21 +517,30 @@ def test_realtime_subprocess_stops_gracefully_on_sigterm(controller):
 
 
 def test_realtime_runs_and_sends_heartbeats(controller):
+    # Realtime: vehicle time never runs ahead of the wall clock. Checked per message, one
+    # sided (a loaded machine only makes the vehicle lag): every IMU stamp received is at
+    # most the wall time since before the vehicle started. No duration is asserted.
     t0 = time.monotonic()
+    ahead: list[tuple[float, float]] = []
     with running_vehicle(controller, clock="realtime", max_sim_time_s=1.5) as v:
-        deadline = t0 + 5.0
+        deadline = t0 + 60.0          # bounds a hang only
         sent = False
-        while time.monotonic() < deadline:
+        done = False
+        while time.monotonic() < deadline and not done:
             msgs = controller.recv(0.2)
+            wall_s = time.monotonic() - t0
+            for m in msgs:
+                if m.get_type() == "HIGHRES_IMU":
+                    if m.time_usec * 1e-6 > wall_s:
+                        ahead.append((m.time_usec * 1e-6, wall_s))
+                    done = done or m.time_usec >= 1_500_000
             if msgs and not sent:
                 controller.send_actuators(v.address, 0, HOVER, flags=0)
                 sent = True
-            if any(m.get_type() == "HIGHRES_IMU" and m.time_usec >= 1_500_000 for m in msgs):
-                break
-        time.sleep(0.05)
-    wall = time.monotonic() - t0
+        assert done, "no IMU sample at t = 1.5 s"
+        assert wait_until(lambda: v.stats()["exit_reason"] != "", 30.0)
     st = v.stats()
-    assert wall > 1.4  # realtime: 1.5 s of vehicle time cannot pass faster than the wall
+    assert ahead == [], ahead[:5]
     assert st["sim_time_s"] == pytest.approx(1.5)
     assert st["actuators_accepted"] == 1 and st["armed"]
     hbs = controller.of_type("HEARTBEAT")
