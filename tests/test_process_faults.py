@@ -22,10 +22,11 @@ import pytest
 
 os.environ["MAVLINK20"] = "1"
 
+from helpers import free_port  # noqa: E402
 from helpers import seed_registry as _seed_registry  # noqa: E402
 
 from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
-from ground_tools.launcher import REPO, Stack, free_udp_port  # noqa: E402
+from ground_tools.launcher import REPO, Stack  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
 
@@ -35,16 +36,21 @@ def _steps(stack: Stack) -> int:
     return len(stack.tap.answer_ns)
 
 
-def _hold(gcs: GroundClient, target, seconds: float) -> float:
-    """Poll for ``seconds``; the largest distance of LOCAL_POSITION_NED from target."""
+def _hold(gcs: GroundClient, stack: Stack, target, steps: int,
+          timeout_s: float = 180.0) -> float:
+    """Hold for ``steps`` more answered lockstep steps (vehicle time: 50 ms each); the
+    largest distance of LOCAL_POSITION_NED from target meanwhile. A condition, not a wall
+    duration: ``timeout_s`` only bounds a hang (the steps not answered then fail)."""
     worst = 0.0
-    t_end = time.monotonic() + seconds
+    n0 = _steps(stack)
+    t_end = time.monotonic() + timeout_s
     n = 0
-    while time.monotonic() < t_end:
+    while _steps(stack) - n0 < steps and time.monotonic() < t_end:
         for m in gcs.poll(0.1):
             if m.get_type() == "LOCAL_POSITION_NED":
                 n += 1
                 worst = max(worst, math.dist((m.x, m.y, m.z), target))
+    assert _steps(stack) - n0 >= steps, f"steps stopped being answered: {stack.logs()}"
     assert n > 0, "no LOCAL_POSITION_NED"
     return worst
 
@@ -143,7 +149,7 @@ def _start_learner(port: int, registry: Path, log: Path,
 def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(tmp_path):
     registry = tmp_path / "registry"
     _seed_registry(registry, 2)
-    zport = free_udp_port()
+    zport = free_port()                               # Zenoh listens on TCP
     stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}")).start()
     gcs = GroundClient(stack.ground_addr)
@@ -157,16 +163,15 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
         assert ok, (last, stack.logs())
         learner.send_signal(signal.SIGKILL)
         learner.wait(timeout=10)
-        n0 = _steps(stack)
-        worst = _hold(gcs, (0.0, 0.0, -2.5), 4.0)         # ~20 s of vehicle time
-        assert _steps(stack) - n0 >= 40, stack.logs()      # steps keep being answered
-        assert worst < 0.3, worst                          # and it holds position
+        # steps keep being answered (20 s of vehicle time) and it holds position
+        worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 400)
+        assert worst < 0.3, worst
         assert stack.daemon.poll() is None
 
         # the learner comes back with the same registry: it resumes the last good model
         learner2 = _start_learner(zport, registry, tmp_path / "learner2.err")
         procs.append(learner2)
-        worst = _hold(gcs, (0.0, 0.0, -2.5), 2.0)
+        worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 200)
         assert worst < 0.3, worst
         learner2.send_signal(signal.SIGINT)
         out, _ = learner2.communicate(timeout=30)
@@ -238,7 +243,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     fits partly on climb data, and that model flew badly in runs under load: see
     docs/reliability.md.)"""
     registry = tmp_path / "registry"                  # empty: nothing learned before
-    zport = free_udp_port()
+    zport = free_port()                               # Zenoh listens on TCP
     stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
                                "--learned-models", "apply",
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
@@ -286,14 +291,13 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         published = max(watch.models)                  # the model it learned
         assert published == v == 1, (watch.models, v)
         k0 = len(watch.diag)
-        n0 = _steps(stack)
-        worst = _hold(gcs, (0.0, 0.0, -2.5), 4.0)
-        assert _steps(stack) - n0 >= 40, stack.logs()      # steps keep being answered
-        assert worst < 0.3, worst                          # and it holds position
+        # steps keep being answered (10 s of vehicle time) and it holds position
+        worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 200)
+        assert worst < 0.3, worst
         assert stack.daemon.poll() is None
         # every step since flew the last learned version: no rollback to physics (0)
+        assert watch.wait(lambda: len(watch.diag) - k0 >= 40, 60), len(watch.diag) - k0
         after = {mv for _, mv in watch.diag[k0:]}
-        assert len(watch.diag) - k0 >= 40, len(watch.diag) - k0
         assert after == {published}, (after, published)
 
         # 3. the learner comes back on the same registry: it resumes the learned version
@@ -314,7 +318,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         assert gcs.wait_text("learner up", 15, since=k_txt) is not None, gcs.statustexts[-8:]
         assert set(served) == {published}, (served, published)    # the stored version
         k1 = len(watch.diag)
-        worst = _hold(gcs, (0.0, 0.0, -2.5), 2.0)
+        worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 100)
         assert worst < 0.3, worst
         # its republication is stale for the daemon, which keeps flying that version
         assert {mv for _, mv in watch.diag[k1:]} == {published}, watch.diag[-40:]
@@ -338,7 +342,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
 def _registry_stack(registry: Path) -> tuple[Stack, int]:
     """``dfav-fc run --registry DIR --learned-models apply`` (built-in learner, its own
     Zenoh hub) and a Case 1 vehicle (seed 0), started; (stack, Zenoh port)."""
-    zport = free_udp_port()
+    zport = free_port()                               # Zenoh listens on TCP
     stack = Stack(daemon_args=("--log-level", "warning", "--learned-models", "apply",
                                "--registry", str(registry),
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
@@ -399,7 +403,7 @@ def test_daemon_kill_9_while_learning_then_restart_flies_the_last_good_model(tmp
         while time.monotonic() < t_end and not list(registry.glob("model_v*.json")):
             gcs.poll(0.2)
         assert list(registry.glob("model_v*.json")), stack.logs()
-        _hold(gcs, (0.0, 0.0, -2.5), 1.0)         # it keeps learning and writing
+        _hold(gcs, stack, (0.0, 0.0, -2.5), 100)  # it keeps learning and writing
         stack.daemon.send_signal(signal.SIGKILL)
         stack.daemon.wait(timeout=10)
     finally:
