@@ -95,6 +95,8 @@ class DaemonConfig:
     flight_log: str | None = None       # write the stack's flight log here (.npz) at exit
     # The controller as configured (kind and horizon above win; see dfav_fc/settings.py).
     controller_config: ControllerConfig = field(default_factory=ControllerConfig)
+    # Tests only (hidden --inject-controller-fault, dfav_fc/fault_injection.py).
+    controller_fault: tuple = ()
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -132,7 +134,7 @@ class Daemon:
             lockstep=self.lockstep, ground_hold=cfg.ground_hold,
             idle_fan_fraction=cfg.idle_fan_fraction, commander=cfg.commander,
             estimator=cfg.estimator, apply_models=cfg.apply_models,
-            controller_config=cfg.controller_config))
+            controller_config=cfg.controller_config, controller_fault=cfg.controller_fault))
         self.estimator = self.stack.estimator
         self.commander = self.stack.commander
         self.limits, self.trim = self.stack.limits, self.stack.trim
@@ -480,7 +482,9 @@ class Daemon:
         return (f"vehicle link {_fmt(self.vehicle_link.address)} <-> {_fmt(c.vehicle_addr)}; "
                 f"ground link {_fmt(self.ground_link.address)} (push to: {out}); "
                 f"sysid {c.sysid}; clock {c.clock} {c.rate_hz:g} Hz; controller {c.controller} "
-                f"N={c.horizon}; signing {'on' if c.signing_key else 'off'}")
+                f"N={c.horizon}; signing {'on' if c.signing_key else 'off'}"
+                + (f"; CONTROLLER FAULT INJECTION (tests only): {c.controller_fault}"
+                   if c.controller_fault else ""))
 
 
 def _fmt(addr: tuple[str, int]) -> str:
@@ -521,6 +525,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="TOML", default=None,
                    help="config file; its keys are the settings below (the command line wins)")
     add_bus_arguments(p, role="hub")
+    # Tests only, hidden: the controller returns garbage on cue (dfav_fc/fault_injection.py).
+    p.add_argument("--inject-controller-fault", metavar="SCHEDULE", default=None,
+                   help=argparse.SUPPRESS)
     settings.add_arguments(p)
 
 
@@ -531,6 +538,13 @@ def main(args: argparse.Namespace) -> int:
         if not isinstance(level, int):
             raise DaemonConfigError(f"unknown log_level {opts['log_level']!r}")
         cfg = build_config(opts)
+        fault = getattr(args, "inject_controller_fault", None)
+        if fault:
+            from dfav_fc.fault_injection import parse_schedule
+            try:
+                cfg = dataclasses.replace(cfg, controller_fault=parse_schedule(fault))
+            except ValueError as exc:
+                raise DaemonConfigError(str(exc)) from None
         args = argparse.Namespace(**{**vars(args), **opts})   # resolved (TOML included)
     except DaemonConfigError as exc:
         print(f"dfav-fc run: {exc}", file=sys.stderr)

@@ -58,6 +58,7 @@ class StackConfig:
     handoff_budget_s: float = 0.1
     apply_models: bool = True           # False: shadow mode (learn, check, never fly)
     controller_config: object = None    # ControllerConfig (kind/horizon/solver above win)
+    controller_fault: tuple = ()        # tests only: dfav_fc.fault_injection schedule
 
     def __post_init__(self) -> None:
         if not 10_000 <= self.period_us <= 100_000:
@@ -306,6 +307,8 @@ class FlightStack:
                     self.loop.reference = g.reference
                 self.take_models(now)
                 out = self.loop.step(now, est.x)
+                if self.config.controller_fault:
+                    out = self._inject_fault(now, out)
                 err = float(np.linalg.norm(np.asarray(est.x)[0:3] - out.x_ref[0:3]))
                 self.gate.monitor(now, err)
                 for obs in self.observers:
@@ -314,10 +317,17 @@ class FlightStack:
                 if out.action.reason:
                     self.fallback_reasons[out.action.reason] += 1
                 cmd = (float(out.omega_r_rad_s), np.asarray(out.delta_rad, dtype=float))
-                if math.isfinite(cmd[0]) and np.all(np.isfinite(cmd[1])):
+                problem = self._command_problem(*cmd)
+                if not problem:
                     self._last_cmd = cmd
                     return cmd[0], cmd[1], True, out
-                self.counters["control_non_finite"] += 1
+                # A controller bug (the allocation clips, so a correct output is always in
+                # range): refused and counted, the last good command flies instead.
+                self.counters[f"control_{problem}"] += 1
+                if self.counters[f"control_{problem}"] == 1:
+                    log.error("control output refused (%s): fan %r rad/s, vanes %r rad; "
+                              "holding the last good command", problem, cmd[0],
+                              cmd[1].tolist())
             except Exception as exc:   # the controller must never stop the stack
                 self.counters["control_errors"] += 1
                 log.error("control step failed, holding the last command: %s: %s",
@@ -327,15 +337,48 @@ class FlightStack:
             return self._last_cmd[0], self._last_cmd[1], True, None
         return float(self.trim.omega_r_rad_s), zero, True, None
 
+    def _command_problem(self, omega_r_rad_s: float, delta_rad: np.ndarray) -> str:
+        """'' for a command inside the actuator limits, else 'non_finite'|'out_of_range'."""
+        d = np.asarray(delta_rad, dtype=float)
+        if not (math.isfinite(omega_r_rad_s) and d.shape == (4,) and np.all(np.isfinite(d))):
+            return "non_finite"
+        lim, tol = self.limits, 1e-9
+        if not (-tol <= omega_r_rad_s <= lim.omega_r_max_rad_s * (1 + tol)
+                and float(np.max(np.abs(d))) <= lim.delta_max_rad * (1 + tol)):
+            return "out_of_range"
+        return ""
+
+    def _inject_fault(self, now_s: float, out: LoopOutput) -> LoopOutput:
+        """Tests only (dfav_fc.fault_injection): the controller returns garbage on cue."""
+        from dfav_fc import fault_injection
+
+        value = fault_injection.value_at(self.config.controller_fault, now_s)
+        if value is None:
+            return out
+        self.counters["controller_faults_injected"] += 1
+        return fault_injection.corrupt(out, value)
+
     def actuator_controls(self, cmd: StackCommand) -> tuple[list[float], bool]:
         """HIL_ACTUATOR_CONTROLS channels for ``cmd``, checked in the send path.
 
-        16 finite channels, fan in [0, 1], the rest in [-1, 1], zero when disarmed; a
-        violation (a bug) is counted and replaced by the last good command (or off)."""
-        from dfav_fc.core.actuator_codec import N_CONTROLS, check_controls, encode_controls
+        Fan speed and vanes inside the actuator limits (encoding clips, so a value beyond
+        them must be refused here, or a bug would fly at full fan), then 16 finite channels,
+        fan in [0, 1], the rest in [-1, 1], zero when disarmed; a violation (a bug) is
+        counted and replaced by the last good command (or off)."""
+        from dfav_fc.core.actuator_codec import (
+            N_CONTROLS,
+            ActuatorBoundsError,
+            check_controls,
+            encode_controls,
+        )
 
         armed = cmd.armed
         try:
+            if armed:
+                problem = self._command_problem(float(cmd.omega_r_rad_s), cmd.delta_rad)
+                if problem:
+                    raise ActuatorBoundsError(f"command {problem}: fan {cmd.omega_r_rad_s!r} "
+                                              f"rad/s, vanes {list(cmd.delta_rad)!r} rad")
             controls = (encode_controls(cmd.omega_r_rad_s, cmd.delta_rad, self.limits)
                         if armed else [0.0] * N_CONTROLS)
             check_controls(controls)

@@ -86,6 +86,8 @@ class LockstepTap:
         self.channel_min = [math.inf] * 16
         self.channel_max = [-math.inf] * 16
         self.dropped = 0
+        # Set to {} (before start) to keep the first controls answered per stamp (tests).
+        self.controls: dict[int, tuple[float, ...]] | None = None
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True
         self._stop = threading.Event()
@@ -181,6 +183,8 @@ class LockstepTap:
             with self._lock:
                 self.answer_ns.setdefault(int(m.time_usec), t_in)
                 self.answer_armed.setdefault(int(m.time_usec), armed)
+                if self.controls is not None:
+                    self.controls.setdefault(int(m.time_usec), tuple(m.controls))
 
     def latencies_ms(self, armed_only: bool = True) -> list[float]:
         with self._lock:
