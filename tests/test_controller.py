@@ -8,8 +8,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dfav_fc.core.actuators import allocate, input_bounds
-from dfav_fc.core.controller import ControllerConfig
+from dfav_fc.core.controller import Controller, ControllerConfig
 from dfav_fc.core.dob import DisturbanceObserver, DobConfig
+from dfav_fc.core.estimator import Estimator, EstimatorConfig
+from dfav_fc.core.frames import quat_from_euler_zyx
 from dfav_fc.core.model import rk4_step
 from dfav_fc.core.mpc import MpcConfig, ProblemOne
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
@@ -153,15 +155,14 @@ def _shared_loop():
     return _CTRL_CACHE["loop"]
 
 
-@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(pos=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
        vel=st.lists(st.floats(-4, 4), min_size=3, max_size=3),
        eul=st.lists(st.floats(-0.7, 0.7), min_size=3, max_size=3),
        rates=st.lists(st.floats(-2.5, 2.5), min_size=3, max_size=3),
        t=st.floats(0, 20), use_traj=st.booleans())
 def test_property_action_finite_and_within_bounds(pos, vel, eul, rates, t, use_traj):
-    loop = _shared_loop()
-    ctrl = loop.controller
+    ctrl = _fresh_controller("proposed")
     if use_traj:
         ref_src = TrajectoryReference(make_trajectory("helix", "feasible"), P,
                                       offset_ned_m=HOLD)
@@ -173,6 +174,62 @@ def test_property_action_finite_and_within_bounds(pos, vel, eul, rates, t, use_t
     lo, hi = input_bounds(P, LIM)
     assert np.all(np.isfinite(act.u))
     assert np.all(act.u >= lo - 1e-12) and np.all(act.u <= hi + 1e-12)
+    al = allocate(act.u, P, LIM)
+    assert 0 <= al.omega_r_rad_s <= LIM.omega_r_max_rad_s
+    assert np.all(np.abs(al.delta_rad) <= LIM.delta_max_rad + 1e-12)
+
+
+# The whole state range the estimator can hand the controller (EstimatorConfig's plausibility
+# bounds: |position| <= 1e5 m, |velocity| <= 200 m/s per axis, any attitude, |rate| <= 35
+# rad/s), with half of the draws near the reference so ordinary states stay covered too.
+_EST = EstimatorConfig()
+
+
+def _axis(bound: float, near: float) -> st.SearchStrategy[float]:
+    return st.one_of(st.floats(-near, near), st.floats(-bound, bound))
+
+
+def _fresh_controller(kind: str):
+    """A controller with no history (warm start, plan, target offsets) on the one compiled
+    problem: every example starts from the same controller state, so a failure replays."""
+    shared = _shared_loop().controller
+    shared.problem.reset_warm_start()
+    return Controller(ControllerConfig(kind=kind), P, LIM, shared.problem.discrepancy,
+                      problem=shared.problem)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(pos=st.lists(_axis(_EST.max_position_m, 3.0), min_size=3, max_size=3),
+       vel=st.lists(_axis(_EST.max_velocity_m_s, 4.0), min_size=3, max_size=3),
+       phi=_axis(np.pi, 0.7), theta=_axis(np.pi / 2, 0.7), psi=_axis(np.pi, 0.7),
+       rates=st.lists(_axis(_EST.max_gyro_rad_s, 2.5), min_size=3, max_size=3),
+       t=st.floats(0, 20), use_traj=st.booleans(),
+       kind=st.sampled_from(["proposed", "cfc", "nominal"]))
+def test_property_any_state_the_estimator_accepts_gives_a_bounded_action(
+        pos, vel, phi, theta, psi, rates, t, use_traj, kind):
+    """The state comes out of the estimator itself (position, attitude and IMU messages
+    at the bounds it accepts), so the range is the estimator's, not a guess."""
+    ctrl = _fresh_controller(kind)
+    if use_traj:
+        ref_src = TrajectoryReference(make_trajectory("helix", "feasible"), P,
+                                      offset_ned_m=HOLD)
+    else:
+        ref_src = HoldReference(HOLD, params=P)
+    ref = ref_src.window(t, ctrl.problem.n, 0.05)
+    p = np.clip(ref.x_ref[0, :3] + np.asarray(pos), -_EST.max_position_m, _EST.max_position_m)
+    est = Estimator(_EST)
+    t_us = 1_000_000
+    assert est.on_highres_imu(t_us, (0.0, 0.0, -9.80665), rates, None)
+    assert est.on_attitude_quaternion(t_us, tuple(quat_from_euler_zyx(phi, theta, psi)), rates)
+    assert est.on_local_position_ned(t_us, tuple(p), tuple(vel))
+    e = est.estimate(t_us)
+    assert e.valid
+    if kind == "cfc":
+        ctrl.observe(e.x, ctrl.hover_input(), 0.05)
+    act = ctrl.step(e.x, ref)
+    lo, hi = input_bounds(P, LIM)
+    assert np.all(np.isfinite(act.u)), act
+    assert np.all(act.u >= lo - 1e-12) and np.all(act.u <= hi + 1e-12), act
     al = allocate(act.u, P, LIM)
     assert 0 <= al.omega_r_rad_s <= LIM.omega_r_max_rad_s
     assert np.all(np.abs(al.delta_rad) <= LIM.delta_max_rad + 1e-12)
