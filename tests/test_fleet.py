@@ -14,7 +14,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -159,18 +158,23 @@ def test_wildcard_adopts_any_vehicle_and_own_updates_count_once(fleet_bus, stack
         stacks[1].take_models(2.0)
         assert ctrl_b.model_version == v
         # B's own key, which '*' also matches, is not B's learner's path (its built-in
-        # learner hands over in-process): a model there is not taken.
+        # learner hands over in-process): a model there is not taken. Absence cannot be
+        # waited for, so a sentinel follows it from the same session on the same
+        # subscription ('*'), which delivers in order: once the sentinel is in, the model
+        # before it has been delivered (and dropped) too.
         assert bus_a.publish("model", model_for(B, stacks[0].loop.controller, v + 1))
-        time.sleep(0.5)
+        assert bus_a.publish("model", model_for("dfav8", stacks[0].loop.controller, v + 2))
+        assert wait_until(lambda: link.rx.counters()["received"] >= 2)
         c = link.rx.counters()
-        assert c["received"] == 1 and c["adopted"] == 1 and c["forwarded"] == 1
+        assert c["received"] == 2 and c["adopted"] == 2 and c["forwarded"] == 2
         stacks[1].take_models(2.05)
-        assert ctrl_b.model_version == v
-        # A malformed payload on B's own key is counted once.
+        assert ctrl_b.model_version == v + 2           # the sentinel, never B's own key's
+        # A malformed payload on B's own key is counted once (not by both subscriptions):
+        # a malformed sentinel on another key follows, and the count is exactly two.
         bus_a.put_raw("model", b"not json", vehicle_id=B)
-        assert wait_until(lambda: link.rx.counters()["decode_errors"] >= 1)
-        time.sleep(0.3)
-        assert link.rx.counters()["decode_errors"] == 1
+        bus_a.put_raw("model", b"not json either", vehicle_id="dfav9")
+        assert wait_until(lambda: link.rx.counters()["decode_errors"] >= 2)
+        assert link.rx.counters()["decode_errors"] == 2
     finally:
         link.close()
 
@@ -185,11 +189,16 @@ def test_without_the_option_no_model_is_taken_from_the_bus(fleet_bus, stacks):
         assert link.rx is None
         assert bus_a.wait_for_role("controller", B)
         before = ctrl_b.model_version
+        # B's session does get both messages (a test subscriber says so), so a model
+        # taken from the bus would have had its chance before the check below.
+        got: list[int] = []
+        probe = bus_b.subscribe("model", lambda m: got.append(m.version), "*")
         msg = model_for(A, stacks[0].loop.controller, before + 1)
         assert bus_a.publish("model", msg)
         own = model_for(B, stacks[0].loop.controller, before + 2)
         assert bus_a.publish("model", own)               # forged onto B's own key
-        time.sleep(0.5)
+        assert wait_until(lambda: len(got) >= 2), got
+        probe.close()
         stacks[1].take_models(3.0)
         assert ctrl_b.model_version == before            # never applied
         assert stacks[1].gate.counters["offered"] == 0

@@ -45,8 +45,9 @@ def buses():
         hub.close()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture()
 def loop():
+    """A fresh controller per test: the tests set model versions and coefficients on it."""
     return make_loop("proposed", HoldReference((0.0, 0.0, -50.0)), VehicleParams())
 
 
@@ -105,15 +106,25 @@ def test_typed_round_trip_and_counters(buses):
     assert hub.publish("state", other)                    # dfav/t2/state
     hub.put_raw("state", b"garbage")
     hub.put_raw("state", schema.encode(other))            # t2's body on t1's key
-    assert wait_until(lambda: len(got) >= 2 and len(got_all) >= 2 and len(errors) >= 2), (
+    # A sentinel last on each subscription's path, from the same session: a subscription
+    # delivers in order (two subscriptions need not be in step with each other), so once
+    # each has its sentinel every message before it has been delivered and the counts
+    # below are final (not a sleep).
+    s_end = StateMsg.from_x(999, VID, np.zeros(12))
+    d_end = schema.DiagnosticsMsg(999, VID, "lqr", "", 0.0, 0.0, 0, 0.0, 0.0, 0)
+    assert hub.publish("state", s_end) and hub.publish("diagnostics", d_end)
+    assert wait_until(lambda: s_end in got and d_end in got and s_end in got_all
+                      and len(errors) >= 2), (
         [type(m).__name__ for m in got], [m.vehicle_id for m in got_all], errors)
-    time.sleep(0.1)
-    assert sorted(got, key=lambda m: m.TYPE) == [d, s]    # own vehicle only, typed
-    assert sorted(m.vehicle_id for m in got_all) == ["t1", "t2"]
+    mine = [m for m in got if m not in (s_end, d_end)]
+    assert sorted(mine, key=lambda m: m.TYPE) == [d, s]   # own vehicle only, typed
+    assert len(got) == 4 and got_all[-1] == s_end
+    assert sorted(m.vehicle_id for m in got_all[:-1]) == ["t1", "t2"]
     assert sorted(k for _, k in errors) == ["parse", "vehicle"]
     c = spoke.counters()
-    assert c["decode_errors"] == 4 and c["received"] == 2 + 2 + 4   # two subs see the bad ones
-    assert hub.counters()["published"] == 3
+    # two subscriptions see the bad ones; + 3 deliveries of the two sentinels
+    assert c["decode_errors"] == 4 and c["received"] == 2 + 2 + 4 + 3
+    assert hub.counters()["published"] == 5
     with pytest.raises(schema.SchemaError):
         hub.publish("model", s)                           # wrong type for the topic
 
@@ -197,12 +208,17 @@ def test_receiver_refuses_unauthentic_and_the_gate_bad_updates(buses, loop):
         spoke.put_raw("model", schema.encode(update(v0 + 12)))
         spoke.put_raw("model", schema.encode(update(v0 + 13).signed(b"x" * 32)))
         n = len(to_gate) + 5
-        assert wait_until(lambda: rx.counters()["received"] >= n)
+        # A stale (so harmless) authentic update last, from the same session and
+        # subscription: once it is in, every one before it has been delivered, so the
+        # counts below are final (not a sleep). The gate refuses it as stale.
+        assert spoke.publish("model", update(v0))
+        assert wait_until(lambda: rx.counters()["received"] >= n + 1)
         c = rx.counters()
         assert c["foreign_vehicle"] == 1 and c["bad_checksum"] == 1 and c["non_finite"] == 1
         assert c["unsigned"] == 1 and c["bad_signature"] == 1
-        assert c["received"] == n and c["forwarded"] == len(to_gate)
+        assert c["received"] == n + 1 and c["forwarded"] == len(to_gate) + 1
         assert handoff.before_step(1.0) is None
+        to_gate.append(("refused_stale", update(v0)))
         expect: dict[str, int] = {}
         for item in to_gate:
             expect[item[0]] = expect.get(item[0], 0) + 1
@@ -250,11 +266,14 @@ def test_offer_and_apply_across_threads_never_half_applied(loop):
     msgs = {v0 + i: update(v0 + i, scale=1e-3 * i) for i in range(1, 40)}
     flats = {v: flatten_coefficients(m.coef) for v, m in msgs.items()}
     done = threading.Event()
+    first_applied = threading.Event()
 
     def learner():
-        for m in msgs.values():
+        for i, m in enumerate(msgs.values()):
             handoff.offer(m.version, m.feature_names, m.coef, output_names=m.output_names)
             time.sleep(0.0005)
+            if i == 19:   # half-way: until the control side took one (a condition)
+                first_applied.wait(30.0)
         done.set()
 
     th = threading.Thread(target=learner)
@@ -267,8 +286,10 @@ def test_offer_and_apply_across_threads_never_half_applied(loop):
         if ctrl.model_version in flats:
             np.testing.assert_array_equal(ctrl.coef, flats[ctrl.model_version])
             seen.add(ctrl.model_version)
+            first_applied.set()
     th.join()
-    assert ctrl.model_version == v0 + 39 and len(seen) >= 2
+    # at least one from the first half and the last one: two, by construction
+    assert ctrl.model_version == v0 + 39 and len(seen) >= 2 and min(seen) <= v0 + 20
 
 
 def test_late_joiner_fetches_the_current_model(buses, loop):
