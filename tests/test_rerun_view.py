@@ -33,8 +33,9 @@ DURATION_S, PERIOD_S = 3.0, 0.05
 N_STEPS = int(round(DURATION_S / PERIOD_S))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture()
 def loop():
+    """A fresh loop per test: each flight changes its controller's state."""
     params = VehicleParams()
     ref = TrajectoryReference(make_trajectory("helix", "feasible", 30.0), params,
                               offset_ned_m=(0.0, 0.0, -50.0))
