@@ -100,21 +100,51 @@ def _helix():
     return make_reference("helix", "feasible", 10.0, P)
 
 
-def test_case1_feasible_helix_tracked_within_5_cm_once_the_online_baseline_is_in():
-    """Learning from physics alone in flight, three vehicles (seeds)."""
-    for seed in (0, 1, 2):
-        loop = make_loop("proposed", _helix(), P)
-        il = attach_learner(loop)
-        builds = ProblemOne.builds
-        log, t, err, t_in = fly_learning(loop, il, plant_config(1, seed=seed), 10.0)
-        versions = np.asarray(log.model_version)
-        mae_after = err[t >= t_in].mean()
-        print(f"seed {seed}: model in at {t_in:.2f} s, {versions.max()} versions, position "
-              f"MAE after {mae_after * 100:.2f} cm, before {err[t < t_in].mean() * 100:.2f} "
-              f"cm, rollbacks {il.sink.counters['rollbacks']}")
-        assert mae_after <= 0.05
-        assert il.sink.counters["rollbacks"] == 0
-        assert ProblemOne.builds == builds     # every update was a parameter change
+# Measured (lockstep: the same numbers on every run), Case 1 feasible helix, 10 s, position
+# MAE in cm, through the shipped stack (sensors, estimator, learner thread, hand-off):
+#   seed   nominal   learned online (late)   identified baseline
+#   0      2.51      1.35 (0.47 / 2.69)      0.35
+#   1      3.33      1.65 (0.37 / 3.57)      0.35
+#   2      3.72      2.10 (0.53 / 3.99)      0.23
+# Seed 2 is the run the campaign once lost (rolled back at 4.3 s, lost at 9.1 s).
+BENEFIT_SEEDS = (0, 1, 2)
+
+
+def test_learning_beats_nominal_mpc_on_every_seed_through_the_flight_stack():
+    """The claim "the learned model improves tracking", on several vehicles, each against
+    nominal MPC on the same vehicle and seed, flown as the study flies them
+    (``ground_tools.study.runner.run_one``: the virtual vehicle's sensors, the estimator, the
+    commander, the learner thread behind the deterministic hand-off): learning online from
+    physics alone, and from the identification flight's baseline (the study's set-up)."""
+    from ground_tools.study.grid import RunSpec
+    from ground_tools.study.runner import run_campaign
+    from ground_tools.study.stats import _position_mae
+
+    variants = {"nominal": ("nominal", 0.0), "online": ("proposed", 0.0),
+                "identified": ("proposed", 30.0)}
+    specs = [RunSpec("helix", "feasible", 1, kind, seed, duration_s=10.0, preflight_s=pre)
+             for seed in BENEFIT_SEEDS for kind, pre in variants.values()]
+    results = run_campaign(specs, jobs=2)
+    by = {(r["spec"]["seed"], name): r for r, name in
+          zip(results, [n for _ in BENEFIT_SEEDS for n in variants], strict=True)}
+    for seed in BENEFIT_SEEDS:
+        runs = {name: by[(seed, name)] for name in variants}
+        mae = {name: _position_mae(r) for name, r in runs.items()}
+        late = {name: _position_mae(r, "mae_late") for name, r in runs.items()}
+        print(f"seed {seed}: position MAE nominal {mae['nominal'] * 100:.2f} cm, online "
+              f"{mae['online'] * 100:.2f} cm (late {late['online'] * 100:.2f} vs "
+              f"{late['nominal'] * 100:.2f}), identified {mae['identified'] * 100:.2f} cm")
+        for name, r in runs.items():
+            assert r["status"] == "ok", (seed, name, r["reason"], r["traceback"][-2000:])
+        for name in ("online", "identified"):
+            lr = runs[name]["learner"]
+            assert lr["rollbacks"] == 0 and lr["applied"] >= 1, (seed, name, lr)
+            assert lr["first_model_t_s"] is not None, (seed, name, lr)
+        # Honest margins over the measured values above.
+        assert mae["online"] < 0.7 * mae["nominal"], (seed, mae)
+        assert late["online"] < 0.3 * late["nominal"], (seed, late)
+        assert mae["identified"] < 0.25 * mae["nominal"], (seed, mae)
+        assert mae["identified"] < 0.006, (seed, mae)
 
 
 def test_identification_flight_gives_a_richer_baseline_that_the_helix_starts_from():
