@@ -62,6 +62,11 @@ class LockstepTap:
     stream); :meth:`inject_to_daemon` sends bytes to the daemon from the vehicle-side address
     the daemon trusts. Every actuator message is decoded and checked: finite, fan in [0, 1],
     the other channels in [-1, 1].
+
+    ``hold_triggers_after_us`` (None: off) is a leash on lockstep vehicle time: a trigger
+    stamped later is held in the tap until the leash is let out. A test whose ground client
+    streams setpoints lets it out after each one, so vehicle time (in which the daemon's
+    offboard timeout runs) can never outrun a client that a busy machine slows down.
     """
 
     def __init__(self, daemon_addr: tuple[str, int], period_us: int = 50_000) -> None:
@@ -86,6 +91,10 @@ class LockstepTap:
         self.channel_min = [math.inf] * 16
         self.channel_max = [-math.inf] * 16
         self.dropped = 0
+        self.hold_triggers_after_us: int | None = None
+        self.newest_trigger_us: int | None = None
+        self.held_triggers = 0
+        self._held: list[tuple[int, bytes]] = []
         # Set to {} (before start) to keep the first controls answered per stamp (tests).
         self.controls: dict[int, tuple[float, ...]] | None = None
         self._parser = mavlink2.MAVLink(None)
@@ -121,8 +130,9 @@ class LockstepTap:
     def _run(self) -> None:
         socks = [self.vehicle_side, self.daemon_side]
         while not self._stop.is_set():
+            self._release_held()
             try:
-                ready, _, _ = select.select(socks, [], [], 0.05)
+                ready, _, _ = select.select(socks, [], [], 0.002 if self._held else 0.05)
             except (OSError, ValueError):
                 return
             for s in ready:
@@ -143,16 +153,34 @@ class LockstepTap:
         if self.drop_to_daemon is not None and self.drop_to_daemon(mid):
             self.dropped += 1
             return
+        trigger = None
+        if mid == MSG_ID_HIGHRES_IMU and len(data) >= 18:
+            t_us = int.from_bytes(data[10:18], "little")   # time_usec: first payload field
+            if t_us % self.period_us == 0:
+                trigger = t_us
+        leash = self.hold_triggers_after_us
+        if trigger is not None and (self._held or (leash is not None and trigger > leash)):
+            self._held.append((trigger, data))              # in order, behind the leash
+            self.held_triggers += 1
+            return
+        self._forward(data, trigger, t_in)
+
+    def _forward(self, data: bytes, trigger: int | None, t_in: int) -> None:
         with contextlib.suppress(OSError):
             self.daemon_side.sendto(data, self.daemon_addr)
         t_out = time.perf_counter_ns()
         if len(self.hop_ns) < 100_000:
             self.hop_ns.append(t_out - t_in)
-        if mid == MSG_ID_HIGHRES_IMU and len(data) >= 18:
-            t_us = int.from_bytes(data[10:18], "little")   # time_usec: first payload field
-            if t_us % self.period_us == 0:
-                with self._lock:
-                    self.trigger_ns.setdefault(t_us, t_in)
+        if trigger is not None:
+            with self._lock:
+                self.trigger_ns.setdefault(trigger, t_in)
+            self.newest_trigger_us = max(trigger, self.newest_trigger_us or 0)
+
+    def _release_held(self) -> None:
+        leash = self.hold_triggers_after_us
+        while self._held and (leash is None or self._held[0][0] <= leash):
+            trigger, data = self._held.pop(0)
+            self._forward(data, trigger, time.perf_counter_ns())
 
     def _from_daemon(self, data: bytes, t_in: int) -> None:
         if self.vehicle_addr is not None:

@@ -33,7 +33,7 @@ from dfav_fc.ground import (  # noqa: E402
     px4_custom_mode,
 )
 from ground_tools.client import HOME_ALT_AMSL_M, GroundClient, arm_and_take_off  # noqa: E402
-from ground_tools.launcher import REPO, Stack  # noqa: E402
+from ground_tools.launcher import REPO, LockstepTap, Stack  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
 
@@ -57,15 +57,24 @@ def assert_clean_lockstep(stack: Stack, daemon: dict, vehicle: dict, min_steps: 
     assert stack.daemon_returncode == 0, logs
 
 
+LEASH_US = 250_000      # vehicle time a setpoint stream may run ahead of its newest setpoint
+
+
 def stream_setpoint(gcs: GroundClient, x: float, y: float, z: float, seconds: float,
-                    until=None) -> bool:
-    """Send a position setpoint at 20 Hz (wall) for up to ``seconds``; stop early on until()."""
+                    until=None, leash: LockstepTap | None = None) -> bool:
+    """Send a position setpoint at 20 Hz (wall) for up to ``seconds``; stop early on until().
+
+    With ``leash`` (the stack's tap), lockstep vehicle time runs at most ``LEASH_US`` past
+    the newest setpoint sent: the offboard timeout (vehicle time) then measures the stream,
+    not how fast a busy machine lets this client run next to a lockstep vehicle."""
     t_end = time.monotonic() + seconds
     next_send = 0.0
     while time.monotonic() < t_end:
         if time.monotonic() >= next_send:
             gcs.send(gcs.mav.set_position_target_local_ned_encode(
                 0, 1, 1, m2.MAV_FRAME_LOCAL_NED, POS_ONLY_MASK, x, y, z, 0, 0, 0, 0, 0, 0, 0.0, 0))
+            if leash is not None:
+                leash.hold_triggers_after_us = (leash.newest_trigger_us or 0) + LEASH_US
             next_send = time.monotonic() + 0.05
         for m in gcs.poll(0.02):
             if until is not None and until(m):
@@ -82,10 +91,12 @@ def heartbeat_mode(gcs: GroundClient, timeout_s: float = 3.0) -> m2.MAVLink_mess
 
 # ---------------------------------------------------------------------- flight
 def test_pymavlink_flight_takeoff_goto_offboard_trajectory_land():
-    # 3 s offboard timeout: lockstep runs ~5x real time, so a client stalled 0.2 s by a busy
-    # machine would already be a genuine 1 s loss (the failsafe test checks the default)
-    stack = Stack(daemon_args=("--log-level", "info", "--offboard-timeout", "3")).start()
+    # The default offboard timeout (1 s of vehicle time): the setpoint stream holds the
+    # lockstep vehicle on a leash (stream_setpoint), so a client a busy machine slows down
+    # cannot see a loss that did not happen.
+    stack = Stack(daemon_args=("--log-level", "info")).start()
     gcs = GroundClient(stack.ground_addr)
+    tap = stack.tap
     try:
         gcs.heartbeat()
         hb = heartbeat_mode(gcs, 10)
@@ -109,27 +120,31 @@ def test_pymavlink_flight_takeoff_goto_offboard_trajectory_land():
         assert ok, (last, gcs.statustexts)
 
         # offboard position setpoints: a stream first, then the mode
-        stream_setpoint(gcs, -1.0, 1.0, -3.0, 0.3)
+        stream_setpoint(gcs, -1.0, 1.0, -3.0, 0.3, leash=tap)
         gcs.send(gcs.command_encode(m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_OFFBOARD))
         acked = stream_setpoint(gcs, -1.0, 1.0, -3.0, 3.0,
-                                lambda m: m.get_type() == "COMMAND_ACK" and m.command == 176)
+                                lambda m: m.get_type() == "COMMAND_ACK" and m.command == 176,
+                                leash=tap)
         assert acked and gcs.last["COMMAND_ACK"].result == m2.MAV_RESULT_ACCEPTED
-        assert stream_setpoint(gcs, -1.0, 1.0, -3.0, 30.0,
+        assert stream_setpoint(gcs, -1.0, 1.0, -3.0, 60.0,
                                lambda m: m.get_type() == "LOCAL_POSITION_NED"
-                               and math.dist((m.x, m.y, m.z), (-1.0, 1.0, -3.0)) < 0.2), (
+                               and math.dist((m.x, m.y, m.z), (-1.0, 1.0, -3.0)) < 0.2,
+                               leash=tap), (
             str(gcs.last.get("LOCAL_POSITION_NED")), gcs.statustexts, str(heartbeat_mode(gcs)),
             stack.logs())
         inside = []
         stream_setpoint(gcs, -1.0, 1.0, -3.0, 1.0, lambda m: m.get_type() == "LOCAL_POSITION_NED"
-                        and inside.append(math.dist((m.x, m.y, m.z), (-1.0, 1.0, -3.0))) and False)
+                        and inside.append(math.dist((m.x, m.y, m.z), (-1.0, 1.0, -3.0))) and False,
+                        leash=tap)
         assert inside and max(inside) < 0.2, inside      # it stays there
-        # (keep streaming while waiting: 1 s of wall time is ~5 s of lockstep vehicle time)
         assert stream_setpoint(gcs, -1.0, 1.0, -3.0, 3.0, lambda m: m.get_type() == "HEARTBEAT"
-                               and m.get_srcComponent() == 1)
+                               and m.get_srcComponent() == 1, leash=tap)
         assert gcs.last["HEARTBEAT"].custom_mode == px4_custom_mode(PX4_MAIN_OFFBOARD)
+        assert not any("offboard" in t and "lost" in t for t in gcs.statustexts)
+        assert gcs.command(m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_AUTO, PX4_AUTO_LOITER) == 0
+        tap.hold_triggers_after_us = None                # the stream ends: vehicle time free
 
         # a named trajectory with the full preview, then land
-        assert gcs.command(m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_AUTO, PX4_AUTO_LOITER) == 0
         mark = gcs.mark()
         assert gcs.command(MAV_CMD_DFAV_FLY_TRAJECTORY, 2, 1, 6.0) == m2.MAV_RESULT_ACCEPTED
         assert gcs.wait_text("helix finished", 30, since=mark) is not None, gcs.statustexts
@@ -147,6 +162,8 @@ def test_pymavlink_flight_takeoff_goto_offboard_trajectory_land():
     assert_clean_lockstep(stack, daemon, vehicle, 400)
     assert daemon["actuator_messages_armed"] >= 300
     assert vehicle["sim_time_s"] == pytest.approx(vehicle["lockstep_steps"] * 0.05)
+    assert daemon["commander"].get("offboard_losses", 0) == 0
+    assert stack.tap.held_triggers > 0                  # the leash did hold vehicle time
 
 
 # ---------------------------------------------------------------------- failsafes
@@ -181,11 +198,13 @@ def test_offboard_loss_and_state_loss_failsafes_fire_within_their_timeouts():
         assert gcs.command(m2.MAV_CMD_SET_MESSAGE_INTERVAL, m2.MAVLINK_MSG_ID_HEARTBEAT,
                            50_000) == m2.MAV_RESULT_ACCEPTED
         arm_and_take_off(gcs, 3.0)
-        stream_setpoint(gcs, 0.0, 0.0, -3.0, 0.3)
+        stream_setpoint(gcs, 0.0, 0.0, -3.0, 0.3, leash=stack.tap)
         assert gcs.command(m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_OFFBOARD) == 0
-        stream_setpoint(gcs, 0.0, 0.0, -3.0, 1.0)
+        stream_setpoint(gcs, 0.0, 0.0, -3.0, 1.0, leash=stack.tap)
         # stop streaming: hold after 1 s, land after 2 s more (vehicle time)
         mark = gcs.mark()
+        assert not any("offboard setpoints lost" in t for t in gcs.statustexts)
+        stack.tap.hold_triggers_after_us = None
         lost = gcs.wait_text("offboard setpoints lost", 20, since=mark)
         assert lost is not None
         assert 1.0 <= _age_in(lost) <= 1.0 + 0.05 + 1e-6      # within one control period
@@ -408,7 +427,7 @@ def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
         gcs.heartbeat()
         arm_and_take_off(gcs, 3.0)
         assert stack.tap is not None
-        answered_before = len(stack.tap.answer_ns)
+        n_prev = stack.tap.actuators
         rng = random.Random(20240613)
         vehicle_addr = ("127.0.0.1", stack.daemon_vehicle_port)
         t0 = time.monotonic()
@@ -431,12 +450,18 @@ def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
             # to it (and the vehicle queue, read first, at least as far): no kernel drops.
             _ping_sync(attackers[0], stack.ground_addr, ping_seq)
             assert stack.daemon.poll() is None, stack.logs()
+            # The control loop keeps going during the flood: an actuator message after every
+            # chunk (a condition; the 60 s only bound a hang, not a rate). Every message
+            # counts: should the targeted fuzz land and disarm the vehicle, its time holds on
+            # the ground and the daemon answers held steps.
+            t_hang = time.monotonic() + 60.0
+            while stack.tap.actuators <= n_prev and time.monotonic() < t_hang:
+                gcs.poll(0.005)
+            assert stack.tap.actuators > n_prev, "the loop stalled during the fuzz"
+            n_prev = stack.tap.actuators
         fuzz_wall_s = time.monotonic() - t0
         # the loop keeps going after the flood
         # (a condition, not a rate: in lockstep the step may wait for the learner's fit).
-        # Every actuator message counts: should the targeted fuzz have landed and disarmed
-        # the vehicle, its time holds on the ground and the daemon answers held steps.
-        steps_mid = len(stack.tap.answer_ns)
         n_mid = stack.tap.actuators
         deadline = time.monotonic() + 60.0
         while stack.tap.actuators <= n_mid + 10 and time.monotonic() < deadline:
@@ -451,7 +476,6 @@ def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
         daemon, vehicle = stack.stop()
     assert sent["ground"] == n_per_port
     assert sent["vehicle_foreign"] + sent["vehicle_trusted"] == n_per_port
-    assert steps_mid > answered_before + 20, "the loop stalled during the fuzz"
     assert n_after > n_mid + 10, "the loop stalled after the fuzz"
     assert hb is not None
     assert daemon["actuator_bounds_violations"] == 0

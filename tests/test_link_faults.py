@@ -99,9 +99,19 @@ def _command(gcs: GroundClient, command: int, *params: float, tries: int = 8) ->
     return None
 
 
+LEASH_US = 250_000       # lockstep vehicle time allowed past the newest setpoint sent
+_LEASH: list = [None]    # the running test's tap, when its setpoints hold vehicle time
+
+
 def _setpoint(gcs: GroundClient, pos: tuple[float, float, float]) -> None:
+    """One setpoint; with a leash (see test_daemon_integration.stream_setpoint) lockstep
+    vehicle time may then run only LEASH_US past it, whatever the machine's load does to
+    this client's pace."""
     gcs.send(gcs.mav.set_position_target_local_ned_encode(
         0, 1, 1, m2.MAV_FRAME_LOCAL_NED, POS_ONLY_MASK, *pos, 0, 0, 0, 0, 0, 0, 0.0, 0))
+    tap = _LEASH[0]
+    if tap is not None:
+        tap.hold_triggers_after_us = (tap.newest_trigger_us or 0) + LEASH_US
 
 
 def _offboard(gcs: GroundClient, pos: tuple[float, float, float]) -> bool:
@@ -133,8 +143,10 @@ def _stream_until_at(gcs: GroundClient, pos, tol_m: float, timeout_s: float) -> 
 
 
 def test_offboard_flight_over_a_ground_link_with_5pc_loss_and_20ms_jitter():
-    # Offboard timeout 3 s of vehicle time, as in the lossless pymavlink flight test
-    # (lockstep runs ~5x real time); the ground-loss timeout is the default (10 s, wall).
+    # Offboard timeout 3 s of vehicle time: the setpoints hold lockstep vehicle time on a
+    # leash (0.25 s past the newest one sent), so only a run of about a dozen lost
+    # setpoints could end the stream, not this client's pace on a busy machine; the
+    # ground-loss timeout is the default (10 s, wall).
     stack = Stack(daemon_args=("--log-level", "info", "--offboard-timeout", "3"))
     faults = LinkFaults(drop=0.05, jitter_s=0.02)
     relay = LossyRelay(("127.0.0.1", stack.ground_port), faults, faults, seed=3).start()
@@ -148,26 +160,32 @@ def test_offboard_flight_over_a_ground_link_with_5pc_loss_and_20ms_jitter():
                         HOME_ALT_AMSL_M + 2.5) == m2.MAV_RESULT_ACCEPTED
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.2, 60, settle_s=0.3)
         assert ok, (last, gcs.statustexts)
+        _LEASH[0] = stack.tap
         assert _offboard(gcs, (-1.0, 1.0, -3.0)), gcs.statustexts
         assert _stream_until_at(gcs, (-1.0, 1.0, -3.0), 0.2, 60), gcs.statustexts
         assert _stream_until_at(gcs, (2.0, -1.0, -3.5), 0.2, 60), gcs.statustexts
-        # Holding there in offboard for 2 s of wall time (~10 s of vehicle time, the 10 s
-        # ground-loss timeout is wall time): armed, in offboard, within 0.2 m.
+        # Holding there in offboard for 5 s of vehicle time (a condition: 100 more steps
+        # answered; the wall bound only ends a hang): armed, in offboard, within 0.2 m.
         hbs, worst = [], 0.0
-        t_end = time.monotonic() + 2.0
-        while time.monotonic() < t_end:
+        n_end = len(stack.tap.answer_ns) + 100
+        t_hang = time.monotonic() + 120.0
+        while len(stack.tap.answer_ns) < n_end and time.monotonic() < t_hang:
             _setpoint(gcs, (2.0, -1.0, -3.5))
             for m in gcs.poll(0.05):
                 if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
                     hbs.append(m)
                 elif m.get_type() == "LOCAL_POSITION_NED":
                     worst = max(worst, math.dist((m.x, m.y, m.z), (2.0, -1.0, -3.5)))
+        assert len(stack.tap.answer_ns) >= n_end, stack.logs()
         assert hbs and all(h.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED and
                            h.custom_mode == px4_custom_mode(PX4_MAIN_OFFBOARD) for h in hbs)
         assert worst < 0.2, worst
         assert _command(gcs, m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_AUTO, PX4_AUTO_LOITER) == \
             m2.MAV_RESULT_ACCEPTED
     finally:
+        _LEASH[0] = None
+        if stack.tap is not None:
+            stack.tap.hold_triggers_after_us = None
         gcs.close()
         daemon, vehicle = stack.stop()
         relay.stop()
