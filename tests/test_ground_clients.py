@@ -13,7 +13,6 @@ import json
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from helpers import MavproxySession, require_mavproxy, require_module
@@ -122,7 +121,17 @@ def test_mavproxy_headless_sees_heartbeat_params_and_arms_disarms(tmp_path):
         assert mp.wait("online system 1", 60), mp.tail()
         assert mp.wait("Received 26 parameters", 30), mp.tail()
         mp.say("param set COM_DISARM_PRFLT 60")      # so only our disarm ends the ground idle
-        time.sleep(0.5)
+        value = None
+        for _ in range(20):    # a condition: MAVProxy's cache shows it once PARAM_VALUE is back
+            mp.say("param show COM_DISARM_PRFLT")
+            line = mp.wait("COM_DISARM_PRFLT", 10)
+            words = [] if line is None else line.split()
+            if "COM_DISARM_PRFLT" in words[:-1]:
+                value = float(words[words.index("COM_DISARM_PRFLT") + 1])
+            if value == 60.0:
+                break
+            mp.collect(0.5)
+        assert value == 60.0, mp.tail()
         mp.say("arm throttle")
         assert mp.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), mp.tail()
         assert mp.wait(r"(^|\s)ARMED$", 20, regex=True), mp.tail()
