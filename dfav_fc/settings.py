@@ -208,7 +208,10 @@ def convert(s: Setting, value: Any, where: str) -> Any:
     ok = {"int": isinstance(value, int) and not isinstance(value, bool),
           "float": isinstance(value, int | float) and not isinstance(value, bool),
           "bool": isinstance(value, bool),
-          "list": isinstance(value, str | list | tuple)}.get(k, isinstance(value, str))
+          # a list of strings (a TOML list may hold anything: [true] is no vehicle id)
+          "list": isinstance(value, str) or (isinstance(value, list | tuple)
+                                             and all(isinstance(i, str) for i in value))
+          }.get(k, isinstance(value, str))
     if not ok:
         raise SettingsError(f"{where}: '{s.key}' must be {k}, got {value!r}")
     try:

@@ -62,6 +62,7 @@ def test_ground_fuzz_meets_the_controller(targets):
     ("dfav_fc.cli", 'clock = "sometimes"\n'),
     ("dfav_fc.cli", "rate = [1, {]\n"),
     ("dfav_fc.cli", 'vehicle_bind = "host:99999"\n'),
+    ("dfav_fc.cli", "adopt_from = [true]\n"),      # found by make fuzz: was a TypeError
     ("sim_bridge.cli", "case = 7\n"),
     ("sim_bridge.cli", "[sensors]\nbogus = 1\n"),
     ("sim_bridge.cli", "\x00\x01 = ]]\n"),
