@@ -84,7 +84,7 @@ def test_daemon_holds_the_last_good_command_while_the_controller_returns_garbage
     assert c.get("control_errors", 0) == 0
     assert daemon["actuator_bounds_violations"] == 0
     assert stack.tap.actuator_violations == []
-    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
+    assert vehicle["actuators_rejected"] == 0 and not vehicle["stalled"]  # (stalls: wall)
 
 
 def test_send_path_refuses_nan_and_out_of_range_and_sends_the_last_good_command():

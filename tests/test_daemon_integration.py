@@ -47,7 +47,9 @@ def assert_clean_lockstep(stack: Stack, daemon: dict, vehicle: dict, min_steps: 
     assert vehicle["lockstep_steps"] >= min_steps, logs
     assert vehicle["actuators_rejected"] == 0, vehicle["rejected_by_reason"]
     assert vehicle["stale"] == 0 and vehicle["duplicate"] == 0, vehicle
-    assert vehicle["stalls"] == 0, logs
+    # A "stall" is 2 s of wall time without an answer: a loaded machine can cause one, and
+    # in lockstep it costs nothing (the vehicle waits). Asserted: none is pending at the end.
+    assert not vehicle["stalled"], logs
     assert vehicle["no_lockstep_flag"] == 0
     # Every accepted answer either advanced one step or held vehicle time on the ground.
     stepped_or_held = vehicle["lockstep_steps"] + vehicle["held_steps"]

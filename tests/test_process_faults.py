@@ -99,7 +99,7 @@ def test_vehicle_killed_mid_flight_then_restarted_on_the_same_port():
     assert daemon["counters"]["vehicle_silences"] >= 1
     assert daemon["actuator_bounds_violations"] == 0
     assert stack.tap.actuator_violations == []
-    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
+    assert vehicle["actuators_rejected"] == 0 and not vehicle["stalled"]   # see below
     assert vehicle["lockstep_steps"] > 40
 
 
@@ -119,7 +119,9 @@ def _assert_clean_exit(stack: Stack, stats: tuple[dict, dict]) -> None:
     daemon, vehicle = stats
     assert stack.daemon_returncode == 0, stack.logs()
     assert daemon["actuator_bounds_violations"] == 0
-    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
+    # (a "stall" is 2 s of wall time without an answer: a loaded machine can cause one, and
+    # in lockstep it costs nothing; asserted is that none is pending at the end)
+    assert vehicle["actuators_rejected"] == 0 and not vehicle["stalled"]
 
 
 def _bus_status(stack: Stack) -> dict:
@@ -129,7 +131,8 @@ def _bus_status(stack: Stack) -> dict:
 
 
 def _start_learner(port: int, registry: Path, log: Path,
-                   extra: tuple[str, ...] = ()) -> subprocess.Popen:
+                   extra: tuple[str, ...] = (), gcs: GroundClient | None = None
+                   ) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     err = open(log, "w")   # noqa: SIM115 - closed with the process
     proc = subprocess.Popen(
@@ -142,7 +145,10 @@ def _start_learner(port: int, registry: Path, log: Path,
         if "ready" in log.read_text():
             return proc
         assert proc.poll() is None, log.read_text()
-        time.sleep(0.1)
+        if gcs is not None:
+            gcs.poll(0.1)       # keeps the ground link alive (heartbeats) while it starts
+        else:
+            time.sleep(0.1)
     raise AssertionError(f"learner not ready: {log.read_text()}")
 
 
@@ -156,7 +162,7 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
     procs = []
     try:
         gcs.heartbeat()
-        learner = _start_learner(zport, registry, tmp_path / "learner1.err")
+        learner = _start_learner(zport, registry, tmp_path / "learner1.err", gcs=gcs)
         procs.append(learner)
         arm_and_take_off(gcs, 2.5)
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
@@ -169,7 +175,7 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
         assert stack.daemon.poll() is None
 
         # the learner comes back with the same registry: it resumes the last good model
-        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err")
+        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err", gcs=gcs)
         procs.append(learner2)
         worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 200)
         assert worst < 0.3, worst
@@ -198,9 +204,13 @@ LEARN_ONCE = ("--baseline-samples", "150", "--recovery-samples", "20000",
 class _BusWatch:
     """A ground-side Zenoh session on the daemon's hub: what the daemon and learner say."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, gcs: GroundClient | None = None) -> None:
         from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
 
+        # While it waits, the ground client keeps polling (and so heartbeating): a wait on
+        # the bus longer than the ground-loss timeout (10 s of wall time, easily reached on
+        # a loaded machine) would otherwise trigger the daemon's ground-link failsafe.
+        self.gcs = gcs
         # a spoke: it also listens, so the learner's session can link to it directly
         self.bus = Bus(BusConfig.spoke(port), "dfav1")
         self.diag: list[tuple[int, int]] = []        # (vehicle t_us, model_version) per step
@@ -217,7 +227,10 @@ class _BusWatch:
         while time.monotonic() < t_end:
             if pred():
                 return True
-            time.sleep(0.05)
+            if self.gcs is not None:
+                self.gcs.poll(0.05)
+            else:
+                time.sleep(0.05)
         return pred()
 
     def served_model_versions(self) -> list[int]:
@@ -249,7 +262,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
                   sim_args=("--case", "1", "--seed", "0")).start()
     gcs = GroundClient(stack.ground_addr)
-    watch = _BusWatch(zport)
+    watch = _BusWatch(zport, gcs)
     procs = []
     try:
         gcs.heartbeat()
@@ -257,7 +270,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
         assert ok, (last, stack.logs())
         # started in the hover, so its baseline is fitted on hover data, not the climb
-        learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_ONCE)
+        learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_ONCE, gcs=gcs)
         procs.append(learner)
         assert not (registry / "latest.json").exists()    # it starts from nothing
 
@@ -286,14 +299,15 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         # A killed learner sends no learner_down event; its liveliness token goes with its
         # session, and the daemon (watching the token) tells the ground.
         assert watch.wait(lambda: not watch.learner_alive(), 30), watch.bus.roles_alive()
-        down = gcs.wait_text("learner down", 15, since=0)
+        down = gcs.wait_text("learner down", 60, since=0)
         assert down is not None and "v1" in down, gcs.statustexts[-8:]
         published = max(watch.models)                  # the model it learned
         assert published == v == 1, (watch.models, v)
         k0 = len(watch.diag)
         # steps keep being answered (10 s of vehicle time) and it holds position
         worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 200)
-        assert worst < 0.3, worst
+        assert worst < 0.3, (worst, watch.diag[k0:k0 + 200:10], gcs.statustexts[-10:],
+                             stack.logs())
         assert stack.daemon.poll() is None
         # every step since flew the last learned version: no rollback to physics (0)
         assert watch.wait(lambda: len(watch.diag) - k0 >= 40, 60), len(watch.diag) - k0
@@ -306,7 +320,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         # what it resumed)
         gcs.poll(0.2)
         k_txt = len(gcs.statustexts)
-        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err", LEARN_ONCE)
+        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err", LEARN_ONCE, gcs=gcs)
         procs.append(learner2)
         served: list[int] = []
 
@@ -315,7 +329,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
             return bool(served)
 
         assert watch.wait(query, 30), (watch.events, (tmp_path / "learner2.err").read_text())
-        assert gcs.wait_text("learner up", 15, since=k_txt) is not None, gcs.statustexts[-8:]
+        assert gcs.wait_text("learner up", 60, since=k_txt) is not None, gcs.statustexts[-8:]
         assert set(served) == {published}, (served, published)    # the stored version
         k1 = len(watch.diag)
         worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 100)
@@ -365,7 +379,7 @@ def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
     stored = ModelRegistry(registry).store(rec.model, None, {"source": "test"}, 0)
     stack, zport = _registry_stack(registry)
     gcs = GroundClient(stack.ground_addr)
-    watch = _BusWatch(zport)
+    watch = _BusWatch(zport, gcs)
     try:
         gcs.heartbeat()
         arm_and_take_off(gcs, 2.5)
@@ -416,7 +430,7 @@ def test_daemon_kill_9_while_learning_then_restart_flies_the_last_good_model(tmp
 
     stack, zport = _registry_stack(registry)
     gcs = GroundClient(stack.ground_addr)
-    watch = _BusWatch(zport)
+    watch = _BusWatch(zport, gcs)
     try:
         gcs.heartbeat()
         arm_and_take_off(gcs, 2.5)

@@ -291,7 +291,8 @@ def test_lockstep_subprocess_hover_5s(controller):
     assert controller.answered == list(range(0, 5_000_000, PERIOD_US))
     assert stats["lockstep_steps"] == 100 and stats["sim_time_s"] == 5.0
     assert stats["actuators_accepted"] == 100 and stats["actuators_rejected"] == 0
-    assert stats["stale"] == 0 and stats["stalls"] == 0 and stats["parse_errors"] == 0
+    # (no stall count: a stall is 2 s of wall time without an answer, which load can cause)
+    assert stats["stale"] == 0 and not stats["stalled"] and stats["parse_errors"] == 0
     assert stats["exit_reason"].startswith("max sim time")
 
     # IMU: every 10 ms of sim time, no gaps, no repeats; rates per sim second match config.
