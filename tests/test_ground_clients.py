@@ -13,11 +13,9 @@ import json
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import pytest
-from helpers import MavproxySession, mavproxy_exe
+from helpers import MavproxySession, require_mavproxy, require_module
 
 from ground_tools.launcher import Stack, free_udp_port
 
@@ -78,7 +76,7 @@ async def _mavsdk_flight(udpin_port: int, ground_port: int) -> dict:
 
 
 def test_mavsdk_connects_arms_flies_offboard_and_disarms():
-    pytest.importorskip("mavsdk", minversion="4.0")
+    require_module("mavsdk", minversion="4.0")
     from mavsdk.asyncio.plugins.telemetry import FlightMode
 
     udpin = free_udp_port()
@@ -116,15 +114,24 @@ def test_mavsdk_connects_arms_flies_offboard_and_disarms():
 
 # ---------------------------------------------------------------------- MAVProxy
 def test_mavproxy_headless_sees_heartbeat_params_and_arms_disarms(tmp_path):
-    if mavproxy_exe() is None:
-        pytest.skip("MAVProxy (mavproxy.py) not installed")
+    require_mavproxy()
     stack = Stack().start()
     mp = MavproxySession(f"udpout:127.0.0.1:{stack.ground_port}", tmp_path)
     try:
         assert mp.wait("online system 1", 60), mp.tail()
         assert mp.wait("Received 26 parameters", 30), mp.tail()
         mp.say("param set COM_DISARM_PRFLT 60")      # so only our disarm ends the ground idle
-        time.sleep(0.5)
+        value = None
+        for _ in range(20):    # a condition: MAVProxy's cache shows it once PARAM_VALUE is back
+            mp.say("param show COM_DISARM_PRFLT")
+            line = mp.wait("COM_DISARM_PRFLT", 10)
+            words = [] if line is None else line.split()
+            if "COM_DISARM_PRFLT" in words[:-1]:
+                value = float(words[words.index("COM_DISARM_PRFLT") + 1])
+            if value == 60.0:
+                break
+            mp.collect(0.5)
+        assert value == 60.0, mp.tail()
         mp.say("arm throttle")
         assert mp.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), mp.tail()
         assert mp.wait(r"(^|\s)ARMED$", 20, regex=True), mp.tail()

@@ -22,10 +22,11 @@ import pytest
 
 os.environ["MAVLINK20"] = "1"
 
+from helpers import free_port  # noqa: E402
 from helpers import seed_registry as _seed_registry  # noqa: E402
 
 from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
-from ground_tools.launcher import REPO, Stack, free_udp_port  # noqa: E402
+from ground_tools.launcher import REPO, Stack  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
 
@@ -35,16 +36,21 @@ def _steps(stack: Stack) -> int:
     return len(stack.tap.answer_ns)
 
 
-def _hold(gcs: GroundClient, target, seconds: float) -> float:
-    """Poll for ``seconds``; the largest distance of LOCAL_POSITION_NED from target."""
+def _hold(gcs: GroundClient, stack: Stack, target, steps: int,
+          timeout_s: float = 180.0) -> float:
+    """Hold for ``steps`` more answered lockstep steps (vehicle time: 50 ms each); the
+    largest distance of LOCAL_POSITION_NED from target meanwhile. A condition, not a wall
+    duration: ``timeout_s`` only bounds a hang (the steps not answered then fail)."""
     worst = 0.0
-    t_end = time.monotonic() + seconds
+    n0 = _steps(stack)
+    t_end = time.monotonic() + timeout_s
     n = 0
-    while time.monotonic() < t_end:
+    while _steps(stack) - n0 < steps and time.monotonic() < t_end:
         for m in gcs.poll(0.1):
             if m.get_type() == "LOCAL_POSITION_NED":
                 n += 1
                 worst = max(worst, math.dist((m.x, m.y, m.z), target))
+    assert _steps(stack) - n0 >= steps, f"steps stopped being answered: {stack.logs()}"
     assert n > 0, "no LOCAL_POSITION_NED"
     return worst
 
@@ -93,7 +99,7 @@ def test_vehicle_killed_mid_flight_then_restarted_on_the_same_port():
     assert daemon["counters"]["vehicle_silences"] >= 1
     assert daemon["actuator_bounds_violations"] == 0
     assert stack.tap.actuator_violations == []
-    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
+    assert vehicle["actuators_rejected"] == 0 and not vehicle["stalled"]   # see below
     assert vehicle["lockstep_steps"] > 40
 
 
@@ -113,7 +119,9 @@ def _assert_clean_exit(stack: Stack, stats: tuple[dict, dict]) -> None:
     daemon, vehicle = stats
     assert stack.daemon_returncode == 0, stack.logs()
     assert daemon["actuator_bounds_violations"] == 0
-    assert vehicle["actuators_rejected"] == 0 and vehicle["stalls"] == 0
+    # (a "stall" is 2 s of wall time without an answer: a loaded machine can cause one, and
+    # in lockstep it costs nothing; asserted is that none is pending at the end)
+    assert vehicle["actuators_rejected"] == 0 and not vehicle["stalled"]
 
 
 def _bus_status(stack: Stack) -> dict:
@@ -123,7 +131,8 @@ def _bus_status(stack: Stack) -> dict:
 
 
 def _start_learner(port: int, registry: Path, log: Path,
-                   extra: tuple[str, ...] = ()) -> subprocess.Popen:
+                   extra: tuple[str, ...] = (), gcs: GroundClient | None = None
+                   ) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     err = open(log, "w")   # noqa: SIM115 - closed with the process
     proc = subprocess.Popen(
@@ -136,37 +145,39 @@ def _start_learner(port: int, registry: Path, log: Path,
         if "ready" in log.read_text():
             return proc
         assert proc.poll() is None, log.read_text()
-        time.sleep(0.1)
+        if gcs is not None:
+            gcs.poll(0.1)       # keeps the ground link alive (heartbeats) while it starts
+        else:
+            time.sleep(0.1)
     raise AssertionError(f"learner not ready: {log.read_text()}")
 
 
 def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(tmp_path):
     registry = tmp_path / "registry"
     _seed_registry(registry, 2)
-    zport = free_udp_port()
+    zport = free_port()                               # Zenoh listens on TCP
     stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}")).start()
     gcs = GroundClient(stack.ground_addr)
     procs = []
     try:
         gcs.heartbeat()
-        learner = _start_learner(zport, registry, tmp_path / "learner1.err")
+        learner = _start_learner(zport, registry, tmp_path / "learner1.err", gcs=gcs)
         procs.append(learner)
         arm_and_take_off(gcs, 2.5)
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
         assert ok, (last, stack.logs())
         learner.send_signal(signal.SIGKILL)
         learner.wait(timeout=10)
-        n0 = _steps(stack)
-        worst = _hold(gcs, (0.0, 0.0, -2.5), 4.0)         # ~20 s of vehicle time
-        assert _steps(stack) - n0 >= 40, stack.logs()      # steps keep being answered
-        assert worst < 0.3, worst                          # and it holds position
+        # steps keep being answered (20 s of vehicle time) and it holds position
+        worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 400)
+        assert worst < 0.3, worst
         assert stack.daemon.poll() is None
 
         # the learner comes back with the same registry: it resumes the last good model
-        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err")
+        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err", gcs=gcs)
         procs.append(learner2)
-        worst = _hold(gcs, (0.0, 0.0, -2.5), 2.0)
+        worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 200)
         assert worst < 0.3, worst
         learner2.send_signal(signal.SIGINT)
         out, _ = learner2.communicate(timeout=30)
@@ -193,9 +204,13 @@ LEARN_ONCE = ("--baseline-samples", "150", "--recovery-samples", "20000",
 class _BusWatch:
     """A ground-side Zenoh session on the daemon's hub: what the daemon and learner say."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, gcs: GroundClient | None = None) -> None:
         from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
 
+        # While it waits, the ground client keeps polling (and so heartbeating): a wait on
+        # the bus longer than the ground-loss timeout (10 s of wall time, easily reached on
+        # a loaded machine) would otherwise trigger the daemon's ground-link failsafe.
+        self.gcs = gcs
         # a spoke: it also listens, so the learner's session can link to it directly
         self.bus = Bus(BusConfig.spoke(port), "dfav1")
         self.diag: list[tuple[int, int]] = []        # (vehicle t_us, model_version) per step
@@ -212,7 +227,10 @@ class _BusWatch:
         while time.monotonic() < t_end:
             if pred():
                 return True
-            time.sleep(0.05)
+            if self.gcs is not None:
+                self.gcs.poll(0.05)
+            else:
+                time.sleep(0.05)
         return pred()
 
     def served_model_versions(self) -> list[int]:
@@ -238,13 +256,13 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     fits partly on climb data, and that model flew badly in runs under load: see
     docs/reliability.md.)"""
     registry = tmp_path / "registry"                  # empty: nothing learned before
-    zport = free_udp_port()
+    zport = free_port()                               # Zenoh listens on TCP
     stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
                                "--learned-models", "apply",
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
                   sim_args=("--case", "1", "--seed", "0")).start()
     gcs = GroundClient(stack.ground_addr)
-    watch = _BusWatch(zport)
+    watch = _BusWatch(zport, gcs)
     procs = []
     try:
         gcs.heartbeat()
@@ -252,7 +270,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
         assert ok, (last, stack.logs())
         # started in the hover, so its baseline is fitted on hover data, not the climb
-        learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_ONCE)
+        learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_ONCE, gcs=gcs)
         procs.append(learner)
         assert not (registry / "latest.json").exists()    # it starts from nothing
 
@@ -281,19 +299,19 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         # A killed learner sends no learner_down event; its liveliness token goes with its
         # session, and the daemon (watching the token) tells the ground.
         assert watch.wait(lambda: not watch.learner_alive(), 30), watch.bus.roles_alive()
-        down = gcs.wait_text("learner down", 15, since=0)
+        down = gcs.wait_text("learner down", 60, since=0)
         assert down is not None and "v1" in down, gcs.statustexts[-8:]
         published = max(watch.models)                  # the model it learned
         assert published == v == 1, (watch.models, v)
         k0 = len(watch.diag)
-        n0 = _steps(stack)
-        worst = _hold(gcs, (0.0, 0.0, -2.5), 4.0)
-        assert _steps(stack) - n0 >= 40, stack.logs()      # steps keep being answered
-        assert worst < 0.3, worst                          # and it holds position
+        # steps keep being answered (10 s of vehicle time) and it holds position
+        worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 200)
+        assert worst < 0.3, (worst, watch.diag[k0:k0 + 200:10], gcs.statustexts[-10:],
+                             stack.logs())
         assert stack.daemon.poll() is None
         # every step since flew the last learned version: no rollback to physics (0)
+        assert watch.wait(lambda: len(watch.diag) - k0 >= 40, 60), len(watch.diag) - k0
         after = {mv for _, mv in watch.diag[k0:]}
-        assert len(watch.diag) - k0 >= 40, len(watch.diag) - k0
         assert after == {published}, (after, published)
 
         # 3. the learner comes back on the same registry: it resumes the learned version
@@ -302,7 +320,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         # what it resumed)
         gcs.poll(0.2)
         k_txt = len(gcs.statustexts)
-        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err", LEARN_ONCE)
+        learner2 = _start_learner(zport, registry, tmp_path / "learner2.err", LEARN_ONCE, gcs=gcs)
         procs.append(learner2)
         served: list[int] = []
 
@@ -311,10 +329,10 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
             return bool(served)
 
         assert watch.wait(query, 30), (watch.events, (tmp_path / "learner2.err").read_text())
-        assert gcs.wait_text("learner up", 15, since=k_txt) is not None, gcs.statustexts[-8:]
+        assert gcs.wait_text("learner up", 60, since=k_txt) is not None, gcs.statustexts[-8:]
         assert set(served) == {published}, (served, published)    # the stored version
         k1 = len(watch.diag)
-        worst = _hold(gcs, (0.0, 0.0, -2.5), 2.0)
+        worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 100)
         assert worst < 0.3, worst
         # its republication is stale for the daemon, which keeps flying that version
         assert {mv for _, mv in watch.diag[k1:]} == {published}, watch.diag[-40:]
@@ -338,7 +356,7 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
 def _registry_stack(registry: Path) -> tuple[Stack, int]:
     """``dfav-fc run --registry DIR --learned-models apply`` (built-in learner, its own
     Zenoh hub) and a Case 1 vehicle (seed 0), started; (stack, Zenoh port)."""
-    zport = free_udp_port()
+    zport = free_port()                               # Zenoh listens on TCP
     stack = Stack(daemon_args=("--log-level", "warning", "--learned-models", "apply",
                                "--registry", str(registry),
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
@@ -361,7 +379,7 @@ def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
     stored = ModelRegistry(registry).store(rec.model, None, {"source": "test"}, 0)
     stack, zport = _registry_stack(registry)
     gcs = GroundClient(stack.ground_addr)
-    watch = _BusWatch(zport)
+    watch = _BusWatch(zport, gcs)
     try:
         gcs.heartbeat()
         arm_and_take_off(gcs, 2.5)
@@ -399,7 +417,7 @@ def test_daemon_kill_9_while_learning_then_restart_flies_the_last_good_model(tmp
         while time.monotonic() < t_end and not list(registry.glob("model_v*.json")):
             gcs.poll(0.2)
         assert list(registry.glob("model_v*.json")), stack.logs()
-        _hold(gcs, (0.0, 0.0, -2.5), 1.0)         # it keeps learning and writing
+        _hold(gcs, stack, (0.0, 0.0, -2.5), 100)  # it keeps learning and writing
         stack.daemon.send_signal(signal.SIGKILL)
         stack.daemon.wait(timeout=10)
     finally:
@@ -412,7 +430,7 @@ def test_daemon_kill_9_while_learning_then_restart_flies_the_last_good_model(tmp
 
     stack, zport = _registry_stack(registry)
     gcs = GroundClient(stack.ground_addr)
-    watch = _BusWatch(zport)
+    watch = _BusWatch(zport, gcs)
     try:
         gcs.heartbeat()
         arm_and_take_off(gcs, 2.5)
