@@ -218,8 +218,10 @@ class Stack:
             "--vehicle", f"{vehicle_addr[0]}:{vehicle_addr[1]}",
             "--ground-bind", f"127.0.0.1:{self.ground_port}", *daemon_args,
             *([] if wants_bus else ["--no-bus"])]
+        # The nominal vehicle (case 0) unless ``sim_args`` ask for another (the last flag
+        # wins): what the integration tests and the link bench were written against.
         self.sim_cmd = _cmd("sim_bridge.cli") + [
-            "run", "--clock", "lockstep", "--start", "ground", "--bind",
+            "run", "--case", "0", "--clock", "lockstep", "--start", "ground", "--bind",
             f"127.0.0.1:{self.sim_port}", "--peer", f"{sim_peer[0]}:{sim_peer[1]}",
             "--log-level", "warning", *sim_args]
         self.cwd = cwd

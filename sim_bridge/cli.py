@@ -49,12 +49,14 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     try:
         cfg = IdentificationConfig(duration_s=args.duration)
+        # The vehicle of (--case, --seed) as dfav-sim run draws it, flown in calm air without
+        # the fault: cases 1-3 share a seed's draw, so only the vehicle matters here.
         pcfg = plant_config(1, seed=args.seed, uncertainty=args.uncertainty, draw=args.draw)
     except ValueError as exc:
         print(f"dfav-sim identify: {exc}", file=sys.stderr)
         return 2
     rec, report = identification_flight(pcfg, config=cfg)
-    out: dict[str, Any] = {"seed": args.seed, "uncertainty": args.uncertainty,
+    out: dict[str, Any] = {"case": args.case, "seed": args.seed, "uncertainty": args.uncertainty,
                            "accepted": rec is not None, **report}
     if rec is not None and args.registry:
         stored = ModelRegistry(Path(args.registry)).store(
@@ -64,7 +66,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out, indent=2, default=str))
     else:
-        print(f"identification flight {args.duration:g} s, seed {args.seed}: "
+        print(f"identification flight {args.duration:g} s, case {args.case} vehicle, "
+              f"seed {args.seed}: "
               f"{'accepted' if rec is not None else 'refused'} ({report['gate']})")
         for o, terms in (report["active_terms"] or {}).items():
             print(f"  {o:14s} {', '.join(terms) or '(physics alone)'}")
@@ -84,8 +87,10 @@ def _peer(text: str) -> tuple[str, int] | None:
 # key (TOML key = argparse dest; '-' and '_' both accepted in TOML): type, default, help.
 # Types: int, float, str, bool; 'addr' is a "host:port" string, 'peer' also accepts "auto".
 RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
-    "case": ("int", 0, "scenario case 0..3 (see sim_bridge.scenario.CASES)"),
-    "seed": ("int", 0, "seed of the uncertainty draw and the turbulence"),
+    "case": ("int", 1, "scenario case 0..3 (sim_bridge.scenario.CASES; 0: the nominal vehicle, "
+                       "1-3: the --seed's uncertainty draw, the vehicle dfav-sim identify "
+                       "--seed identifies)"),
+    "seed": ("int", 0, "seed of the uncertainty draw (cases 1-3) and the turbulence"),
     "uncertainty": ("float", 0.3, "parametric uncertainty fraction (cases 1-3)"),
     "draw": ("str", "flyable", "'flyable': redraw an uncertainty draw whose true plant cannot "
                                "trim hover and 6/10 m/s level flight (with and without the "
@@ -106,8 +111,10 @@ RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
     "watchdog": ("float", 2.0, "watchdog timeout, s of wall time"),
     "resend_interval": ("float", 0.5, "re-send interval of a waiting trigger, s"),
     "realtime_step": ("float", 0.01, "largest plant step of the realtime clock, s"),
-    "start": ("str", "hover", "'hover' (trim at --altitude) or 'ground'"),
-    "altitude": ("float", 50.0, "hover start height above the floor (z = -altitude), m"),
+    "start": ("str", "ground", "'ground' (fan off on the floor, z = 0) or 'hover' (the true "
+                               "plant's trim at --altitude: it falls unless a controller "
+                               "flies it from the first step)"),
+    "altitude": ("float", 50.0, "--start hover: height above the floor (z = -altitude), m"),
     "max_sim_time": ("float", None, "stop after this much sim time, s"),
     "exit_when_idle": ("bool", False, "exit when the controller stops answering"),
     "noise": ("bool", True, "sensor noise on/off"),
@@ -298,7 +305,12 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("identify", help="identification flight of the simulated vehicle "
                                         "(in-process, calm air); baseline model into a "
                                         "registry that dfav-fc run --registry resumes")
-    i.add_argument("--seed", type=int, default=0, help="the vehicle: uncertainty draw seed")
+    i.add_argument("--case", type=int, default=RUN_OPTIONS["case"][1], choices=[1, 2, 3],
+                   help="the vehicle of dfav-sim run --case C --seed S (cases 1-3 draw the "
+                        "same vehicle for a seed; the identification flight is in calm air, "
+                        "without the fault) (default: %(default)s, as dfav-sim run)")
+    i.add_argument("--seed", type=int, default=RUN_OPTIONS["seed"][1],
+                   help="the vehicle: uncertainty draw seed, as dfav-sim run --seed")
     i.add_argument("--uncertainty", type=float, default=0.3, help="parametric uncertainty")
     i.add_argument("--draw", choices=["flyable", "any"], default="flyable",
                    help="the vehicle of --seed as dfav-sim run --draw draws it")

@@ -269,7 +269,7 @@ def test_lockstep_subprocess_hover_5s(controller):
     """`dfav-sim run` in its own process; the controller answers every trigger with trim."""
     port = free_udp_port()
     to = ("127.0.0.1", port)
-    cmd = dfav_sim_command() + ["run", "--case", "0", "--seed", "1",
+    cmd = dfav_sim_command() + ["run", "--case", "0", "--seed", "1", "--start", "hover",
            "--clock", "lockstep", "--bind", f"127.0.0.1:{port}",
            "--peer", f"127.0.0.1:{controller.addr[1]}", "--max-sim-time", "5",
            "--resend-interval", "0.2", "--log-level", "warning"]
