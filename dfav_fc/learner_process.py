@@ -9,9 +9,13 @@ It answers queries for the current model, so a controller started later gets it,
 ``--registry DIR`` it persists every accepted model and resumes the last good one on
 restart (republished at start).
 
-The learner's data thresholds are flags: the defaults are the daemon's (a baseline after
-2000 samples; the daemon forwards one sample per HIGHRES_IMU, 100 Hz of vehicle time, so
-about 20 s); tests and short demos lower ``--baseline-samples``.
+It gets data only from a daemon started with ``--learner external`` (the only mode in which
+the daemon publishes measurements), and the daemon takes its models only then.
+
+The learner's data thresholds are flags; the defaults are the built-in thread's
+(``learner.STACK_LEARNER``: a baseline after 400 samples, a recovery after 150 post-change
+samples; the daemon forwards one sample per HIGHRES_IMU, 100 Hz of vehicle time, so 4 s and
+1.5 s).
 
 Exit: after ``--duration`` seconds (wall clock), on SIGINT/SIGTERM, or when the learner
 thread stops by itself (exit code 1). A JSON status line goes to stdout at exit.
@@ -34,9 +38,9 @@ from dfav_fc.schema import MeasurementMsg, SchemaError, validate_vehicle_id
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from dfav_fc.learner import LearnerConfig
+    from dfav_fc.learner import STACK_LEARNER
 
-    d = LearnerConfig()
+    d = STACK_LEARNER
     p.add_argument("--vehicle-id", required=True, help="vehicle to learn for ([A-Za-z0-9_-])")
     p.add_argument("--registry", default=None, metavar="DIR",
                    help="persist accepted models here and resume the latest on start")
@@ -60,16 +64,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def learner_config(args: argparse.Namespace) -> Any:
-    from dfav_fc.learner import LearnerConfig
+    from dfav_fc.learner import STACK_LEARNER
 
-    d = LearnerConfig()
+    d = STACK_LEARNER
     buffer = replace(d.buffer, max_gap_us=args.max_gap_us)
     gyro = replace(d.gyro, max_gap_us=args.max_gap_us)
-    return LearnerConfig(queue_size=args.queue_size, buffer=buffer, gyro=gyro,
-                         baseline_samples=args.baseline_samples, n_folds=args.n_folds,
-                         holdout_fraction=args.holdout_fraction,
-                         recovery_samples=args.recovery_samples,
-                         recovery_max_samples=args.recovery_max_samples)
+    return replace(d, queue_size=args.queue_size, buffer=buffer, gyro=gyro,
+                   baseline_samples=args.baseline_samples, n_folds=args.n_folds,
+                   holdout_fraction=args.holdout_fraction,
+                   recovery_samples=args.recovery_samples,
+                   recovery_max_samples=args.recovery_max_samples)
 
 
 def main(args: argparse.Namespace) -> int:
