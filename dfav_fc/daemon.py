@@ -561,8 +561,14 @@ def main(args: argparse.Namespace) -> int:
             print(f"dfav-fc run: start-up failed: {type(exc).__name__}: {exc}",
                   file=sys.stderr, flush=True)
             return 1
-        print(f"dfav-fc run: ready in {time.monotonic() - t0:.1f} s; {daemon.summary()}",
-              flush=True)
+        problem = daemon.loop.controller.problem
+        notice = problem.uncompiled_notice()
+        if notice:
+            bar = "!" * 78
+            print(f"{bar}\ndfav-fc run: {notice}\n{bar}", file=sys.stderr, flush=True)
+        print(f"dfav-fc run: ready in {time.monotonic() - t0:.1f} s; {daemon.summary()}; "
+              f"MPC {'compiled' if problem.compiled else 'UNCOMPILED'}; "
+              f"{_learner_summary(daemon, args, learner)}", flush=True)
         code = daemon.run()
         print(f"dfav-fc stats: {json.dumps(daemon.stats(), sort_keys=True, default=str)}",
               flush=True)
@@ -579,6 +585,18 @@ def main(args: argparse.Namespace) -> int:
                 daemon.stack.flight_log.save(cfg.flight_log)
         daemon.close()
     return code
+
+
+def _learner_summary(daemon: Daemon, args: argparse.Namespace, learner) -> str:
+    """Which learner runs and whether its models fly (for the ready line)."""
+    mode = getattr(args, "learner", "builtin")
+    models = "apply" if daemon.stack.config.apply_models else "shadow"
+    if mode != "builtin":
+        return f"learner {mode}" + (f" (models {models})" if mode == "external" else "")
+    if learner is None:
+        return f"learner none (controller {daemon.config.controller} takes no learned model)"
+    v = learner.status()["current_version"]
+    return f"learner builtin (models {models}" + (f"; resumed v{v})" if v else ")")
 
 
 def _attach_learner(daemon: Daemon, args: argparse.Namespace):

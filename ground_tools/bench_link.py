@@ -43,6 +43,12 @@ def run_bench(duration_s: float = 10.0, controller: str = "proposed") -> dict[st
     t0 = time.monotonic()
     stack.start()
     startup_s = time.monotonic() - t0
+    compiled = "MPC UNCOMPILED" not in stack.ready_line
+    if not compiled:       # once, loudly, with the cost the daemon measured at start
+        said = [ln for ln in stack.logs().splitlines() if "MPC uncompiled" in ln]
+        print(f"{'!' * 78}\ndfav-fc bench link: "
+              f"{said[0] if said else 'the daemon runs the MPC uncompiled'}\n{'!' * 78}",
+              file=sys.stderr, flush=True)
     gcs = GroundClient(stack.ground_addr)
     try:
         gcs.heartbeat()
@@ -73,6 +79,7 @@ def run_bench(duration_s: float = 10.0, controller: str = "proposed") -> dict[st
         "daemon_step_compute_ms_median": daemon.get("step_compute_ms_median"),
         "daemon_step_compute_ms_p99": daemon.get("step_compute_ms_p99"),
         "controller": controller,
+        "mpc_compiled": compiled,
         "controller_modes": daemon.get("controller_modes"),
         "vehicle_lockstep_steps": vehicle.get("lockstep_steps"),
         "vehicle_actuators_rejected": vehicle.get("actuators_rejected"),

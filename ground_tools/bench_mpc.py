@@ -43,6 +43,10 @@ def _fly(solver: str, args: argparse.Namespace) -> dict:
     loop = make_loop("cfc", ref, params, config=cfg)
     setup_s = time.perf_counter() - t0
     prob = loop.controller.problem
+    notice = prob.uncompiled_notice() if solver == "sqp" else None
+    if notice:       # once, loudly: the figures below are not the compiled MPC's
+        print(f"{'!' * 78}\ndfav-fc bench mpc: {notice}\n{'!' * 78}", file=sys.stderr,
+              flush=True)
     parts: list[tuple[float, float]] = []
 
     def hook(_m, _o) -> None:

@@ -2,8 +2,15 @@
 
 Only small, stage-structured functions are compiled (a stage linearisation mapped over the
 horizon), never the expanded NLP: code size stays independent of the horizon and a compile
-takes seconds. The cache key is a hash of everything that defines the problem plus the CasADi
-version, so a restarted daemon loads the object in milliseconds.
+takes seconds. The cache key is a hash of everything that defines the problem, the CasADi
+version, the compiler flags and, for ``-march=native``, the CPU (model and instruction-set
+flags), so a restarted daemon loads the object in milliseconds and a cache moved to another
+CPU (a Docker image) compiles anew instead of dying with an illegal instruction.
+
+``DFAV_MARCH`` picks the target: ``native`` (default: this CPU), ``portable`` (no ``-march``:
+the compiler's default for the architecture, what the Docker image uses) or any gcc
+``-march`` value. Without a C compiler (``$CC``, ``gcc`` or ``cc``) nothing is compiled and
+the function runs on CasADi's virtual machine, several times slower (``Compiled.reason``).
 """
 
 from __future__ import annotations
@@ -30,32 +37,70 @@ def problem_hash(key: str) -> str:
     return hashlib.sha256(f"{key}|casadi={ca.__version__}".encode()).hexdigest()[:20]
 
 
+def default_flags() -> tuple[str, ...]:
+    """Compiler flags from ``DFAV_MARCH`` (module docstring)."""
+    march = os.environ.get("DFAV_MARCH", "native").strip() or "native"
+    return ("-O2",) if march == "portable" else ("-O2", f"-march={march}")
+
+
+def cpu_fingerprint() -> str:
+    """The CPU a ``-march=native`` object was built for: model name and ISA flags."""
+    import platform
+
+    model = flags = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                k, _, v = line.partition(":")
+                k = k.strip().lower()
+                if k in ("model name", "cpu model") and not model:
+                    model = v.strip()
+                elif k in ("flags", "features") and not flags:
+                    flags = " ".join(sorted(v.split()))
+                if model and flags:
+                    break
+    except OSError:
+        pass
+    return f"{platform.machine()}|{model or platform.processor()}|{flags}"
+
+
+def find_compiler() -> str | None:
+    """The C compiler compile_function would use, or None."""
+    return shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+
+
 @dataclass(frozen=True)
 class Compiled:
     function: ca.Function
-    compiled: bool        # False: fell back to CasADi's virtual machine (no compiler)
+    compiled: bool        # False: fell back to CasADi's virtual machine (see reason)
     cache_hit: bool
     path: Path | None
+    reason: str = ""      # why not compiled ("" when compiled)
 
 
 def compile_function(fn: ca.Function, key: str, cache_dir: Path | None = None,
-                     flags: tuple[str, ...] = ("-O2", "-march=native")) -> Compiled:
+                     flags: tuple[str, ...] | None = None) -> Compiled:
     """Return ``fn`` compiled to native code, from the cache when present.
 
     Writes to a temporary file and renames atomically so concurrent processes (e.g. the
     parallel evaluation) never load a half-written object.
     """
+    flags = default_flags() if flags is None else tuple(flags)
     cache_dir = cache_dir or default_cache_dir()
     name = fn.name()
-    so = cache_dir / f"{name}_{problem_hash(key)}.so"
+    target = "|".join(flags)
+    if any(f == "-march=native" for f in flags):
+        target += "|" + cpu_fingerprint()
+    so = cache_dir / f"{name}_{problem_hash(key + '|' + target)}.so"
     if so.exists():
         try:
             return Compiled(ca.external(name, str(so)), True, True, so)
         except RuntimeError:
             so.unlink(missing_ok=True)  # corrupt object: rebuild below
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    cc = find_compiler()
     if cc is None:
-        return Compiled(fn, False, False, None)
+        return Compiled(fn, False, False, None,
+                        f"no C compiler found (CC={os.environ.get('CC', '')!r}, gcc, cc)")
     cache_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
         src = Path(tmp) / f"{name}.c"
@@ -74,6 +119,7 @@ def compile_function(fn: ca.Function, key: str, cache_dir: Path | None = None,
             res = subprocess.run([cc, "-O2", "-fPIC", "-shared", str(src), "-o", str(out),
                                   "-lm"], capture_output=True, text=True)
         if res.returncode != 0:
-            return Compiled(fn, False, False, None)
+            return Compiled(fn, False, False, None,
+                            f"{cc} failed: {res.stderr.strip().splitlines()[-1:]}")
         os.replace(out, so)
     return Compiled(ca.external(name, str(so)), True, False, so)

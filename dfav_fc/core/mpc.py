@@ -183,6 +183,7 @@ class ProblemOne:
         self.terminal_weight = self._terminal_weight()
         self.compiled = False
         self.cache_hit = False
+        self.compile_reason = "not compiled (MpcConfig.compile is off)"
         if config.solver == "sqp":
             self._build_sqp()
         else:
@@ -392,6 +393,7 @@ class ProblemOne:
             comp = compile_function(qp_data, self.problem_key())
             self._qp_data, self.compiled, self.cache_hit = (comp.function, comp.compiled,
                                                              comp.cache_hit)
+            self.compile_reason = comp.reason
         else:
             self._qp_data = qp_data
         self._h = h
@@ -448,6 +450,32 @@ class ProblemOne:
         self._cost = ca.Function("cost", [w, xref, uref], [cost])
 
     # ------------------------------------------------------------------ solve
+    def time_solve_ms(self, n: int = 10) -> float:
+        """Median wall time of ``n`` solves (after one not counted) from a state 0.3 m off a
+        hover reference, the warm start reset afterwards: what the MPC part of one control
+        action costs on this machine."""
+        x0 = np.zeros(NX)
+        x0[0] = 0.3
+        xref = np.zeros((self.n + 1, NX))
+        uref = np.tile([self.params.mass_kg * self.params.g_m_s2, 0.0, 0.0, 0.0], (self.n, 1))
+        times = []
+        for _ in range(max(1, n) + 1):
+            t0 = time.perf_counter()
+            self.solve(x0, xref, uref)
+            times.append((time.perf_counter() - t0) * 1e3)
+        self.reset_warm_start()
+        times = times[1:]
+        return float(np.median(times))
+
+    def uncompiled_notice(self, n: int = 10) -> str | None:
+        """None when the default solver runs compiled; otherwise the one loud line a
+        daemon or bench prints at start, with the cost measured here."""
+        if self.config.solver != "sqp" or self.compiled:
+            return None
+        return (f"MPC uncompiled: about {self.time_solve_ms(n):.0f} ms per action "
+                f"({self.compile_reason}; the figures of README.md assume the compiled MPC; "
+                f"install gcc, or set CC, and restart)")
+
     def reset_warm_start(self) -> None:
         self._warm = _Warm()
 
