@@ -31,10 +31,10 @@ demo: $(STAMP)
 demo-quick: $(STAMP)
 	$(BIN)/dfav-gcs demo --quick
 
+# The three benches in one run: every figure into docs/results/bench.json, and the README's
+# figures table regenerated from it (ground_tools/bench_results.py).
 bench: $(STAMP)
-	$(BIN)/dfav-fc bench mpc
-	$(BIN)/dfav-fc bench learner
-	$(BIN)/dfav-fc bench link
+	$(BIN)/python -m ground_tools.bench_results
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -53,6 +53,12 @@ def _kind_names() -> tuple[str, ...]:
     return kinds.NAMES
 
 
+def _learning_kinds() -> tuple[str, ...]:
+    from dfav_fc.core import kinds
+
+    return tuple(k.name for k in kinds.KINDS.values() if k.learner)
+
+
 S = Setting
 SETTINGS: tuple[Setting, ...] = (
     # --- links
@@ -146,7 +152,9 @@ SETTINGS: tuple[Setting, ...] = (
     S("vehicle_id", "str", "Zenoh namespace dfav/<id>/... of this vehicle", default="dfav1"),
     S("bus", "bool", "the Zenoh bus (--no-bus: no telemetry, no external models; the "
       "built-in learner still runs)", default=True),
-    S("learner", "str", "builtin thread, external (dfav-fc learner), or off", default="builtin",
+    S("learner", "str", "builtin thread (only for the controllers that learn: "
+      f"{', '.join(_learning_kinds())}), external (dfav-fc learner; the only mode that "
+      "publishes measurements), or off", default="builtin",
       choices=("builtin", "external", "off")),
     S("learned_models", "str", "shadow: learn and publish, fly on physics; apply: the "
       "controller takes the learned models (watchdog-guarded)", default="shadow",

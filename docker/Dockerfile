@@ -16,7 +16,11 @@ COPY ground_tools ./ground_tools
 RUN pip install --no-cache-dir . && rm -rf /root/.cache
 
 USER dfav
+# DFAV_MARCH=portable: the MPC's C code is compiled for the architecture's default target,
+# not -march=native, so the image runs on any CPU of its architecture (a native object is
+# cached per CPU and would be compiled anew on another one).
 ENV DFAV_CACHE_DIR=/home/dfav/.cache/dfav \
+    DFAV_MARCH=portable \
     PYTHONUNBUFFERED=1
 # Compile the MPC's C code at build time so containers start in milliseconds.
 RUN python -c "from dfav_fc.core.params import VehicleParams; \

@@ -96,7 +96,8 @@ RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
                                "trim hover and 6/10 m/s level flight (with and without the "
                                "wing fault) inside 80 % of its actuators; 'any': the raw draw"),
     "fault_time": ("float", 3.0, "case 3: wing-fault time, s"),
-    "fault_wing": ("str", "right", "case 3: 'left' or 'right'"),
+    "fault_wing": ("str", "right", "case 3: the wing lost, 'left' or 'right' (the flyable draw "
+                                   "checks that fault; dfav-sim identify assumes 'right')"),
     "clock": ("str", "lockstep", "'lockstep' or 'realtime'"),
     "bind": ("addr", "127.0.0.1:14560", "vehicle UDP address host:port"),
     "peer": ("peer", "127.0.0.1:14561", "controller address host:port, or 'auto' (learn)"),

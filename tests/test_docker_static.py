@@ -1,5 +1,6 @@
 """Static checks of docker/ (no Docker engine runs here): what the files say must hold."""
 
+import os
 import re
 import shlex
 import tomllib
@@ -102,3 +103,22 @@ def test_dockerfile_is_slim_non_root_and_copies_what_exists():
                 assert (ROOT / src).exists(), f"COPY source {src} missing"
     for cmd in ("dfav-fc", "dfav-sim", "dfav-gcs"):
         assert cmd in SCRIPTS
+
+
+def test_the_image_compiles_the_mpc_for_a_portable_target():
+    """A -march=native object built on the build host would die with an illegal
+    instruction on another CPU; the image compiles for the architecture's default."""
+    from dfav_fc.core import codegen
+
+    assert re.search(r"^\s*DFAV_MARCH=portable\b", DOCKERFILE, re.M)
+    env = DOCKERFILE.index("DFAV_MARCH=portable")
+    assert env < DOCKERFILE.index("make_loop("), "set before the build-time compile"
+    old = os.environ.get("DFAV_MARCH")
+    try:
+        os.environ["DFAV_MARCH"] = "portable"
+        assert not any(f.startswith("-march") for f in codegen.default_flags())
+    finally:
+        if old is None:
+            os.environ.pop("DFAV_MARCH", None)
+        else:
+            os.environ["DFAV_MARCH"] = old

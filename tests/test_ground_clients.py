@@ -86,7 +86,7 @@ def test_mavsdk_connects_arms_flies_offboard_and_disarms():
     # and 60 s idle disarm: between arm and offboard start a client spends ~1 s of wall
     # time, which lockstep (~10x real time here) turns into 10 s on the ground
     stack = Stack(daemon_args=("--ground-out", f"127.0.0.1:{udpin}",
-                               "--offboard-timeout", "3", "--idle-disarm", "60")).start()
+                               )).start()
     try:
         # MAVSDK's native library and event loop run in a process of their own: state left
         # in this test process by other tests (Zenoh sessions) made the flight fail.

@@ -50,3 +50,13 @@ def test_identify_stores_a_baseline_the_learner_resumes(tmp_path):
     assert learner.status()["current_version"] == 1
     bad = run_cli("identify", "--duration", "1")
     assert bad.returncode == 2 and "at least 5 s" in bad.stderr
+
+
+def test_docs_table_of_run_options_is_generated_from_them():
+    from pathlib import Path
+
+    from sim_bridge import run_docs
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "interfaces.md").read_text()
+    assert run_docs.markdown() in doc, \
+        "regenerate with: python -m sim_bridge.run_docs --write docs/interfaces.md"
