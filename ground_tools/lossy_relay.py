@@ -1,6 +1,6 @@
 """A UDP relay that lies: it drops, delays, duplicates and reorders datagrams at set rates.
 
-For tests of links that are not perfect (issue 15): put it between a client and a server
+For tests of links that are not perfect (docs/reliability.md): put it between a client and a server
 on loopback. The client sends to :attr:`LossyRelay.listen_addr`; the relay forwards each
 datagram to ``target`` from its own upstream socket (:attr:`LossyRelay.upstream_addr`, the
 address the server sees, and must trust); the server's answers go back to the newest

@@ -82,11 +82,10 @@ def test_mavsdk_connects_arms_flies_offboard_and_disarms():
     from mavsdk.asyncio.plugins.telemetry import FlightMode
 
     udpin = free_udp_port()
-    # 3 s offboard timeout: see test_daemon_integration (lockstep vs a stalled client)
-    # and 60 s idle disarm: between arm and offboard start a client spends ~1 s of wall
-    # time, which lockstep (~10x real time here) turns into 10 s on the ground
-    stack = Stack(daemon_args=("--ground-out", f"127.0.0.1:{udpin}",
-                               )).start()
+    # The daemon's default timers, as the README promises: on the ground vehicle time is
+    # held (the idle disarm counts wall time), and MAVSDK keeps re-sending the offboard
+    # setpoint often enough for the 1 s offboard timeout at the lockstep speed.
+    stack = Stack(daemon_args=("--ground-out", f"127.0.0.1:{udpin}")).start()
     try:
         # MAVSDK's native library and event loop run in a process of their own: state left
         # in this test process by other tests (Zenoh sessions) made the flight fail.

@@ -1,9 +1,9 @@
 """Vehicle parameters: the one typed, documented place for every physical constant.
 
 The paper (Sec. 4.1) gives only mass, inertia, vane lever arms and g. The rest comes from
-public ducted-fan simulator models (SHC09 / ductedfan4 Gazebo models) as collected in
-DESIGN.md sec. 2, or was chosen here so that hover and forward flight trim with margin;
-each field's metadata says which. ``docs/model.md`` renders this table.
+public ducted-fan simulator models (SHC09 / ductedfan4 Gazebo models; docs/model.md,
+"Parameters not in the paper"), or was chosen here so that hover and forward flight trim with
+margin; each field's metadata says which. ``docs/model.md`` renders this table.
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 PAPER = "paper Sec. 4.1"
-DESIGN = "DESIGN.md sec. 2 (SHC09/ductedfan4 models)"
+# Not in the paper: the coherent set of public ducted-fan simulator models, see docs/model.md.
+SIMULATORS = "SHC09/ductedfan4 simulator models, see docs/model.md"
 CHOSEN = "chosen here (not in the paper), see docs/model.md"
 
 
@@ -37,30 +38,30 @@ class VehicleParams:
     l1_m: float = _p(0.17, "m", 0.01, 1.0, PAPER, "vane lever arm, roll/pitch (l_1)", False)
     l2_m: float = _p(0.06, "m", 0.01, 1.0, PAPER, "vane lever arm, yaw (l_2)", False)
     g_m_s2: float = _p(9.8, "m/s^2", 9.0, 10.5, PAPER, "gravitational acceleration g", False)
-    rho_kg_m3: float = _p(1.225, "kg/m^3", 0.5, 1.5, DESIGN, "air density rho", False)
-    a_wt_n_s2: float = _p(2.8964e-5, "N/(rad/s)^2", 1e-6, 1e-3, DESIGN,
+    rho_kg_m3: float = _p(1.225, "kg/m^3", 0.5, 1.5, SIMULATORS, "air density rho", False)
+    a_wt_n_s2: float = _p(2.8964e-5, "N/(rad/s)^2", 1e-6, 1e-3, SIMULATORS,
                           "thrust coefficient A_wT: T = A_wT omega_r^2")
-    k_ws_nm_s2: float = _p(5.7792e-7, "N m/(rad/s)^2", 0.0, 1e-4, DESIGN,
+    k_ws_nm_s2: float = _p(5.7792e-7, "N m/(rad/s)^2", 0.0, 1e-4, SIMULATORS,
                            "fan torque coefficient k_ws: Q = k_ws omega_r^2")
-    a_fd_m2: float = _p(0.0408, "m^2", 1e-3, 1.0, DESIGN, "fan disk area A_fd", False)
-    i_fan_kg_m2: float = _p(3.7e-5, "kg m^2", 0.0, 1e-2, DESIGN, "fan rotor inertia I_f")
-    a_cs_kg_m: float = _p(0.02, "N m/((m/s)^2 m rad)", 0.0, 1.0, DESIGN,
+    a_fd_m2: float = _p(0.0408, "m^2", 1e-3, 1.0, SIMULATORS, "fan disk area A_fd", False)
+    i_fan_kg_m2: float = _p(3.7e-5, "kg m^2", 0.0, 1e-2, SIMULATORS, "fan rotor inertia I_f")
+    a_cs_kg_m: float = _p(0.02, "N m/((m/s)^2 m rad)", 0.0, 1.0, SIMULATORS,
                           "vane force coefficient A_cs: M_cs = A_cs V_af^2 u_s2")
-    a_ar_kg_m: float = _p(0.001994506394144456, "N m/(m/s)^2", 0.0, 1.0, DESIGN,
+    a_ar_kg_m: float = _p(0.001994506394144456, "N m/(m/s)^2", 0.0, 1.0, SIMULATORS,
                           "anti-rotation coefficient A_ar = 2 rho A_fd k_ws / A_wT "
                           "(cancels fan torque at every hover thrust)")
-    a_ld_kg_m: float = _p(0.034, "N/(m/s)^2", 0.0, 1.0, DESIGN, "duct lift coefficient A_Ld")
-    a_dd_kg_m: float = _p(0.010, "N/(m/s)^2", 0.0, 1.0, DESIGN, "duct drag coefficient A_Dd")
+    a_ld_kg_m: float = _p(0.034, "N/(m/s)^2", 0.0, 1.0, SIMULATORS, "duct lift coefficient A_Ld")
+    a_dd_kg_m: float = _p(0.010, "N/(m/s)^2", 0.0, 1.0, SIMULATORS, "duct drag coefficient A_Dd")
     eps_d_m: float = _p(0.02, "m", -0.5, 0.5, CHOSEN,
                         "height of the duct aerodynamic centre above the CG (epsilon_D)")
     eps_drag_m: float = _p(0.03, "m", -0.5, 0.5, CHOSEN,
                            "height of the momentum-drag line above the CG (epsilon_drag)")
     zeta_ratio: float = _p(0.5, "1", 0.0, 1.0, CHOSEN,
                            "momentum-drag ratio zeta = (V_sx - V'_sx)/V_sx (Eq. 8)")
-    a_lw_kg_m: float = _p(0.054, "N/((m/s)^2 rad)", 0.0, 1.0, DESIGN,
+    a_lw_kg_m: float = _p(0.054, "N/((m/s)^2 rad)", 0.0, 1.0, SIMULATORS,
                           "half-wing lift slope A_Lw (lift = A_Lw V^2 sin(a) cos(a))")
-    a_dw_kg_m: float = _p(0.0025, "N/(m/s)^2", 0.0, 1.0, DESIGN, "half-wing drag A_Dw")
-    a_m_kg: float = _p(-0.001, "N m/((m/s)^2 rad)", -1.0, 1.0, DESIGN,
+    a_dw_kg_m: float = _p(0.0025, "N/(m/s)^2", 0.0, 1.0, SIMULATORS, "half-wing drag A_Dw")
+    a_m_kg: float = _p(-0.001, "N m/((m/s)^2 rad)", -1.0, 1.0, CHOSEN,
                        "half-wing pitching-moment slope A_M (negative: statically stable)")
     l_w_m: float = _p(0.2, "m", 0.0, 2.0, CHOSEN,
                       "lever arm from B_z to each wing's aerodynamic centre (l_w)", False)
@@ -111,8 +112,8 @@ class VehicleParams:
 class ActuatorLimits:
     """Actuator ranges and first-order lags of the fan and the four vanes."""
 
-    omega_r_max_rad_s: float = 1040.0  # T_max ~ 2 m g (DESIGN.md sec. 2)
-    delta_max_rad: float = 0.35        # vane deflection limit (DESIGN.md sec. 2)
+    omega_r_max_rad_s: float = 1040.0  # T_max ~ 2 m g (simulator models, docs/model.md)
+    delta_max_rad: float = 0.35        # vane deflection limit (simulator models, docs/model.md)
     tau_fan_s: float = 0.05            # fan speed lag (chosen; typical small BLDC + prop)
     tau_vane_s: float = 0.02           # vane servo lag (chosen; typical micro servo)
 
