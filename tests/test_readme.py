@@ -286,6 +286,13 @@ def test_the_readme_command_table_is_the_one_this_test_walks_through():
 def parse(argv: list[str]):
     """The entry point's real argument parser on a documented command line."""
     prog, rest = argv[0], argv[1:]
+    if argv[:3] == ["python", "-m", "ground_tools.evaluation"]:
+        import argparse
+
+        from ground_tools import evaluation
+        p = argparse.ArgumentParser(prog="python -m ground_tools.evaluation", exit_on_error=False)
+        evaluation.add_arguments(p)
+        return p.parse_args(argv[3:])
     if prog == "dfav-sim":
         from sim_bridge.cli import build_parser
         return build_parser().parse_args(rest)
@@ -570,7 +577,8 @@ def test_deployment_md_fleet_demo_is_what_the_fleet_test_flies():
 
 # ---------------------------------------------------------------------- every doc command
 def documented_commands() -> list[tuple[str, str]]:
-    """(file, command) of every dfav-* line in a fenced block of README.md and docs/*.md."""
+    """(file, command) of every dfav-* (and ``python -m ground_tools.evaluation``) line in a
+    fenced block of README.md and docs/*.md."""
     out = []
     for path in [README, *DOCS]:
         for block in fenced_blocks(path.read_text()):
@@ -578,7 +586,9 @@ def documented_commands() -> list[tuple[str, str]]:
                 toks = line.split()
                 while toks and re.match(r"^[A-Z_]+=", toks[0]):     # VAR=value prefixes
                     toks.pop(0)
-                if toks and toks[0] in PROGRAMS and "<--" not in line and "-->" not in line:
+                study = toks[:3] == ["python", "-m", "ground_tools.evaluation"]
+                if toks and (toks[0] in PROGRAMS or study) and "<--" not in line \
+                        and "-->" not in line:
                     out.append((path.name, " ".join(toks)))
     return out
 
