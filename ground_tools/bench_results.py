@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import math
 import os
 import platform
 import sys
@@ -98,11 +97,12 @@ ROWS: tuple[tuple[str, Any, str], ...] = (
 def render(bench: dict[str, Any]) -> str:
     """The README's figures table (with its markers) from the results file's contents."""
     m = bench["machine"]
+    load = f"{m['load_average_1min_at_start']:g} at the start"
+    if "load_average_1min_at_end" in m:
+        load += f" and {m['load_average_1min_at_end']:g} at the end"
     lines = [BEGIN, "",
              f"Measured by `make bench` on {m['cpus']} cores ({m['cpu']}), 1-minute load "
-             f"average {m['load_average_1min_at_start']:g} at the start and "
-             f"{m.get('load_average_1min_at_end', math.nan):g} at the end (other jobs share "
-             f"the machine), {m['date']}; every figure "
+             f"average {load} (other jobs shared the machine), {m['date']}; every figure "
              "with its context in [docs/results/bench.json](docs/results/bench.json). "
              "Other machines give other figures.", "",
              "| what | figure | command |", "|---|---|---|"]

@@ -328,7 +328,33 @@ def test_commands_that_take_minutes_parse_as_written(cell):
             parse(argv_of(variant, **subst))
 
 
-def test_readme_walkthrough(tmp_path):
+@pytest.fixture(scope="module")
+def make_demo(tmp_path_factory):
+    """The quick start's ``make demo``, started in the background by the first test that
+    asks for it and read by test_quick_start_...: it flies in lockstep, so the flights
+    beside it change none of its numbers, and the two lockstep pairs share the cores."""
+    if not (REPO / ".venv" / ".installed").exists():
+        yield None          # make demo would create .venv first: see the quick-start test
+        return
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    logs = tmp_path_factory.mktemp("make-demo")
+    out, err = open(logs / "out", "w+"), open(logs / "err", "w+")   # noqa: SIM115
+    proc = subprocess.Popen(["make", "demo"], cwd=REPO, stdout=out, stderr=err, text=True,
+                            env=env, start_new_session=True)
+    proc.out, proc.err = out, err
+    yield proc
+    if proc.poll() is None:          # not waited for (a test failed or was deselected)
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    out.close()
+    err.close()
+
+
+def test_readme_walkthrough(tmp_path, make_demo):
     """Trim; the virtual vehicle and the daemon as the table gives them; every ground
     script in its order, checked against what its row says; the live views."""
     cmds = readme_commands()
@@ -484,25 +510,34 @@ def test_readme_external_learner():
 
 
 # ---------------------------------------------------------------------- quick start
-def test_quick_start_has_the_two_commands_and_make_demo_does_what_it_says():
-    """``make demo``: flies the helix from the ground, prints a tracking summary, records
-    results/demo/demo.rrd without a display, stops everything."""
+def test_quick_start_has_the_two_commands_and_make_demo_does_what_it_says(make_demo):
+    """``make demo`` (as written, headless): flies the helix from the ground, prints a
+    tracking summary, records results/demo/demo.rrd without a display, stops everything.
+    ``make test`` is what runs this file."""
     block = fenced_blocks(section(README.read_text(), "Quick start"))[0]
     assert shell_commands(block) == ["make demo", "make test"]
-    # make test is what runs this file; make demo runs here, as written.
-    if not (REPO / ".venv" / ".installed").exists():
+    if make_demo is None:
         pytest.skip("make demo would create .venv first; run the suite through make test")
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    res = subprocess.run(["make", "demo"], cwd=REPO, capture_output=True, text=True,
-                         timeout=900, env=env)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    assert "demo: case 3, proposed controller, helix (feasible)" in res.stdout, res.stdout
-    assert re.search(r"position MAE north [\d.]+ cm, east [\d.]+ cm, down [\d.]+ cm",
-                     res.stdout), res.stdout
-    assert "model updates flown:" in res.stdout and "time per control action" in res.stdout
+    make_demo.wait(900)
+    make_demo.out.seek(0)
+    make_demo.err.seek(0)
+    out, err = make_demo.out.read(), make_demo.err.read()
+    assert make_demo.returncode == 0, out[-3000:] + err[-3000:]
+    assert "demo: case 3, proposed controller, helix (feasible)" in out, out
+    assert re.search(r"position MAE north [\d.]+ cm, east [\d.]+ cm, down [\d.]+ cm", out), out
+    assert "model updates flown:" in out and "time per control action" in out, out
     rrd = REPO / "results" / "demo" / "demo.rrd"
-    assert "recording: results/demo/demo.rrd" in res.stdout and rrd.stat().st_size > 10_000
-    assert re.search(r"demo: stopped \d+ processes", res.stdout + res.stderr)
+    assert "recording: results/demo/demo.rrd" in out and rrd.stat().st_size > 10_000
+    assert re.search(r"demo: stopped \d+ processes", out + err), out + err
+    left = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            cmd = (Path("/proc") / pid / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if "results/demo/" in cmd and int(pid) != os.getpid():
+            left.append(cmd)
+    assert left == [], left
 
 
 # ---------------------------------------------------------------------- docs/learner.md
