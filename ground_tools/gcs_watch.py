@@ -92,12 +92,13 @@ def _open_bus(args: Any, on_diag) -> tuple[Any | None, str]:
 
 def watch(link: Any, args: Any) -> dict[str, Any]:
     """Refresh at 2 Hz until Ctrl-C or ``--count`` frames; returns the last snapshot."""
-    lock = threading.Lock()
+    # The newest diagnostics, replaced whole by Zenoh's thread (one reference assignment,
+    # atomic): no lock, so a Ctrl-C can never leave one held that the callback waits for
+    # while the session's close waits for the callback.
     diag: list[Any] = [None]
 
     def on_diag(msg: Any) -> None:
-        with lock:
-            diag[0] = msg
+        diag[0] = msg
 
     bus, note = _open_bus(args, on_diag)
     snap: dict[str, Any] = {}
@@ -114,8 +115,7 @@ def watch(link: Any, args: Any) -> dict[str, Any]:
                 link.heartbeat()
                 while time.monotonic() < t_end:
                     link.recv(max(0.01, t_end - time.monotonic()))
-                with lock:
-                    snap = snapshot(link.last, diag[0], note)
+                snap = snapshot(link.last, diag[0], note)
                 frames += 1
                 if live is not None:
                     live.update(render(snap))
@@ -128,6 +128,8 @@ def watch(link: Any, args: Any) -> dict[str, Any]:
             if live is not None:
                 live.stop()
     finally:
-        if bus is not None:
-            bus.close()
+        if bus is not None:     # bounded: a session close that hangs must not keep Ctrl-C
+            closer = threading.Thread(target=bus.close, name="bus-close", daemon=True)
+            closer.start()
+            closer.join(5.0)
     return {**snap, "frames": frames}
