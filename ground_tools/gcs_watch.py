@@ -8,6 +8,7 @@ controller's mode (lqr / mpc / fallback) and model version exist only on the Zen
 from __future__ import annotations
 
 import math
+import signal
 import threading
 import time
 from typing import Any
@@ -91,7 +92,21 @@ def _open_bus(args: Any, on_diag) -> tuple[Any | None, str]:
 
 
 def watch(link: Any, args: Any) -> dict[str, Any]:
-    """Refresh at 2 Hz until Ctrl-C or ``--count`` frames; returns the last snapshot."""
+    """Refresh at 2 Hz until Ctrl-C (SIGINT) or ``--count`` frames; the last snapshot.
+
+    SIGINT is made to raise KeyboardInterrupt here even when the process inherited it
+    ignored (a background job of a non-interactive shell), as the other tools do."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return _watch(link, args)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
+def _watch(link: Any, args: Any) -> dict[str, Any]:
     # The newest diagnostics, replaced whole by Zenoh's thread (one reference assignment,
     # atomic): no lock, so a Ctrl-C can never leave one held that the callback waits for
     # while the session's close waits for the callback.
