@@ -9,9 +9,13 @@ It answers queries for the current model, so a controller started later gets it,
 ``--registry DIR`` it persists every accepted model and resumes the last good one on
 restart (republished at start).
 
-The learner's data thresholds are flags; their defaults are the built-in learner's
-(``dfav_fc.learner.STACK_LEARNER``: a baseline after 400 samples, 4 s of flight at the
-daemon's 100 Hz sample rate), so a process and the thread learn the same models.
+It gets data only from a daemon started with ``--learner external`` (the only mode in which
+the daemon publishes measurements), and the daemon takes its models only then.
+
+The learner's data thresholds are flags; the defaults are the built-in thread's
+(``learner.STACK_LEARNER``: a baseline after 400 samples, a recovery after 150 post-change
+samples; the daemon forwards one sample per HIGHRES_IMU, 100 Hz of vehicle time, so 4 s and
+1.5 s).
 
 After every processed sample it reports a watermark (``LearnerEvent`` kind ``progress``:
 the newest sample's vehicle time and the newest version published). In lockstep the

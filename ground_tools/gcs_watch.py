@@ -8,6 +8,7 @@ controller's mode (lqr / mpc / fallback) and model version exist only on the Zen
 from __future__ import annotations
 
 import math
+import signal
 import threading
 import time
 from typing import Any
@@ -91,13 +92,28 @@ def _open_bus(args: Any, on_diag) -> tuple[Any | None, str]:
 
 
 def watch(link: Any, args: Any) -> dict[str, Any]:
-    """Refresh at 2 Hz until Ctrl-C or ``--count`` frames; returns the last snapshot."""
-    lock = threading.Lock()
+    """Refresh at 2 Hz until Ctrl-C (SIGINT) or ``--count`` frames; the last snapshot.
+
+    SIGINT is made to raise KeyboardInterrupt here even when the process inherited it
+    ignored (a background job of a non-interactive shell), as the other tools do."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return _watch(link, args)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
+def _watch(link: Any, args: Any) -> dict[str, Any]:
+    # The newest diagnostics, replaced whole by Zenoh's thread (one reference assignment,
+    # atomic): no lock, so a Ctrl-C can never leave one held that the callback waits for
+    # while the session's close waits for the callback.
     diag: list[Any] = [None]
 
     def on_diag(msg: Any) -> None:
-        with lock:
-            diag[0] = msg
+        diag[0] = msg
 
     bus, note = _open_bus(args, on_diag)
     snap: dict[str, Any] = {}
@@ -114,8 +130,7 @@ def watch(link: Any, args: Any) -> dict[str, Any]:
                 link.heartbeat()
                 while time.monotonic() < t_end:
                     link.recv(max(0.01, t_end - time.monotonic()))
-                with lock:
-                    snap = snapshot(link.last, diag[0], note)
+                snap = snapshot(link.last, diag[0], note)
                 frames += 1
                 if live is not None:
                     live.update(render(snap))
@@ -128,6 +143,8 @@ def watch(link: Any, args: Any) -> dict[str, Any]:
             if live is not None:
                 live.stop()
     finally:
-        if bus is not None:
-            bus.close()
+        if bus is not None:     # bounded: a session close that hangs must not keep Ctrl-C
+            closer = threading.Thread(target=bus.close, name="bus-close", daemon=True)
+            closer.start()
+            closer.join(5.0)
     return {**snap, "frames": frames}

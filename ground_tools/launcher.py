@@ -319,8 +319,10 @@ class Stack:
         self.daemon_cmd = daemon_command(("127.0.0.1", self.daemon_vehicle_port), vehicle_addr,
                                          self.ground_addr, *daemon_args,
                                          *([] if wants_bus else ["--no-bus"]))
-        self.sim_cmd = sim_command(("127.0.0.1", self.sim_port), sim_peer, "--log-level",
-                                   "warning", *sim_args)
+        # The nominal vehicle (case 0) unless ``sim_args`` ask for another (the last flag
+        # wins): what the integration tests and the link bench were written against.
+        self.sim_cmd = sim_command(("127.0.0.1", self.sim_port), sim_peer, "--case", "0",
+                                   "--log-level", "warning", *sim_args)
         self.cwd = cwd
         self.log_dir = Path(tempfile.mkdtemp(prefix="dfav-stack-"))
         self.ready_timeout_s = ready_timeout_s
