@@ -271,6 +271,10 @@ TABLE = {
         "tests/test_demo.py --quick, tests/test_fleet.py --vehicles 3",
     "`dfav-gcs eval [--quick] [--controllers ...] [--draw flyable|any]`":
         "parsed here; flown by tests/test_evaluation.py (the study itself takes hours)",
+    "`dfav-gcs eval --ray local` / `eval --ray ADDRESS` / `eval --config FILE.toml`":
+        "parsed here; flown on a local Ray head by tests/test_ray_cluster.py",
+    "`dfav-gcs sweep --param q_pos=20,40,80 --param q_vel=2,4,8 --train-seeds 0-4 --test-seeds 100-104`":
+        "parsed here; a 2 x 2 sweep end to end in tests/test_ray_cluster.py",
     "`dfav-fc bench mpc|learner|link [--json]`":
         "parsed here; minutes of measuring (make bench), its figures checked below",
 }
