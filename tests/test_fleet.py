@@ -194,10 +194,12 @@ def test_without_the_option_no_model_is_taken_from_the_bus(fleet_bus, stacks):
         got: list[int] = []
         probe = bus_b.subscribe("model", lambda m: got.append(m.version), "*")
         msg = model_for(A, stacks[0].loop.controller, before + 1)
-        assert bus_a.publish("model", msg)
+        # The probe's subscription reaches A's session after a moment: A re-publishes until
+        # the probe has its model (a repeat is harmless: nothing is taken either way).
+        assert wait_until(lambda: bus_a.publish("model", msg) and got, 10.0), got
         own = model_for(B, stacks[0].loop.controller, before + 2)
         assert bus_a.publish("model", own)               # forged onto B's own key
-        assert wait_until(lambda: len(got) >= 2), got
+        assert wait_until(lambda: before + 2 in got), got
         probe.close()
         stacks[1].take_models(3.0)
         assert ctrl_b.model_version == before            # never applied
