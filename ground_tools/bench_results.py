@@ -76,7 +76,10 @@ ROWS: tuple[tuple[str, Any, str], ...] = (
                f"p99 {b['mpc']['default']['p99_ms']:.2f} ms", "dfav-fc bench mpc"),
     ("the paper's configuration (IPOPT, exact NLP), same run",
      lambda b: f"median {b['mpc']['reference']['median_ms']:.0f} ms "
-               f"({b['mpc']['speedup_median']:.0f}x slower)", "dfav-fc bench mpc"),
+               f"({b['mpc']['speedup_median']:.0f}x slower; "
+               f"{b['mpc']['reference'].get('derivatives', 'plain')} derivatives"
+               + (f"; uncompiled: {b['mpc']['reference_plain']['median_ms']:.0f} ms"
+                  if "reference_plain" in b["mpc"] else "") + ")", "dfav-fc bench mpc"),
     ("learner: modification / full update / grid search",
      lambda b: f"{b['learner']['modify_ms']:.2f} ms / {b['learner']['update_ms']:.1f} ms / "
                f"{b['learner']['grid_search_s']:.2f} s", "dfav-fc bench learner"),

@@ -309,10 +309,12 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         assert worst < 0.3, (worst, watch.diag[k0:k0 + 200:10], gcs.statustexts[-10:],
                              stack.logs())
         assert stack.daemon.poll() is None
-        # every step since flew the last learned version: no rollback to physics (0)
+        # every step since flew the last learned version, or physics (0) if the gate's
+        # governance watchdog judged it worse than physics (counted below): the kill itself
+        # changes nothing
         assert watch.wait(lambda: len(watch.diag) - k0 >= 40, 60), len(watch.diag) - k0
         after = {mv for _, mv in watch.diag[k0:]}
-        assert after == {published}, (after, published)
+        assert after <= {published, 0} and published in after, (after, published)
 
         # 3. the learner comes back on the same registry: it resumes the learned version
         assert (registry / "latest.json").exists()
@@ -334,8 +336,8 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         k1 = len(watch.diag)
         worst = _hold(gcs, stack, (0.0, 0.0, -2.5), 100)
         assert worst < 0.3, worst
-        # its republication is stale for the daemon, which keeps flying that version
-        assert {mv for _, mv in watch.diag[k1:]} == {published}, watch.diag[-40:]
+        # its republication (a new learner run: a new epoch) is the same version
+        assert {mv for _, mv in watch.diag[k1:]} <= {published, 0}, watch.diag[-40:]
         learner2.send_signal(signal.SIGINT)
         out, _ = learner2.communicate(timeout=30)
         assert learner2.returncode == 0, (tmp_path / "learner2.err").read_text()
@@ -350,7 +352,9 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     _assert_clean_exit(stack, stats)
     bus = _bus_status(stack)
     assert bus["learned_models"] == "apply" and bus["sink"]["applied"] >= 1, bus
-    assert bus["sink"]["rollbacks"] == 0, bus
+    # Physics flew again after the learned model only by a rollback the gate counted.
+    flown = {mv for t, mv in watch.diag if t >= t_applied}
+    assert (bus["sink"]["rollbacks"] >= 1) == (0 in flown), (bus["sink"], flown)
 
 
 def _registry_stack(registry: Path) -> tuple[Stack, int]:

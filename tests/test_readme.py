@@ -273,7 +273,8 @@ TABLE = {
         "parsed here; flown by tests/test_evaluation.py (the study itself takes hours)",
     "`dfav-gcs eval --ray local` / `eval --ray ADDRESS` / `eval --config FILE.toml`":
         "parsed here; flown on a local Ray head by tests/test_ray_cluster.py",
-    "`dfav-gcs sweep --param q_pos=20,40,80 --param q_vel=2,4,8 --train-seeds 0-4 --test-seeds 100-104`":
+    "`dfav-gcs sweep --param q_pos=20,40,80 --param q_vel=2,4,8 --train-seeds 0-4 "
+    "--test-seeds 100-104`":
         "parsed here; a 2 x 2 sweep end to end in tests/test_ray_cluster.py",
     "`dfav-fc bench mpc|learner|link [--json]`":
         "parsed here; minutes of measuring (make bench), its figures checked below",
@@ -663,7 +664,8 @@ def test_links_and_references_in_the_docs_resolve():
                 if anchor not in slugs:
                     bad.append(f"{path.name}: {target} (no heading)")
         for ref in re.findall(r"`?((?:docs|tests|dfav_fc|sim_bridge|ground_tools|docker)/"
-                              r"[\w/.\-]+\.(?:md|py|yaml|json))(?:::(\w+))?", text):
+                              r"[\w/.\-]+\.(?:md|py|yaml|json5|json|sh))\b(?:::(\w+))?",
+                              text):
             file, name = ref
             dest = REPO / file
             if not dest.exists():
