@@ -193,8 +193,8 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
 
 
 # The learner that learns in flight: a baseline after 150 samples (1.5 s of vehicle time
-# at the 100 Hz IMU rate) instead of 2000, and a recovery window (after a divergence alarm)
-# longer than the whole test, so the baseline is the one model it learns. With short
+# at the 100 Hz IMU rate) instead of the default 400, and a recovery window (after a divergence
+# alarm) longer than the whole test, so the baseline is the one model it learns. With short
 # recovery windows it refits every few seconds of hover, and under load the daemon's
 # watchdog once rolled a refit back to physics: a moving target, not the fault tested here.
 LEARN_ONCE = ("--baseline-samples", "150", "--recovery-samples", "20000",
