@@ -124,3 +124,26 @@ def test_seed_arguments():
     assert parse_seeds(["1", "5"]) == [1, 5]
     assert parse_seeds(["2-4"]) == [2, 3, 4]
     assert parse_seeds(None) is None
+
+
+def test_the_oracle_flies_the_true_parameters_and_no_vehicle_can_choose_it():
+    """The study's reference row: MPC-CFC with the true plant's parameters. In calm air
+    (case 1) on the same vehicle it tracks better than nominal MPC and at least as well
+    as MPC-CFC, whose observer has to learn what the oracle is told. A vehicle has no
+    truth: the daemon's choices and DFAV_CTRL_KIND do not offer it."""
+    from dfav_fc.core import kinds
+    from dfav_fc.settings import SETTINGS, SettingsError, convert
+    from ground_tools.study.stats import _position_mae
+
+    assert kinds.kind("oracle").true_params and "oracle" not in kinds.NAMES
+    assert "oracle" not in kinds.param_doc()
+    setting = next(s for s in SETTINGS if s.key == "controller")
+    with pytest.raises(SettingsError, match="must be one of"):
+        convert(setting, "oracle", "dfav-fc run")
+    mae = {}
+    for ctrl in ("oracle", "cfc", "nominal"):
+        r = run_one(RunSpec("helix", "feasible", 1, ctrl, 0, duration_s=6.0))
+        assert r["status"] == "ok", r["reason"]
+        mae[ctrl] = _position_mae(r)
+    assert mae["oracle"] < 0.5 * mae["nominal"], mae
+    assert mae["oracle"] <= 1.05 * mae["cfc"], mae

@@ -22,6 +22,7 @@ class ControllerKind:
     learner: bool              # the flight stack runs the learner for it
     color: str                 # plot colour (matplotlib)
     description: str
+    true_params: bool = False  # study only: the MPC gets the true plant's parameters
 
 
 NOMINAL = ControllerKind("nominal", "Nominal MPC", 0, observer=False, coefficients=False,
@@ -39,8 +40,20 @@ LEARNED_DOB = ControllerKind(
     color="tab:purple",
     description="physics + learned discrepancy, and a disturbance observer on what it leaves")
 
-KINDS: dict[str, ControllerKind] = {k.name: k for k in (NOMINAL, CFC, PROPOSED, LEARNED_DOB)}
-NAMES: tuple[str, ...] = tuple(KINDS)
+# The study's reference row (issue: "an oracle row"): MPC-CFC flown with the true plant's
+# parameters, which only a simulation knows, so the daemon refuses it. It knows nothing of
+# the wind; the plant's actuator lag and the RK4 discretisation are in no model, so a
+# learned model may beat it.
+ORACLE = ControllerKind(
+    "oracle", "Oracle (true params + DOB)", 4, observer=True, coefficients=False,
+    learner=False, color="tab:gray", true_params=True,
+    description="the true plant's parameters + the disturbance observer (study only)")
+
+KINDS: dict[str, ControllerKind] = {k.name: k for k in (NOMINAL, CFC, PROPOSED, LEARNED_DOB,
+                                                        ORACLE)}
+# What a vehicle can fly (daemon, demo, benches, the DFAV_CTRL_KIND parameter): every kind
+# that needs no knowledge of the true plant.
+NAMES: tuple[str, ...] = tuple(k.name for k in KINDS.values() if not k.true_params)
 
 
 def kind(name: str) -> ControllerKind:
@@ -48,11 +61,12 @@ def kind(name: str) -> ControllerKind:
     try:
         return KINDS[name]
     except (KeyError, TypeError):
-        raise ValueError(f"controller kind must be one of {NAMES}, got {name!r}") from None
+        raise ValueError(f"controller kind must be one of {tuple(KINDS)}, got {name!r}"
+                         ) from None
 
 
 def by_param_index(index: int) -> ControllerKind:
-    for k in KINDS.values():
+    for k in (KINDS[n] for n in NAMES):
         if k.param_index == index:
             return k
     raise ValueError(f"no controller kind has DFAV_CTRL_KIND {index}")
@@ -61,4 +75,4 @@ def by_param_index(index: int) -> ControllerKind:
 def param_doc() -> str:
     """'0 nominal, 1 cfc, 2 proposed' for the parameter table."""
     return ", ".join(f"{k.param_index} {k.name}" for k in
-                     sorted(KINDS.values(), key=lambda k: k.param_index))
+                     sorted((KINDS[n] for n in NAMES), key=lambda k: k.param_index))

@@ -102,6 +102,7 @@ def run_one(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
 
     ``baseline``: the identification flight's result when the caller already has it (the
     Ray backend computes it once per vehicle and shares it); None = compute it here."""
+    from dfav_fc.core.kinds import kind
     from dfav_fc.core.params import VehicleParams
     from dfav_fc.core.reference import make_trajectory
     from dfav_fc.learner import STACK_LEARNER, LearnerThread
@@ -114,10 +115,12 @@ def run_one(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
     wall0 = time.perf_counter()
     params = VehicleParams()
     ref = make_reference(spec.trajectory, spec.form, spec.duration_s, params)
-    stack = study_stack(spec, params)
-    loop = stack.loop
     pcfg = plant_config(spec.case, seed=spec.seed, uncertainty=spec.uncertainty,
                         fault_time_s=spec.fault_time_s, draw=spec.draw)
+    # The oracle row flies the true plant's parameters (before any fault); every other
+    # controller the nominal ones. The reference is the same for all.
+    stack = study_stack(spec, pcfg.params if kind(spec.controller).true_params else params)
+    loop = stack.loop
     x0 = initial_state(spec.trajectory, spec.form, ref)
     if x0 is None:
         x0 = np.asarray(ref.window(0.0, 1, loop.period_s).x_ref[0], dtype=float).copy()
