@@ -712,8 +712,13 @@ class GroundServer:
                                     f"(0 printed, 1 feasible)")
         duration = p[2] if math.isfinite(p[2]) and p[2] > 0 else DEFAULT_TRAJECTORY_DURATION_S
         alt = p[3] if math.isfinite(p[3]) and p[3] > 0 else None   # take-off from the ground
+        then = p[4] if math.isfinite(p[4]) else 0.0                 # NaN: the default (hold)
+        if then not in (0.0, 1.0):
+            return Decision(DENIED, f"DFAV_FLY_TRAJECTORY: param5 (at the end) must be 0 hold "
+                                    f"or 1 land, got {then:g}")
         traj = make_trajectory(name, form, duration)
-        return self.commander.fly_trajectory(self.control_now_s(), traj, duration, alt)
+        return self.commander.fly_trajectory(self.control_now_s(), traj, duration, alt,
+                                             then_land=then == 1.0)
 
     def _request_message(self, msg_id: float, addr: tuple[str, int]
                          ) -> tuple[Decision, Callable[[], None] | None]:

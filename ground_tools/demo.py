@@ -202,8 +202,8 @@ class Demo:
                                f"{out.stderr.strip() or out.stdout.strip()}")
 
     def fly_one(self, run: VehicleRun) -> None:
-        """Arm, fly the trajectory from the ground (take-off included) and land over one
-        ground link, in this process.
+        """Arm, fly the trajectory from the ground (take-off and landing included: one
+        command) over one ground link, in this process.
 
         One link, not one ``dfav-gcs`` process per step: with several lockstep vehicles
         sharing the CPUs, a process start between arm and take-off can outlast the idle
@@ -238,8 +238,11 @@ class Demo:
             g.cmd_arm(link, ns)
             step = f"fly {run.trajectory}"
             n_texts = len(link.texts)
+            # param5 = 1: land where it ends, so the landing too starts at a defined
+            # vehicle time (a land command sent on 'finished' would meet the flight at
+            # whatever vehicle time the machine's load gives it).
             link.command(g.MAV_CMD_DFAV_FLY_TRAJECTORY, ids[run.trajectory], forms[a.form],
-                         a.duration, a.altitude)
+                         a.duration, a.altitude, 1.0)
             # Wall time: lockstep vehicles sharing the CPUs can fly slower than real time.
             deadline = min(time.monotonic() + a.duration * 20 + 60, self.deadline)
             while not any("finished" in t.lower() for t in link.texts[n_texts:]):
@@ -250,7 +253,7 @@ class Demo:
                     raise g.GcsError(g.EXIT_REFUSED, f"vehicle lost: {lost}")
                 link.wait_for("STATUSTEXT", 0.5)      # sends our heartbeat every second
             step = "land"
-            g.cmd_land(link, ns)
+            g.wait_landed(link, ns)
         except g.GcsError as exc:
             raise RuntimeError(f"{run.vid}: {step} failed: {exc}") from None
         finally:

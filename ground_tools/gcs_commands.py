@@ -243,8 +243,9 @@ def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
 def cmd_fly(link: Link, args: argparse.Namespace) -> dict:
     ids = {v: k for k, v in TRAJECTORY_IDS.items()}
     forms = {v: k for k, v in TRAJECTORY_FORMS.items()}
+    then_land = bool(getattr(args, "land", False))
     link.command(MAV_CMD_DFAV_FLY_TRAJECTORY, ids[args.trajectory], forms[args.form],
-                 args.duration)
+                 args.duration, 0.0, 1.0 if then_land else 0.0)
     start = time.monotonic()
     n_texts = len(link.texts)
     # Vehicle time may run slower than the wall clock (a loaded machine, lockstep), so the
@@ -275,6 +276,12 @@ def cmd_land(link: Link, args: argparse.Namespace) -> dict:
     link.command(mav.MAV_CMD_NAV_LAND)
     if args.wait <= 0:
         return {"landing": True}
+    return wait_landed(link, args)
+
+
+def wait_landed(link: Link, args: argparse.Namespace) -> dict:
+    """Until the vehicle reports itself on the ground (EXTENDED_SYS_STATE), ``args.wait``
+    wall seconds at most; heartbeats go out meanwhile (``wait_for``)."""
     end = time.monotonic() + args.wait
     while time.monotonic() < end:
         ext = link.wait_for("EXTENDED_SYS_STATE", 0.5)
@@ -421,6 +428,9 @@ def add_arguments_fly(p):
     p.add_argument("--duration", type=float, default=20.0, help="seconds")
     p.add_argument("--wait", type=float, default=0.0,
                    help="give up after this many wall seconds (0: 10 x duration + 60)")
+    p.add_argument("--land", action="store_true",
+                   help="land where the trajectory ends, at a defined vehicle time (the "
+                        "command's param5), instead of holding there")
 
 
 def add_arguments_land(p):

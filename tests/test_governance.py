@@ -198,3 +198,83 @@ def test_hover_fitted_model_that_flew_the_vehicle_off_is_rolled_back():
     worst, counters = _hover(GovernanceConfig())
     assert counters["prediction_rollbacks"] == 1, counters
     assert worst < 0.2, (worst, counters)
+
+
+def _feed_fast(gate: ModelGate, t0_s: float, t1_s: float, k_true: float, offset: float,
+               rng) -> float:
+    """100 Hz samples whose discrepancy is ``offset + k_true * vb_x`` with vb_x a 3 Hz
+    oscillation: a state-dependent term faster than the observer (L = 8/s) can follow."""
+    t = t0_s
+    ix, i1 = NAMES.index("vb_x"), NAMES.index("1")
+    while t < t1_s - 1e-9:
+        row = np.zeros(N_F)
+        row[i1] = 1.0
+        row[ix] = np.sin(2 * np.pi * 3.0 * t)
+        target = np.zeros(6)
+        target[0] = offset + k_true * row[ix]
+        target += rng.normal(0.0, [0.03, 0.03, 0.1, 0.5, 0.5, 0.3])
+        gate.observe_sample(int(round(t * 1e6)), row, target)
+        t += 0.01
+        if round(t * 100) % 5 == 0:
+            gate.monitor(t, 0.0)
+    return t
+
+
+def _vbx_model(k: float) -> np.ndarray:
+    coef = np.zeros((N_F, 6))
+    coef[NAMES.index("vb_x"), 0] = k
+    return coef
+
+
+@pytest.fixture(scope="module")
+def dob_loop():
+    return make_loop("learned-dob", HoldReference((0.0, 0.0, -50.0)), VehicleParams())
+
+
+def test_with_an_observer_the_baseline_is_physics_plus_that_observer(dob_loop):
+    """learned-dob flies a disturbance observer on what the model leaves, so the gate
+    judges its model against physics + the observer, not physics alone:
+
+    * a model wrong about a constant offset (what the observer takes anyway) flies on,
+      where the proposed controller's gate rolls it back (the first test);
+    * a model of a fast state-dependent term flies on, and one with that term's sign
+      wrong (twice the error the observer cannot follow) is rolled back."""
+    from dfav_fc.core.governance import observer_alpha
+
+    ctrl = dob_loop.controller
+    assert ctrl.dob is not None
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    gate = ModelGate(ctrl, NAMES, governance=GovernanceConfig())
+    rng = np.random.default_rng(3)
+    t = _feed(gate, 0.0, 1.0, -0.8, rng)
+    assert gate.offer(1, NAMES, _offset_model(-0.8)) and gate.apply_pending(t) == 1
+    t = _feed(gate, t, 10.0, +0.3, rng)                    # the offset changed: DOB's job
+    assert gate.counters["prediction_rollbacks"] == 0 and ctrl.model_version == 1
+
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    gate = ModelGate(ctrl, NAMES, governance=GovernanceConfig())
+    t = _feed_fast(gate, 0.0, 1.0, 0.6, 0.2, rng)
+    assert gate.offer(1, NAMES, _vbx_model(0.6)) and gate.apply_pending(t) == 1
+    t = _feed_fast(gate, t, 6.0, 0.6, 0.2, rng)            # right: it flies on
+    assert gate.counters["prediction_rollbacks"] == 0 and ctrl.model_version == 1
+    gate.offer(2, NAMES, _vbx_model(-0.6))
+    assert gate.apply_pending(t) == 2
+    _feed_fast(gate, t, 9.0, 0.6, 0.2, rng)                # wrong sign: rolled back
+    assert gate.counters["prediction_rollbacks"] == 1, gate.events
+    assert ctrl.model_version == 0 and not np.any(ctrl.coef)
+    # The observer's weight per sample: 1 - exp(-L dt), none without an observer.
+    assert observer_alpha(8.0, 0.01) == pytest.approx(1 - np.exp(-0.08))
+    assert observer_alpha(None, 0.01) == 0.0
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+
+
+def test_observer_prediction_error_is_the_residual_less_its_running_estimate():
+    """``mse_per_output`` with an observer: for a constant residual the observer's
+    estimate is exact (zero error); for a step it lags by the first-order response."""
+    theta = np.zeros((50, 1))
+    y = np.full((50, 6), 0.7)
+    assert np.allclose(mse_per_output(theta, y, None, observer_alpha=0.1), 0.0)
+    y[25:] += 1.0                                          # a step of 1 at sample 25
+    a = 0.1
+    expected = np.mean(np.r_[np.zeros(24), (1 - a) ** np.arange(25)] ** 2)
+    assert np.allclose(mse_per_output(theta, y, None, observer_alpha=a), expected)

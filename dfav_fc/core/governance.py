@@ -114,19 +114,52 @@ class PredictionWindow:
             return np.zeros((0, 0)), np.zeros((0, N_OUT))
         return np.array([r[1] for r in sel]), np.array([r[2] for r in sel])
 
+    def period_s(self) -> float:
+        """Mean spacing of the samples held (s); nan with fewer than two."""
+        if len(self._rows) < 2:
+            return math.nan
+        return (self._rows[-1][0] - self._rows[0][0]) * 1e-6 / (len(self._rows) - 1)
+
     def clear(self) -> None:
         self._rows.clear()
 
 
-def mse_per_output(theta: np.ndarray, y: np.ndarray, coef_flat: np.ndarray | None
-                   ) -> np.ndarray:
-    """Mean squared one-step prediction error per output; ``None`` = physics alone."""
+def mse_per_output(theta: np.ndarray, y: np.ndarray, coef_flat: np.ndarray | None,
+                   observer_alpha: float = 0.0) -> np.ndarray:
+    """Mean squared one-step prediction error per output; ``None`` = physics alone.
+
+    ``observer_alpha`` > 0: the controller also flies a disturbance observer on what the
+    model leaves (MPC-CFC, learned-dob), so its prediction of sample k is the model plus
+    the observer's estimate from the samples before k. The observer's error dynamics are
+    first order (``dfav_fc.core.dob``: d_hat' = L (d - d_hat)), so that estimate is the
+    exponential average of the residuals, ``alpha = 1 - exp(-L dt)`` per sample. Judged
+    so, a model counts only for what the observer cannot follow on its own."""
     if y.shape[0] == 0:
         return np.full(N_OUT, np.nan)
     if coef_flat is None:
-        return np.mean(y**2, axis=0)
-    coef = np.asarray(coef_flat, dtype=float).reshape(N_OUT, -1).T   # (n_features, 6)
-    return np.mean((y - theta @ coef) ** 2, axis=0)
+        r = np.asarray(y, dtype=float)
+    else:
+        coef = np.asarray(coef_flat, dtype=float).reshape(N_OUT, -1).T   # (n_features, 6)
+        r = y - theta @ coef
+    if observer_alpha <= 0.0:
+        return np.mean(r ** 2, axis=0)
+    if r.shape[0] < 2:
+        return np.full(N_OUT, np.nan)
+    from scipy.signal import lfilter
+
+    a = float(observer_alpha)
+    # est_k = (1 - a) est_{k-1} + a r_k, started at the first residual (the observer has
+    # been running before the window).
+    est, _ = lfilter([a], [1.0, -(1.0 - a)], r[1:], axis=0, zi=((1.0 - a) * r[:1]))
+    est = np.vstack([r[:1], est])
+    return np.mean((r[1:] - est[:-1]) ** 2, axis=0)
+
+
+def observer_alpha(gain_1_s: float | None, period_s: float) -> float:
+    """Per-sample weight of the observer's exponential average; 0 without an observer."""
+    if not gain_1_s or not (math.isfinite(period_s) and period_s > 0):
+        return 0.0
+    return 1.0 - math.exp(-float(gain_1_s) * period_s)
 
 
 def score(mse: np.ndarray, output_scale: np.ndarray) -> float:

@@ -42,6 +42,7 @@ from dfav_fc.core.governance import (
     GovernanceConfig,
     PredictionWindow,
     mse_per_output,
+    observer_alpha,
     score,
     worst_ratio,
 )
@@ -97,6 +98,10 @@ class ModelGate:
         self._t = 0.0
         self.governance = governance
         self._window = PredictionWindow(governance.window_samples if governance else 1)
+        # A controller with a disturbance observer (learned-dob) is judged against what it
+        # would fly without the model: physics + that observer (governance.mse_per_output).
+        self._observer_gain_1_s = (controller.config.dob.gain_1_s
+                                   if getattr(controller, "dob", None) is not None else None)
         self._sample_us = -1                 # newest discrepancy sample seen
         self._pending_since_us = -1          # samples newer than this judge the pending one
         self._pending_dwelled = False
@@ -196,6 +201,9 @@ class ModelGate:
         self.counters["applied"] += 1
         return pending[0]
 
+    def _alpha(self) -> float:
+        return observer_alpha(self._observer_gain_1_s, self._window.period_s())
+
     def _judge_pending(self, t: float) -> bool:
         """Governance of a replacement: True to apply the pending model now; a model that
         is not better on the samples after its arrival is refused (``_pending`` cleared)."""
@@ -203,9 +211,10 @@ class ModelGate:
         theta, y = self._window.since(self._pending_since_us, gov.max_wait_samples)
         if y.shape[0] < gov.holdout_samples:
             return False
-        mse_new = mse_per_output(theta, y, self._pending[1])
-        mse_fly = mse_per_output(theta, y, self.controller.coef)
-        mse_phys = mse_per_output(theta, y, None)
+        a = self._alpha()
+        mse_new = mse_per_output(theta, y, self._pending[1], a)
+        mse_fly = mse_per_output(theta, y, self.controller.coef, a)
+        mse_phys = mse_per_output(theta, y, None, a)
         score_new, score_fly = score(mse_new, gov.output_scale), score(mse_fly, gov.output_scale)
         urgent = score_fly > gov.urgent_ratio * score_new
         worst = worst_ratio(mse_new, mse_phys, gov.output_scale)
@@ -242,7 +251,8 @@ class ModelGate:
         theta, y = self._window.since(self._flying_since_us, gov.window_samples)
         if y.shape[0] < gov.holdout_samples:
             return False
-        mse_model, mse_phys = mse_per_output(theta, y, coef), mse_per_output(theta, y, None)
+        a = self._alpha()
+        mse_model, mse_phys = mse_per_output(theta, y, coef, a), mse_per_output(theta, y, None, a)
         ratio = score(mse_model, gov.output_scale) / max(score(mse_phys, gov.output_scale),
                                                         1e-12)
         worst = worst_ratio(mse_model, mse_phys, gov.output_scale)

@@ -333,6 +333,7 @@ class _Trajectory:
     ref: TrajectoryReference
     duration_s: float
     next_milestone: int = 25
+    then_land: bool = False       # land at the end (vehicle time) instead of holding
 
 
 class Commander:
@@ -362,7 +363,7 @@ class Commander:
         self._failsafe_s: float | None = None
         self._landed_since_s: float | None = None
         self._takeoff: tuple[np.ndarray, float, float] | None = None  # target, t0, duration
-        self._after_takeoff: tuple[Trajectory, float] | None = None    # fly after take-off
+        self._after_takeoff: tuple | None = None    # (traj, duration, alt, then_land)
         self._goto_target: np.ndarray | None = None
         self._traj: _Trajectory | None = None
 
@@ -701,10 +702,13 @@ class Commander:
         return Decision(ACCEPTED)
 
     def fly_trajectory(self, now_s: float, traj: Trajectory, duration_s: float,
-                       takeoff_alt_m: float | None = None) -> Decision:
+                       takeoff_alt_m: float | None = None, then_land: bool = False
+                       ) -> Decision:
         """Fly ``traj`` from here. Armed on the ground: take off first (to
         ``takeoff_alt_m`` above home, default MIS_TAKEOFF_ALT above here), then fly it from
-        the take-off point: one command, so the whole flight follows in vehicle time."""
+        the take-off point; ``then_land``: land where it ends. One command, so the whole
+        flight (take-off, trajectory, landing) follows in vehicle time, not at the moments
+        a ground station's messages happen to arrive."""
         cfg = self.config
         if not self.armed:
             return Decision(DENIED, "trajectory refused: not armed")
@@ -714,7 +718,7 @@ class Commander:
                                         "(0, 600]")
             d = self.takeoff(now_s, takeoff_alt_m)
             if d.accepted:
-                self._after_takeoff = (traj, duration_s)
+                self._after_takeoff = (traj, duration_s, None, then_land)
                 self._event("info", f"trajectory {traj.name} follows the take-off")
             return d
         if not self._state_valid:
@@ -736,9 +740,10 @@ class Commander:
         self._offboard_lost_s = None
         self._takeoff = None
         self._hold_target = None
-        self._traj = _Trajectory(key, ref, duration_s)
+        self._traj = _Trajectory(key, ref, duration_s, then_land=bool(then_land))
         self._set_ref(ref)
-        self._event("info", f"trajectory {traj.name} ({traj.form}, {duration_s:g} s) started")
+        self._event("info", f"trajectory {traj.name} ({traj.form}, {duration_s:g} s) started"
+                            + (", then land" if then_land else ""))
         return Decision(ACCEPTED)
 
     # ------------------------------------------------------------ time
@@ -809,8 +814,12 @@ class Commander:
                 self._event("info", f"trajectory {tr.key[0]}: {tr.next_milestone} %")
                 tr.next_milestone += 25
             if frac >= 1.0:
-                self._event("info", f"trajectory {tr.key[0]} finished: holding")
-                self._enter_hold(now_s)
+                if tr.then_land:
+                    self._event("info", f"trajectory {tr.key[0]} finished: landing")
+                    self.land(now_s)
+                else:
+                    self._event("info", f"trajectory {tr.key[0]} finished: holding")
+                    self._enter_hold(now_s)
         if self._ground_idle() and self._landed_since_s is not None and \
                 now_s - self._landed_since_s >= cfg.idle_disarm_s:
             self._disarm(now_s, f"auto-disarm: idle on the ground for {cfg.idle_disarm_s:g} s")
