@@ -95,6 +95,8 @@ class DaemonConfig:
     flight_log: str | None = None       # write the stack's flight log here (.npz) at exit
     # The controller as configured (kind and horizon above win; see dfav_fc/settings.py).
     controller_config: ControllerConfig = field(default_factory=ControllerConfig)
+    # The built-in learner's settings (dfav_fc/settings.py); None = learner.STACK_LEARNER.
+    learner_config: Any = None
     # Tests only (hidden --inject-controller-fault, dfav_fc/fault_injection.py).
     controller_fault: tuple = ()
 
@@ -625,7 +627,8 @@ def _attach_learner(daemon: Daemon, args: argparse.Namespace):
     registry_dir = getattr(args, "registry", None)
     registry = ModelRegistry(Path(registry_dir)) if registry_dir else None
     ctrl = daemon.loop.controller
-    learner = LearnerThread(daemon.config.commander.params, STACK_LEARNER, registry=registry,
+    learner = LearnerThread(daemon.config.commander.params,
+                            daemon.config.learner_config or STACK_LEARNER, registry=registry,
                             library=ctrl.problem.discrepancy.library)
     # Resumed from the registry: the controller starts on it (when models are applied).
     daemon.stack.attach_learner(learner, initial=learner.current)

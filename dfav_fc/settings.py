@@ -161,6 +161,21 @@ SETTINGS: tuple[Setting, ...] = (
       choices=("shadow", "apply")),
     S("registry", "str", "persist accepted models here; a restart resumes the last good one",
       default=None),
+    # --- the learner and the observer (what a sweep tunes: dfav-gcs sweep)
+    S("learner_baseline_samples", "int", "discrepancy samples (100 Hz) before the first "
+      "model is fitted", "learner.baseline_samples", "samples", 12, 20000),
+    S("learner_recovery_samples", "int", "post-divergence samples before a recovery fit",
+      "learner.recovery_samples", "samples", 2, 2000),
+    S("learner_samples_per_term", "int", "at most one active term per this many training "
+      "samples in an output", "learner.samples_per_term", "samples", 1, 1000),
+    S("learner_tier_margin", "float", "a richer term tier must lower the holdout error by "
+      "this fraction", "learner.tier_margin", "", 0.0, 0.99),
+    S("learner_divergence_tol", "float", "divergence detector: ln of the error ratio "
+      "tolerated over the model's own growth", "divergence.log_tolerance", "", 0.01, 10.0),
+    S("learner_divergence_k_on", "int", "divergence detector: consecutive samples over the "
+      "bound that start a recovery", "divergence.k_on", "samples", 1, 1000),
+    S("observer_gain", "float", "disturbance observer gain L (MPC-CFC, learned-dob; "
+      "L x MPC step < 2)", "dob.gain_1_s", "1/s", 0.1, 39.0),
     S("adopt_from", "list", "also accept model updates other vehicles publish "
       "(comma-separated vehicle ids, or '*'), through the same checks as our own",
       default=()),
@@ -178,10 +193,13 @@ def _sections() -> dict[str, Any]:
     from dfav_fc.core.mpc import MpcConfig
     from dfav_fc.daemon import DaemonConfig
     from dfav_fc.ground import Home
+    from dfav_fc.learner import STACK_LEARNER
 
     cc = CommanderConfig()
+    ctrl = ControllerConfig()
     return {"daemon": DaemonConfig(), "commander": cc, "envelope": cc.envelope,
-            "home": Home(), "controller": ControllerConfig(), "mpc": MpcConfig()}
+            "home": Home(), "controller": ctrl, "mpc": MpcConfig(), "dob": ctrl.dob,
+            "learner": STACK_LEARNER, "divergence": STACK_LEARNER.divergence}
 
 
 def default_of(s: Setting, sections: dict[str, Any] | None = None) -> Any:
@@ -336,34 +354,48 @@ def build(opts: dict[str, Any], signing_key: bytes | None = None):
     env = dataclasses.replace(sec["envelope"], **values["envelope"])
     cc = dataclasses.replace(sec["commander"], envelope=env, **values["commander"])
     mpc = dataclasses.replace(sec["mpc"], **{**values["mpc"], "horizon": opts["horizon"]})
-    ctrl = dataclasses.replace(sec["controller"], kind=opts["controller"], mpc=mpc,
+    dob = dataclasses.replace(sec["dob"], **values["dob"])
+    ctrl = dataclasses.replace(sec["controller"], kind=opts["controller"], mpc=mpc, dob=dob,
                                **values["controller"])
+    div = dataclasses.replace(sec["divergence"], **values["divergence"])
+    learner = dataclasses.replace(sec["learner"], divergence=div, **values["learner"])
     home = dataclasses.replace(sec["home"], **values["home"])
     state = opts["signing_state_file"] or (
         f"{opts['signing_key_file']}.state.json" if signing_key is not None else None)
     return DaemonConfig(**values["daemon"], commander=cc, home=home, controller_config=ctrl,
                         signing_key=signing_key, signing_state_file=state,
                         apply_models=opts["learned_models"] == "apply",
-                        flight_log=opts["flight_log"])
+                        flight_log=opts["flight_log"], learner_config=learner)
 
 
 # The settings that shape the controller a study run flies (the MPC's and the controller's
 # own), which ``dfav-gcs eval --config`` and ``dfav-gcs sweep`` take. Not the deadline: a
 # wall-clock budget would make a lockstep run depend on the machine and its load.
+# The learner's and the observer's settings are study keys too.
 STUDY_KEYS: tuple[str, ...] = tuple(
-    s.key for s in SETTINGS if s.target.split(".")[0] in ("mpc", "controller")
+    s.key for s in SETTINGS
+    if s.target.split(".")[0] in ("mpc", "controller", "dob", "learner", "divergence")
     and s.key != "deadline")
 
 
-def controller_config(overrides: dict[str, Any]):
-    """The ControllerConfig of the defaults with ``overrides`` (study keys), built by the
-    same mapping as ``dfav-fc run`` (``build``), so a TOML file means the same to both."""
+def _study_build(overrides: dict[str, Any]):
     bad = sorted(set(overrides) - set(STUDY_KEYS))
     if bad:
         raise SettingsError(f"not a controller setting: {bad}; valid: {list(STUDY_KEYS)}")
     opts = defaults()
     opts.update({k: convert(BY_KEY[k], v, "override") for k, v in overrides.items()})
-    return build(opts).controller_config
+    return build(opts)
+
+
+def controller_config(overrides: dict[str, Any]):
+    """The ControllerConfig of the defaults with ``overrides`` (study keys), built by the
+    same mapping as ``dfav-fc run`` (``build``), so a TOML file means the same to both."""
+    return _study_build(overrides).controller_config
+
+
+def learner_config(overrides: dict[str, Any]):
+    """The built-in learner's LearnerConfig with ``overrides`` (study keys), as ``build``."""
+    return _study_build(overrides).learner_config
 
 
 def param_value(s: Setting, cfg) -> float:
@@ -373,7 +405,7 @@ def param_value(s: Setting, cfg) -> float:
     sec, fld = s.target.split(".")
     obj = {"daemon": cfg, "commander": cfg.commander, "envelope": cfg.commander.envelope,
            "home": cfg.home, "controller": cfg.controller_config,
-           "mpc": cfg.controller_config.mpc}[sec]
+           "mpc": cfg.controller_config.mpc}[sec]     # the settings with a PARAM name
     v = getattr(obj, fld)
     if s.indices:
         v = v[s.indices[0]]

@@ -20,9 +20,14 @@ from ground_tools.sweep import (
     write_toml,
 )
 
+LEARNER_KEYS = {"learner_baseline_samples", "learner_recovery_samples",
+                "learner_samples_per_term", "learner_tier_margin", "learner_divergence_tol",
+                "learner_divergence_k_on", "observer_gain"}
+
 
 def test_study_keys_are_the_controller_settings_without_the_deadline():
-    assert {"q_pos", "q_vel", "q_att", "mpc_dt", "terminal_radius"} == set(reg.STUDY_KEYS)
+    assert {"q_pos", "q_vel", "q_att", "mpc_dt", "terminal_radius"} | LEARNER_KEYS == set(
+        reg.STUDY_KEYS)
     cfg = reg.controller_config({"q_pos": 12.0, "q_att": 3.0, "terminal_radius": 0.1})
     assert cfg.mpc.q_diag[:3] == (12.0,) * 3 and cfg.mpc.q_diag[6:8] == (3.0, 3.0)
     assert cfg.mpc.q_diag[3:6] == reg._sections()["mpc"].q_diag[3:6]
@@ -110,3 +115,29 @@ def test_loopback_addresses():
         assert is_loopback(a), a
     for a in ("10.0.0.5:6379", "head.example:6379", "ray://10.1.2.3:10001"):
         assert not is_loopback(a), a
+
+
+def test_the_learner_and_observer_settings_reach_the_daemon_and_the_study(tmp_path):
+    """One definition (dfav_fc/settings.py) for the daemon's flags and TOML keys, the
+    study's --config and the sweep: the learner's windows, tiers and detector, the
+    observer's gain."""
+    from dfav_fc.daemon import build_config, resolve_options
+    from dfav_fc.learner import STACK_LEARNER
+
+    d = reg.defaults()
+    assert d["learner_baseline_samples"] == STACK_LEARNER.baseline_samples
+    assert d["observer_gain"] == reg._sections()["dob"].gain_1_s
+    path = tmp_path / "l.toml"
+    path.write_text("learner_baseline_samples = 800\nlearner_divergence_k_on = 3\n"
+                    "observer_gain = 5.0\n")
+    cfg = build_config(resolve_options(argparse.Namespace(config=str(path))))
+    assert cfg.learner_config.baseline_samples == 800
+    assert cfg.learner_config.divergence.k_on == 3
+    assert cfg.learner_config.recovery_samples == STACK_LEARNER.recovery_samples
+    assert cfg.controller_config.dob.gain_1_s == 5.0
+    lc = reg.learner_config({"learner_tier_margin": 0.3})
+    assert lc.tier_margin == 0.3 and lc.baseline_samples == STACK_LEARNER.baseline_samples
+    with pytest.raises(reg.SettingsError, match="outside"):
+        reg.learner_config({"learner_baseline_samples": 5})
+    with pytest.raises(reg.SettingsError, match="outside"):
+        reg.controller_config({"observer_gain": 50.0})

@@ -134,7 +134,12 @@ def run_one(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
         if spec.preflight_s > 0:
             initial, preflight = baseline or identified_baseline(*baseline_key(spec))
         library = loop.controller.problem.discrepancy.library
-        learner = LearnerThread(params, STACK_LEARNER, library=library)
+        lcfg = STACK_LEARNER
+        if spec.settings:
+            from dfav_fc.settings import learner_config
+
+            lcfg = learner_config(dict(spec.settings))
+        learner = LearnerThread(params, lcfg, library=library)
         if initial is not None:
             # Identified on another flight (its own sensor noise): recalibrate the
             # detector on this one's, as the daemon does for a registry model.
