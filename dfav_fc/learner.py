@@ -126,10 +126,14 @@ class LearnerConfig:
             raise ValueError("tier_margin must be in [0, 1)")
 
 
-# The learner as the flight stack runs it (daemon, demo, study): a first baseline after 4 s
+# The learner as the flight stack runs it (daemon, demo, study): a first baseline after 8 s
 # of flight at 100 Hz, recovery windows of 1.5 s (shorter windows chased the gusts: see
-# docs/learner.md). ``LearnerConfig()``'s own defaults are the paper's longer windows.
-STACK_LEARNER = LearnerConfig(baseline_samples=400, recovery_samples=150)
+# docs/learner.md). 8 s, not 4 s: a 4 s baseline of a flight started from the ground is
+# fitted on the climb alone, where the controller's feedback makes velocity and tilt
+# collinear, and the fit split them into an anti-drag term (a_x = +2.7 vb_x - 4.6
+# sin(theta)) that flew the helix start off by up to 1.4 m (docs/results.md, daemon
+# flights). ``LearnerConfig()``'s own defaults are the paper's longer windows.
+STACK_LEARNER = LearnerConfig(baseline_samples=800, recovery_samples=150)
 
 
 def default_instability(library: Library, params: VehicleParams) -> InstabilityFn:

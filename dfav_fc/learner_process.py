@@ -13,8 +13,8 @@ It gets data only from a daemon started with ``--learner external`` (the only mo
 the daemon publishes measurements), and the daemon takes its models only then.
 
 The learner's data thresholds are flags; the defaults are the built-in thread's
-(``learner.STACK_LEARNER``: a baseline after 400 samples, a recovery after 150 post-change
-samples; the daemon forwards one sample per HIGHRES_IMU, 100 Hz of vehicle time, so 4 s and
+(``learner.STACK_LEARNER``: a baseline after 800 samples, a recovery after 150 post-change
+samples; the daemon forwards one sample per HIGHRES_IMU, 100 Hz of vehicle time, so 8 s and
 1.5 s).
 
 After every processed sample it reports a watermark (``LearnerEvent`` kind ``progress``:

@@ -278,3 +278,28 @@ def test_observer_prediction_error_is_the_residual_less_its_running_estimate():
     a = 0.1
     expected = np.mean(np.r_[np.zeros(24), (1 - a) ** np.arange(25)] ** 2)
     assert np.allclose(mse_per_output(theta, y, None, observer_alpha=a), expected)
+
+
+def test_a_model_change_is_bumpless_for_the_observer(dob_loop):
+    """learned-dob predicts with model + observer estimate; when the gate replaces or
+    rolls back the model, that sum must not jump (the observer would need ~3/L to take up
+    the difference, and the MPC would fly the kick meanwhile)."""
+    ctrl = dob_loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    ctrl.dob.reset()
+    x = np.zeros(12)
+    x[2] = -50.0
+    u = ctrl._hover.u.copy()
+    for _ in range(40):                      # converge on a hover with no disturbance
+        ctrl.observe(x, u, 0.05)
+    coef = _offset_model(-0.8)
+    ctrl.set_coefficients(flatten_coefficients(coef), 1)
+    corr = ctrl.dob.correction
+    total_before = ctrl.disturbance_estimate + corr(x, u)[[3, 4, 5, 9, 10, 11]]
+    assert abs(corr(x, u)[5]) > 0.1         # the model does add a term on the down row
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)          # rolled back to physics
+    total_after = ctrl.disturbance_estimate + corr(x, u)[[3, 4, 5, 9, 10, 11]]
+    assert np.allclose(total_after, total_before, atol=1e-9)
+    ctrl.observe(x, u, 0.05)                 # and the observer goes on from there
+    assert np.all(np.isfinite(ctrl.disturbance_estimate))
+    ctrl.dob.reset()

@@ -497,7 +497,7 @@ def test_readme_external_learner():
             first.close()
             gcs("dfav-gcs arm", ports)
             gcs("dfav-gcs takeoff --alt 3 --wait 60", ports)
-            # its baseline after 400 samples (4 s of flight at 100 Hz), published
+            # its baseline after 800 samples (8 s of flight at 100 Hz), published
             t_end = time.monotonic() + FLIGHT_S
             while not models and time.monotonic() < t_end:
                 time.sleep(0.2)

@@ -128,10 +128,10 @@ def test_the_learner_and_observer_settings_reach_the_daemon_and_the_study(tmp_pa
     assert d["learner_baseline_samples"] == STACK_LEARNER.baseline_samples
     assert d["observer_gain"] == reg._sections()["dob"].gain_1_s
     path = tmp_path / "l.toml"
-    path.write_text("learner_baseline_samples = 800\nlearner_divergence_k_on = 3\n"
+    path.write_text("learner_baseline_samples = 600\nlearner_divergence_k_on = 3\n"
                     "observer_gain = 5.0\n")
     cfg = build_config(resolve_options(argparse.Namespace(config=str(path))))
-    assert cfg.learner_config.baseline_samples == 800
+    assert cfg.learner_config.baseline_samples == 600
     assert cfg.learner_config.divergence.k_on == 3
     assert cfg.learner_config.recovery_samples == STACK_LEARNER.recovery_samples
     assert cfg.controller_config.dob.gain_1_s == 5.0

@@ -324,7 +324,7 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
     """``dfav-fc learner`` in its own process learns from the telemetry of a Case 1 lockstep
     flight (30 % parametric uncertainty: a real discrepancy) and its update is applied.
 
-    The learner's default baseline needs 400 samples (20 s at this harness's 20 Hz); the
+    The learner's default baseline needs 800 samples (40 s at this harness's 20 Hz); the
     flags lower it to 150 (7.5 s) so the flight stays at 12 s."""
     port = free_port()
     hub = Bus(BusConfig.hub(port), VID)

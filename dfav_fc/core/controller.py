@@ -148,7 +148,12 @@ class Controller:
             raise ValueError(f"coefficients must have {self.n_coef} values, got {coef.size}")
         if not np.all(np.isfinite(coef)):
             raise ValueError("coefficients contain NaN or Inf")
+        op = self.dob.operating_point() if (self.dob is not None
+                                            and self.dob.correction is not None) else None
+        before = self.dob.correction(*op) if op is not None else None
         self.coef = coef.copy()
+        if op is not None:
+            self.dob.model_changed(before, self.dob.correction(*op))
         self.model_version = self.model_version + 1 if version is None else int(version)
 
     def set_model_version(self, version: int) -> None:

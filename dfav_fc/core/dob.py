@@ -67,8 +67,28 @@ class DisturbanceObserver:
                 f = f + 0.5 * (self.correction(xp, u_prev) + self.correction(x, u_prev))[_DYN]
             self.z = self.z + dt_s * (-lg * self.z - lg * (lg * xp[_DYN] + f))
         self._x_prev = x.copy()
+        self._u_last = np.asarray(u_prev, float).copy()
         self._d = np.clip(self.z + lg * x[_DYN], -self.config.limit, self.config.limit)
         return self._d.copy()
+
+    def model_changed(self, old_correction: np.ndarray, new_correction: np.ndarray) -> None:
+        """The model term changed (a learned model replaced, rolled back): bumpless.
+
+        The observer integrated the old term; left alone, its estimate would need ~3/L to
+        take up the difference, and meanwhile model + estimate, what the MPC predicts
+        with, would be off by exactly that difference (a kick at every model update).
+        Shifting the estimate by old - new keeps model + estimate continuous."""
+        if not self._initialised:
+            return
+        delta = (np.asarray(old_correction, float) - np.asarray(new_correction, float))[_DYN]
+        if not np.all(np.isfinite(delta)):
+            return
+        self.z = self.z + delta
+        self._d = np.clip(self._d + delta, -self.config.limit, self.config.limit)
+
+    def operating_point(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(state, input) of the newest update: where a model change is evaluated."""
+        return (self._x_prev.copy(), self._u_last.copy()) if self._initialised else None
 
     def reset(self) -> None:
         self.z = np.zeros(6)

@@ -438,8 +438,8 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
               "observer needs none."
               if grid.get("preflight_s", 0) > 0 else
               "* The proposed controller learns online from physics alone (`--preflight 0`): "
-              "it flies as nominal MPC until its first baseline (400 samples at 100 Hz, "
-              "~4 s)."),
+              "it flies as nominal MPC until its first baseline "
+              f"({_stack_baseline()} samples at 100 Hz, ~{_stack_baseline() / 100:g} s)."),
              "* The shipped flight stack (`dfav_fc/stack.py`) in the in-process lockstep "
              "harness (`sim_bridge/harness.py`): the virtual vehicle's own MAVLink sensor "
              "messages (noise, rates, timestamps of `dfav-sim run`; true plant RK4 at 500 Hz) "
@@ -589,3 +589,9 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
               "this page states only what was computed."]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
+
+
+def _stack_baseline() -> int:
+    from dfav_fc.learner import STACK_LEARNER
+
+    return STACK_LEARNER.baseline_samples
