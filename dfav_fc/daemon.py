@@ -80,7 +80,7 @@ class DaemonConfig:
     sysid: int = 1
     clock: str = "lockstep"
     rate_hz: float = 20.0
-    controller: str = "proposed"        # dfav_fc/core/kinds.py; docs/results.md: learned-dob
+    controller: str = "learned-dob"     # dfav_fc/core/kinds.py; docs/results.md
     horizon: int = 20
     signing_key: bytes | None = None
     signing_link_id: int = 0

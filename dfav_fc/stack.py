@@ -48,7 +48,7 @@ COMPUTE_RING = 20_000      # step times kept for the stats (the newest)
 @dataclass(frozen=True)
 class StackConfig:
     period_us: int = 50_000
-    controller: str = "proposed"
+    controller: str = "learned-dob"
     horizon: int = 20
     solver: str = "sqp"                 # "sqp" (SQP-RTI + HPIPM) | "ipopt" (the reference)
     lockstep: bool = True

@@ -38,7 +38,7 @@ from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
 from ground_tools.launcher import Stack  # noqa: E402
 
 
-def run_bench(duration_s: float = 10.0, controller: str = "proposed") -> dict[str, Any]:
+def run_bench(duration_s: float = 10.0, controller: str = "learned-dob") -> dict[str, Any]:
     stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning"))
     t0 = time.monotonic()
     stack.start()
@@ -94,7 +94,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--duration", type=float, default=10.0,
                    help="wall seconds of armed hover to measure (default 10)")
-    p.add_argument("--controller", default="proposed", choices=list(KIND_NAMES))
+    p.add_argument("--controller", default="learned-dob", choices=list(KIND_NAMES))
 
 
 def main(args: argparse.Namespace) -> int:

@@ -52,9 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "--vehicles); default: --trajectory for every vehicle")
     p.add_argument("--form", default="feasible", choices=["feasible", "printed"])
     p.add_argument("--duration", type=float, default=20.0, help="trajectory length, s")
-    p.add_argument("--controller", default="proposed", choices=list(KIND_NAMES),
-                   help="controller kind (default: proposed, the paper's; learned-dob: "
-                        "docs/results.md)")
+    p.add_argument("--controller", default="learned-dob", choices=list(KIND_NAMES),
+                   help="controller kind (default: learned-dob, the daemon's; proposed: the "
+                        "paper's; docs/results.md)")
     p.add_argument("--learner", default="builtin", choices=["builtin", "external"],
                    help="the daemon's learner thread, or a 'dfav-fc learner' process per "
                         "vehicle (lockstep flies the same either way)")

@@ -318,9 +318,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--param", action="append", type=parse_param, required=True,
                    metavar="KEY=V1,V2,...",
                    help="a setting of the registry and its values (repeat for a grid); "
-                        "keys: the MPC weights q_pos q_vel q_att, mpc_dt, terminal_radius")
-    p.add_argument("--controller", choices=list(KINDS), default="proposed",
-                   help="the controller kind whose settings are searched (proposed)")
+                        "keys: dfav_fc.settings.STUDY_KEYS (MPC weights q_pos q_vel q_att, "
+                        "mpc_dt, terminal_radius; learner_* windows, tiers and detector; "
+                        "observer_gain)")
+    p.add_argument("--controller", choices=list(KINDS), default="learned-dob",
+                   help="the controller kind whose settings are searched (learned-dob, the "
+                        "daemon's default)")
     p.add_argument("--train-seeds", nargs="+", default=["0-4"],
                    help="vehicles the search sees: '0 4 7', '0,4,7' or '0-4' (default 0-4)")
     p.add_argument("--test-seeds", nargs="+", default=["100-104"],

@@ -31,7 +31,7 @@ def test_defaults_come_from_the_config_dataclasses():
     assert opts["offboard_timeout"] == cc.offboard_timeout_s
     assert opts["geofence_altitude"] == cc.envelope.max_altitude_m
     cfg = build_config(opts)
-    assert cfg.commander == cc and cfg.controller == "proposed" and not cfg.apply_models
+    assert cfg.commander == cc and cfg.controller == "learned-dob" and not cfg.apply_models
 
 
 def test_every_setting_is_a_toml_key_and_a_flag_including_bus_and_learner(tmp_path):
