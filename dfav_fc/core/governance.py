@@ -17,7 +17,9 @@ lockstep):
 
 * **watchdog for as long as a model flies**: over a sliding window of the newest samples,
   the flying model's mean squared prediction error is compared with the physics
-  baseline's (zero discrepancy: what the controller predicts without the model). The
+  baseline's (zero discrepancy: what the controller predicts without the model; for a
+  controller with a disturbance observer, physics + that observer, and the model with
+  the observer on its residual: ``mse_per_output``'s ``observer_alpha``). The
   score sums the outputs' errors in units of ``output_scale`` (what matters for the
   position). When the model's score is worse by ``worse_margin``, or any one output is
   ``output_limit_ratio`` times worse (each output floored by its scale, so outputs the
