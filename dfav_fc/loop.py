@@ -46,14 +46,15 @@ class ControlLoop:
         self.reference = reference
         self.controller.problem.reset_warm_start()
 
-    def step(self, t_s: float, x_est: np.ndarray) -> LoopOutput:
-        """One control period at time t with the estimated state."""
+    def step(self, t_s: float, x_est: np.ndarray, hold_observer: bool = False) -> LoopOutput:
+        """One control period at time t with the estimated state (``hold_observer``: near
+        the ground, see ``Controller.observe``)."""
         if self._t_prev is not None:
             dt = t_s - self._t_prev
             if dt > 0:
-                self.controller.observe(x_est, self.u_applied, dt)
+                self.controller.observe(x_est, self.u_applied, dt, hold_observer)
         else:
-            self.controller.observe(x_est, self.u_applied, self.period_s)
+            self.controller.observe(x_est, self.u_applied, self.period_s, hold_observer)
         self._t_prev = t_s
         mpc = self.controller.problem.config
         ref = self.reference.window(t_s, mpc.horizon, mpc.dt_s)

@@ -131,6 +131,7 @@ class FlightStack:
         self.actions: Counter[str] = Counter()
         self.fallback_reasons: Counter[str] = Counter()   # why the MPC was not used
         self.counters: Counter[str] = Counter()
+        self._observer_grounded = False        # the observer is held off (near the ground)
         self.observers: list = []          # after_step(t_s, x, out): telemetry, no control
         self.sample_sinks: list = []       # Measurement -> None: e.g. an external learner
         self._ref_version = -1
@@ -307,6 +308,24 @@ class FlightStack:
             return None
         return self.handoff.before_step(now_s)
 
+    def _observer_held(self) -> bool:
+        """The disturbance observer (MPC-CFC, learned-dob) holds its estimate while the
+        vehicle may touch the ground (``Commander.near_ground``: take-off, landing). Its
+        lumped disturbance is a free-flight quantity: the
+        ground's reaction and friction at touch-down are not, and an observer that
+        integrates them (clamped at 20 m/s^2) makes the MPC tilt against the ground.
+        Measured before: a realtime landing after an offboard flight to (2, 1, -4) slid
+        4.5 m sideways at touch-down with learned-dob (MAVProxy test); restarting the
+        observer there instead still kicked it 0.7 m (its estimate jumped to 0); physics
+        alone (proposed) landed on the spot."""
+        if self.loop is None or self.loop.controller.dob is None:
+            return False
+        near = self.commander.near_ground
+        if near and not self._observer_grounded:
+            self.counters["observer_ground_holds"] += 1
+        self._observer_grounded = near
+        return near
+
     def _command_for(self, g: Guidance, now: float, est: StateEstimate
                      ) -> tuple[float, np.ndarray, bool, LoopOutput | None]:
         self.actions[g.action] += 1
@@ -328,7 +347,7 @@ class FlightStack:
                 else:
                     self.loop.reference = g.reference
                 self.take_models(now)
-                out = self.loop.step(now, est.x)
+                out = self.loop.step(now, est.x, hold_observer=self._observer_held())
                 if self.config.controller_fault:
                     out = self._inject_fault(now, out)
                 err = float(np.linalg.norm(np.asarray(est.x)[0:3] - out.x_ref[0:3]))
@@ -449,4 +468,7 @@ class FlightStack:
             "model_gate": None if self.gate is None else self.gate.status(),
             "handoff": None if self.handoff is None else self.handoff.status(),
             "model_version": None if self.loop is None else self.loop.controller.model_version,
+            # the observer restarted after a gap it could not integrate (L x dt >= 2)
+            "observer_restarts": None if self.loop is None
+            else self.loop.controller.observer_restarts,
         }

@@ -259,6 +259,34 @@ def test_dob_converges_to_a_constant_disturbance():
     assert np.allclose(est, d_true, rtol=0.02, atol=0.02)
 
 
+def test_dob_holds_its_estimate_through_ground_contact_and_goes_on_from_it():
+    """Near the ground the stack holds the observer (``FlightStack._observer_held``): a
+    touch-down (the down velocity jumps, the ground's reaction acts) is not integrated,
+    and integration resumes from the held estimate, without a kick."""
+    dt = 0.05
+    tr = trim_hover(P)
+    x = tr.x.copy()
+
+    def observer():
+        obs = DisturbanceObserver(P, DobConfig(gain_1_s=8.0))
+        obs.update(x, tr.u, dt)
+        obs.z = obs.z + np.array([0.5, 0.0, -1.0, 0.0, 0.0, 0.0])   # an estimate to keep
+        return obs, obs.update(x, tr.u, dt)
+
+    held_obs, held = observer()
+    free_obs, _ = observer()
+    touched = x.copy()
+    touched[5] = 0.4                       # the down velocity at touch-down
+    free = free_obs.update(touched, tr.u, dt)
+    assert abs(free[2] - held[2]) > 2.0    # integrated: a 3 m/s^2 kick on the down row
+    for _ in range(20):
+        assert np.array_equal(held_obs.hold(touched, tr.u), held)
+    resumed = held_obs.update(touched, tr.u, dt)   # one period on from the held estimate
+    assert np.max(np.abs(resumed - held)) < 1.0
+    fresh = DisturbanceObserver(P, DobConfig(gain_1_s=8.0))
+    assert np.array_equal(fresh.hold(x, tr.u), np.zeros(6))   # held before it ran: zero
+
+
 def test_lqr_fallback_survives_a_large_position_step():
     """With the solver failing every step, a 5 m step is flown on the saturated LQR law."""
     cfg = ControllerConfig(kind="nominal", mpc=MpcConfig(qp_iter_max=1))

@@ -164,8 +164,11 @@ def test_pymavlink_flight_takeoff_goto_offboard_trajectory_land():
     assert_clean_lockstep(stack, daemon, vehicle, 400)
     assert daemon["actuator_messages_armed"] >= 300
     assert vehicle["sim_time_s"] == pytest.approx(vehicle["lockstep_steps"] * 0.05)
+    # No offboard loss: the leash kept vehicle time within LEASH_US of the stream. Whether
+    # it had to hold a trigger (``tap.held_triggers``) depends on how fast the lockstep
+    # vehicle runs next to this client, i.e. on the machine's load: not asserted (it was
+    # 0 in a run beside a CPU-bound process, where the vehicle never got ahead).
     assert daemon["commander"].get("offboard_losses", 0) == 0
-    assert stack.tap.held_triggers > 0                  # the leash did hold vehicle time
 
 
 # ---------------------------------------------------------------------- failsafes

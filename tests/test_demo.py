@@ -33,13 +33,15 @@ def test_quick_demo_flies_tracks_records_and_leaves_nothing_running(tmp_path):
     summary = json.loads(res.stdout)
     (veh,) = summary["vehicles"]
     assert veh["samples"] >= 160          # the whole 8 s trajectory at 20 Hz (flight log)
-    # Deterministic in lockstep (docs/architecture.md), measured: north 4.50, east 3.44,
-    # down 2.14 cm, 6 model updates accepted and flown (versions 0..5). Honest margins over
-    # those, not a limit that a lost learner would still pass.
+    # Deterministic in lockstep (docs/architecture.md), measured with the default
+    # controller (learned-dob): north 3.50, east 1.42, down 0.55 cm, 2 model updates
+    # accepted and flown (versions 0..2; the first baseline after 8 s of flight). Honest
+    # margins over those, not a limit that a lost learner would still pass.
+    assert summary["controller"] == "learned-dob"
     mae = veh["mae_m"]
-    assert mae["north"] < 0.055 and mae["east"] < 0.045 and mae["down"] < 0.03, mae
-    assert veh["model_updates_accepted"] >= 3, veh
-    assert len(veh["model_versions_flown"]) >= 4 and veh["model_versions_flown"][0] == 0, veh
+    assert mae["north"] < 0.045 and mae["east"] < 0.025 and mae["down"] < 0.015, mae
+    assert veh["model_updates_accepted"] >= 1, veh
+    assert len(veh["model_versions_flown"]) >= 2 and veh["model_versions_flown"][0] == 0, veh
     assert veh["compute_median_ms"] is not None
     rrd = Path(summary["recording"])
     assert rrd.exists() and rrd.stat().st_size > 10_000  # headless: recorded, not shown

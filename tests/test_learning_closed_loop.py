@@ -122,7 +122,12 @@ def test_learning_beats_nominal_mpc_on_every_seed_through_the_flight_stack():
 
     variants = {"nominal": ("nominal", 0.0), "online": ("proposed", 0.0),
                 "identified": ("proposed", 30.0)}
-    specs = [RunSpec("helix", "feasible", 1, kind, seed, duration_s=10.0, preflight_s=pre)
+    # Online: the first baseline after 4 s (a registry setting; the stack's default of 8 s
+    # is for flights that start on the ground, docs/learner.md), so that a 10 s flight
+    # shows what the learned model does after it.
+    online = (("learner_baseline_samples", 400),)
+    specs = [RunSpec("helix", "feasible", 1, kind, seed, duration_s=10.0, preflight_s=pre,
+                     settings=online if (kind, pre) == variants["online"] else ())
              for seed in BENEFIT_SEEDS for kind, pre in variants.values()]
     results = run_campaign(specs, jobs=2)
     by = {(r["spec"]["seed"], name): r for r, name in

@@ -359,9 +359,15 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
 
 def _registry_stack(registry: Path) -> tuple[Stack, int]:
     """``dfav-fc run --registry DIR --learned-models apply`` (built-in learner, its own
-    Zenoh hub) and a Case 1 vehicle (seed 0), started; (stack, Zenoh port)."""
+    Zenoh hub) and a Case 1 vehicle (seed 0), started; (stack, Zenoh port).
+
+    The paper's controller, which flies the learned model alone: what these tests check is
+    the registry (resume, kill -9). The default, learned-dob, also flies its observer, and
+    its governance rolls the identified model back in this hover, where the model does not
+    predict better than physics + observer (docs/learner.md, governance)."""
     zport = free_port()                               # Zenoh listens on TCP
     stack = Stack(daemon_args=("--log-level", "warning", "--learned-models", "apply",
+                               "--controller", "proposed",
                                "--registry", str(registry),
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
                   sim_args=("--case", "1", "--seed", "0")).start()

@@ -163,8 +163,15 @@ class Controller:
     def disturbance_estimate(self) -> np.ndarray:
         return self.dob.estimate if self.dob is not None else np.zeros(6)
 
-    def observe(self, x: np.ndarray, u_applied_prev: np.ndarray, dt_s: float) -> None:
-        """Feed the state measured now and the input applied over the last period."""
+    def observe(self, x: np.ndarray, u_applied_prev: np.ndarray, dt_s: float,
+                hold_observer: bool = False) -> None:
+        """Feed the state measured now and the input applied over the last period.
+
+        ``hold_observer``: the vehicle may touch the ground; the observer keeps its
+        estimate instead of integrating the ground's reaction (``DisturbanceObserver.hold``)."""
+        if self.dob is not None and hold_observer:
+            self.dob.hold(x, u_applied_prev)
+            return
         if self.dob is not None:
             if not 0 < self.dob.config.gain_1_s * dt_s < 2:
                 # A gap the observer cannot integrate over (the state was lost for a

@@ -71,6 +71,26 @@ class DisturbanceObserver:
         self._d = np.clip(self.z + lg * x[_DYN], -self.config.limit, self.config.limit)
         return self._d.copy()
 
+    def hold(self, x: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Keep the estimate as it is while the vehicle may touch the ground, re-anchored
+        at the state ``x``: when integration resumes (``update``) it goes on from this
+        estimate, without a jump, instead of having integrated the ground's reaction."""
+        x = np.asarray(x, float)
+        if not self._initialised:
+            return self._start(x, u_prev)
+        self.z = self._d - self.config.gain_1_s * x[_DYN]
+        self._x_prev = x.copy()
+        self._u_last = np.asarray(u_prev, float).copy()
+        return self._d.copy()
+
+    def _start(self, x: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        self.z = -self.config.gain_1_s * x[_DYN]          # d_hat = 0 at start
+        self._initialised = True
+        self._x_prev = x.copy()
+        self._u_last = np.asarray(u_prev, float).copy()
+        self._d = np.zeros(6)
+        return self._d.copy()
+
     def model_changed(self, old_correction: np.ndarray, new_correction: np.ndarray) -> None:
         """The model term changed (a learned model replaced, rolled back): bumpless.
 
