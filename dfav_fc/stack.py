@@ -309,18 +309,20 @@ class FlightStack:
         return self.handoff.before_step(now_s)
 
     def _observer_held(self) -> bool:
-        """The disturbance observer (MPC-CFC, learned-dob) holds its estimate while the
-        vehicle may touch the ground (``Commander.near_ground``: take-off, landing). Its
-        lumped disturbance is a free-flight quantity: the
-        ground's reaction and friction at touch-down are not, and an observer that
-        integrates them (clamped at 20 m/s^2) makes the MPC tilt against the ground.
-        Measured before: a realtime landing after an offboard flight to (2, 1, -4) slid
-        4.5 m sideways at touch-down with learned-dob (MAVProxy test); restarting the
-        observer there instead still kicked it 0.7 m (its estimate jumped to 0); physics
-        alone (proposed) landed on the spot."""
+        """The disturbance observer (MPC-CFC, learned-dob) holds its estimate while a
+        landing vehicle may touch the ground (``Commander.touching_down``). Its lumped
+        disturbance is a free-flight quantity: the ground's reaction and friction at
+        touch-down are not, and an observer that integrates them (clamped at 20 m/s^2)
+        makes the MPC tilt against the ground. Measured: a realtime landing after an
+        offboard flight to (2, 1, -4) slid 4.5 m sideways at touch-down with learned-dob
+        (the MAVProxy test); restarting the observer there instead still kicked it 0.7 m
+        (its estimate jumped to 0); with the hold it lands on the spot, as physics alone
+        (proposed) does. Not at take-off: holding it there changed the demo's seed-0
+        flights from 1.1 cm to 1.3-3.1 m (docs/results.md: the helix starts with a
+        1.2 m/s velocity step, a marginal transient that small changes tip over)."""
         if self.loop is None or self.loop.controller.dob is None:
             return False
-        near = self.commander.near_ground
+        near = self.commander.touching_down
         if near and not self._observer_grounded:
             self.counters["observer_ground_holds"] += 1
         self._observer_grounded = near

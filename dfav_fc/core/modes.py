@@ -415,12 +415,12 @@ class Commander:
                 and float(np.linalg.norm(st.vel_ned_m_s)) < cfg.landed_speed_m_s)
 
     @property
-    def near_ground(self) -> bool:
-        """Taking off or landing within ``landed_height_m`` of the ground, at any speed:
-        the vehicle may touch it, so the ground's reaction may act on it. (Other modes fly
-        where they are told; a study's trajectory may start at z = 0 with no ground.)"""
+    def touching_down(self) -> bool:
+        """Landing within ``landed_height_m`` of the ground, at any speed: the vehicle may
+        touch it, so the ground's reaction may act on it. (Other modes fly where they are
+        told; a study's trajectory may start at z = 0 with no ground.)"""
         st, cfg = self._state, self.config
-        return (self.mode in (Mode.TAKEOFF, Mode.LAND) and st is not None
+        return (self.mode == Mode.LAND and st is not None
                 and self._state_valid
                 and st.pos_ned_m[2] >= cfg.ground_z_ned_m - cfg.landed_height_m)
 
