@@ -257,8 +257,11 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
     docs/reliability.md.)"""
     registry = tmp_path / "registry"                  # empty: nothing learned before
     zport = free_port()                               # Zenoh listens on TCP
+    # The paper's controller, which flies the learned model alone (as the registry tests
+    # below: what is tested is the learner's kill and resume; learned-dob's governance rolls
+    # a hover model back to physics + observer, docs/learner.md).
     stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
-                               "--learned-models", "apply",
+                               "--learned-models", "apply", "--controller", "proposed",
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
                   sim_args=("--case", "1", "--seed", "0")).start()
     gcs = GroundClient(stack.ground_addr)

@@ -389,7 +389,7 @@ def test_readme_walkthrough(tmp_path, make_demo):
         ready = fc.wait_for(r"dfav-fc run: ready", START_S)
         assert f"vehicle link 127.0.0.1:{ports['fc']}" in ready
         assert f"ground link 127.0.0.1:{ports['ground']}" in ready
-        assert "controller proposed" in ready and "learner builtin (models shadow)" in ready
+        assert "controller learned-dob" in ready and "learner builtin (models shadow)" in ready
         sim = Background(on_free_ports(argv_of(sim_cmd), ports))
         line = sim.wait_for(r"dfav-sim run: case", 60)
         assert "case 3" in line and "start ground" in line, line
@@ -528,7 +528,7 @@ def test_quick_start_has_the_two_commands_and_make_demo_does_what_it_says(make_d
     make_demo.err.seek(0)
     out, err = make_demo.out.read(), make_demo.err.read()
     assert make_demo.returncode == 0, out[-3000:] + err[-3000:]
-    assert "demo: case 3, proposed controller, helix (feasible)" in out, out
+    assert "demo: case 3, learned-dob controller, helix (feasible)" in out, out
     assert re.search(r"position MAE north [\d.]+ cm, east [\d.]+ cm, down [\d.]+ cm", out), out
     assert "model updates flown:" in out and "time per control action" in out, out
     rrd = REPO / "results" / "demo" / "demo.rrd"

@@ -58,7 +58,7 @@ def test_param_table_is_generated_and_in_flight_params_apply():
     defs = {p.name: p for p in d._param_defs()}
     assert set(defs) == set(settings.BY_PARAM)
     assert defs["MIS_TAKEOFF_ALT"].default == 4.0 and not defs["MIS_TAKEOFF_ALT"].read_only
-    assert defs["DFAV_HORIZON"].read_only and defs["DFAV_CTRL_KIND"].default == 2.0
+    assert defs["DFAV_HORIZON"].read_only and defs["DFAV_CTRL_KIND"].default == 3.0
     assert defs["DFAV_DEADLINE"].unit == "ms" and defs["DFAV_DEADLINE"].max == 100.0
     assert d._apply_param("COM_OF_LOSS_T", 2.5) == ""
     assert d.commander.config.offboard_timeout_s == 2.5

@@ -16,8 +16,11 @@ from ground_tools.evaluation import RunSpec, run_one
 
 
 def _fly() -> dict:
+    # The first baseline after 4 s (a registry setting; the stack's default is 8 s), so
+    # that models are handed over within the 8 s flight.
     return run_one(RunSpec("helix", "feasible", 3, "proposed", 0, duration_s=8.0,
-                           fault_time_s=4.0, preflight_s=0.0, keep_trace=True))
+                           fault_time_s=4.0, preflight_s=0.0, keep_trace=True,
+                           settings=(("learner_baseline_samples", 400),)))
 
 
 def test_lockstep_flight_is_identical_under_load():
