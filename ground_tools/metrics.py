@@ -120,8 +120,8 @@ def flight_tracking(flight: dict, truth: dict, commander_mode: str = "trajectory
     sel = np.flatnonzero(modes == commander_mode) if len(modes) else np.zeros(0, dtype=int)
     index = {int(t): i for i, t in enumerate(t_v)}
     pairs = [(i, index[int(t_f[i])]) for i in sel if int(t_f[i]) in index]
-    # Model changes up to the end of the tracked phase (what follows, e.g. the landing,
-    # starts when the ground says so: not part of the flight's defined timeline).
+    # Model changes up to the end of the tracked phase (what follows, e.g. the landing, is
+    # not what is tracked).
     versions = np.asarray(flight.get("model_version", []), dtype=np.int64)
     if sel.size:
         versions = versions[:sel[-1] + 1]

@@ -128,3 +128,37 @@ def test_paired_median_ratio_and_bootstrap_ci_on_hand_built_pairs():
     assert "median paired ratio 1" in text and "lower in 2 of 5" in text
     assert "95 % CI" in text
     assert all(math.isnan(v) for v in median_ratio_ci([]))                 # no pair
+
+
+def test_flight_figure_joins_the_logs_and_writes_the_png(tmp_path):
+    """``ground_tools.flight_figure``: the error series is |true - reference| at the
+    trajectory steps the vehicle recorded, timed from the trajectory's start; a PNG per
+    call; a folder without trajectory steps is a clear error."""
+    from ground_tools.flight_figure import main, tracking_error
+
+    t_us = np.arange(0, 2_000_000, 50_000)
+    mode = np.array(["takeoff"] * 10 + ["trajectory"] * 30)
+    x_ref = np.zeros((40, 12))
+    x_true = np.zeros((40, 12))
+    x_true[:, 0] = 0.03                    # 3 cm north of the reference everywhere
+    x_true[25:, 1] = 0.04                  # and 4 cm east from step 25 on
+    version = np.r_[np.zeros(20, int), np.ones(20, int)]
+    flight = {"t_us": t_us, "commander_mode": mode, "x_ref": x_ref, "model_version": version}
+    truth = {"t_us": t_us[:-2], "x": x_true[:-2]}          # the vehicle missed two steps
+    t, err, ver = tracking_error(flight, truth)
+    assert t.size == 28 and t[0] == 0.0 and np.isclose(t[-1], 27 * 0.05)
+    assert np.allclose(err[:15], 0.03) and np.allclose(err[15:], 0.05)
+    assert list(ver[:10]) == [0] * 10 and list(ver[10:]) == [1] * 18
+    for name, flt, tru in (("a", flight, truth), ("b", {**flight, "x_ref": x_ref + 0.01},
+                                                     truth)):
+        d = tmp_path / name
+        d.mkdir()
+        np.savez(d / "flight-dfav1.npz", **flt)
+        np.savez(d / "truth-dfav1.npz", **tru)
+    png = tmp_path / "fig.png"
+    assert main([f"{tmp_path / 'a'}:A", f"{tmp_path / 'b'}:B", "--out", str(png),
+                 "--fault-time", "1.0"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    np.savez(tmp_path / "a" / "flight-dfav1.npz", **{**flight, "commander_mode": mode[:0]
+                                                     .tolist() + ["hold"] * 40})
+    assert main([f"{tmp_path / 'a'}:A", "--out", str(tmp_path / "x.png")]) == 1
