@@ -254,6 +254,12 @@ class Demo:
                 link.wait_for("STATUSTEXT", 0.5)      # sends our heartbeat every second
             step = "land"
             g.wait_landed(link, ns)
+            # ... and until it disarmed itself: then its time holds on the ground and the
+            # flight log is complete, so the summary's step and mode counts are the same on
+            # every run (stopped at 'on ground', they depended on when that arrived).
+            step = "disarm after landing"
+            if not g.wait_disarmed(link, 60.0):
+                raise g.GcsError(g.EXIT_TIMEOUT, "did not disarm after landing")
         except g.GcsError as exc:
             raise RuntimeError(f"{run.vid}: {step} failed: {exc}") from None
         finally:

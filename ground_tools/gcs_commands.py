@@ -279,6 +279,17 @@ def cmd_land(link: Link, args: argparse.Namespace) -> dict:
     return wait_landed(link, args)
 
 
+def wait_disarmed(link: Link, timeout_s: float) -> bool:
+    """Until the autopilot's HEARTBEAT says disarmed (a landed vehicle disarms itself after
+    COM_DISARM_LAND), ``timeout_s`` wall seconds at most; True if it did."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        hb = link.wait_for("HEARTBEAT", 0.5, lambda m: m.get_srcComponent() == 1)
+        if hb is not None and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED:
+            return True
+    return False
+
+
 def wait_landed(link: Link, args: argparse.Namespace) -> dict:
     """Until the vehicle reports itself on the ground (EXTENDED_SYS_STATE), ``args.wait``
     wall seconds at most; heartbeats go out meanwhile (``wait_for``)."""
