@@ -34,21 +34,27 @@ def _offset_model(az_m_s2: float) -> np.ndarray:
     return coef
 
 
-def _feed(gate: ModelGate, t0_s: float, t1_s: float, az_m_s2: float, rng) -> float:
-    """100 Hz samples whose true discrepancy is a constant az offset, plus noise; the
-    control loop's monitor every 50 ms. Returns the time reached."""
-    row = np.zeros(N_F)
-    row[NAMES.index("1")] = 1.0
+def _feed_samples(gate: ModelGate, t0_s: float, t1_s: float, sample, rng) -> float:
+    """100 Hz samples ``sample(t) -> (library row, noiseless target)`` plus sensor noise;
+    the control loop's monitor every 50 ms. Returns the time reached."""
     t = t0_s
     while t < t1_s - 1e-9:
-        target = np.zeros(6)
-        target[2] = az_m_s2
-        target += rng.normal(0.0, [0.03, 0.03, 0.1, 0.5, 0.5, 0.3])
+        row, target = sample(t)
+        target = target + rng.normal(0.0, [0.03, 0.03, 0.1, 0.5, 0.5, 0.3])
         gate.observe_sample(int(round(t * 1e6)), row, target)
         t += 0.01
         if round(t * 100) % 5 == 0:
             gate.monitor(t, 0.0)
     return t
+
+
+def _feed(gate: ModelGate, t0_s: float, t1_s: float, az_m_s2: float, rng) -> float:
+    """The true discrepancy is a constant az offset."""
+    row = np.zeros(N_F)
+    row[NAMES.index("1")] = 1.0
+    target = np.zeros(6)
+    target[2] = az_m_s2
+    return _feed_samples(gate, t0_s, t1_s, lambda t: (row, target), rng)
 
 
 def test_config_bounds():
@@ -202,22 +208,19 @@ def test_hover_fitted_model_that_flew_the_vehicle_off_is_rolled_back():
 
 def _feed_fast(gate: ModelGate, t0_s: float, t1_s: float, k_true: float, offset: float,
                rng) -> float:
-    """100 Hz samples whose discrepancy is ``offset + k_true * vb_x`` with vb_x a 3 Hz
-    oscillation: a state-dependent term faster than the observer (L = 8/s) can follow."""
-    t = t0_s
+    """The discrepancy is ``offset + k_true * vb_x`` with vb_x a 3 Hz oscillation: a
+    state-dependent term faster than the observer (L = 8/s) can follow."""
     ix, i1 = NAMES.index("vb_x"), NAMES.index("1")
-    while t < t1_s - 1e-9:
+
+    def sample(t: float):
         row = np.zeros(N_F)
         row[i1] = 1.0
         row[ix] = np.sin(2 * np.pi * 3.0 * t)
         target = np.zeros(6)
         target[0] = offset + k_true * row[ix]
-        target += rng.normal(0.0, [0.03, 0.03, 0.1, 0.5, 0.5, 0.3])
-        gate.observe_sample(int(round(t * 1e6)), row, target)
-        t += 0.01
-        if round(t * 100) % 5 == 0:
-            gate.monitor(t, 0.0)
-    return t
+        return row, target
+
+    return _feed_samples(gate, t0_s, t1_s, sample, rng)
 
 
 def _vbx_model(k: float) -> np.ndarray:
