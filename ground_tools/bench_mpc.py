@@ -21,12 +21,15 @@ import time
 import numpy as np
 
 from dfav_fc.core.controller import ControllerConfig
-from dfav_fc.core.mpc import MpcConfig
+from dfav_fc.core.mpc import QP_SOLVERS, MpcConfig
 from dfav_fc.core.params import VehicleParams
 from dfav_fc.core.reference import make_trajectory
 from dfav_fc.core.setpoints import TrajectoryReference
 from sim_bridge.lockstep import make_loop, run_lockstep
 from sim_bridge.scenario import plant_config
+
+QP_LABELS = {"piqp": "sparse, PIQP multistage", "daqp": "condensed, DAQP",
+             "hpipm": "sparse, HPIPM (CasADi)"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -37,14 +40,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sqp-iter", type=int, default=1, help="SQP iterations per step (1 = RTI)")
     p.add_argument("--no-reference", action="store_true", help="skip the IPOPT references")
+    p.add_argument("--no-alternatives", action="store_true",
+                   help="skip the rows of the other QP solvers (hpipm: the previous default)")
     p.add_argument("--no-plain", action="store_true",
                    help="skip the uncompiled IPOPT reference (the slowest run)")
 
 
-def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled") -> dict:
+def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled",
+         qp: str = MpcConfig.qp_solver) -> dict:
     params = VehicleParams()
     mpc = MpcConfig(horizon=args.horizon, solver=solver, sqp_iter=args.sqp_iter,
-                    ipopt_derivatives=derivatives)
+                    ipopt_derivatives=derivatives, qp_solver=qp)
     cfg = ControllerConfig(kind="cfc", mpc=mpc, use_terminal_lqr=False)
     ref = TrajectoryReference(make_trajectory("helix", "feasible"), params,
                               offset_ned_m=(0.0, 0.0, -50.0))
@@ -52,7 +58,8 @@ def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled") -
     loop = make_loop("cfc", ref, params, config=cfg)
     setup_s = time.perf_counter() - t0
     prob = loop.controller.problem
-    notice = prob.uncompiled_notice() if solver == "sqp" else None
+    notice = (prob.uncompiled_notice() if solver == "sqp" and qp == MpcConfig.qp_solver
+              else None)
     if notice:       # once, loudly: the figures below are not the compiled MPC's
         print(f"{'!' * 78}\ndfav-fc bench mpc: {notice}\n{'!' * 78}", file=sys.stderr,
               flush=True)
@@ -62,7 +69,7 @@ def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled") -
         lt = prob.last_timing
         parts.append((lt.get("linearise_s", 0.0), lt.get("qp_s", 0.0)))
 
-    label = solver if solver == "sqp" else f"ipopt ({derivatives})"
+    label = f"sqp+{qp}" if solver == "sqp" else f"ipopt ({derivatives})"
 
     def progress(frac: float) -> None:
         if not args.json and sys.stderr.isatty():
@@ -77,7 +84,9 @@ def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled") -
     act = a["compute_ms"]
     solve = a["solve_ms"]
     out = {
-        "solver": "sqp-rti+hpipm" if solver == "sqp" else "ipopt",
+        "solver": f"sqp-rti+{qp}" if solver == "sqp" else "ipopt",
+        "qp": QP_LABELS[qp] if solver == "sqp" else None,
+        "qp_fallbacks": prob.qp_fallbacks if solver == "sqp" else None,
         "derivatives": "compiled" if prob.compiled else "plain",
         "horizon": args.horizon,
         "sqp_iter": args.sqp_iter if solver == "sqp" else None,
@@ -99,7 +108,7 @@ def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled") -
     if parts:
         pa = np.asarray(parts) * 1e3
         out["breakdown_median_ms"] = {
-            "linearise": float(np.median(pa[:, 0])), "qp_hpipm": float(np.median(pa[:, 1])),
+            "linearise": float(np.median(pa[:, 0])), "qp": float(np.median(pa[:, 1])),
             "target_glue_other": float(np.median(act - pa[:, 0] - pa[:, 1]))}
     return out
 
@@ -108,6 +117,10 @@ def run(args: argparse.Namespace) -> dict:
     result = {"scenario": f"case {args.case}, helix feasible, seed {args.seed}, MPC-CFC, "
                           f"{args.duration} s, terminal LQR off",
               "default": _fly("sqp", args)}
+    if not args.no_alternatives:   # the other QP solvers on the same flight, side by side
+        for qp in QP_SOLVERS:
+            if qp != MpcConfig.qp_solver:
+                result[qp] = _fly("sqp", args, qp=qp)
     if not args.no_reference:
         result["reference"] = _fly("ipopt", args, "compiled")
         result["speedup_median"] = result["reference"]["median_ms"] / result["default"][
@@ -124,14 +137,16 @@ def _print_table(r: dict) -> None:
     print(f"scenario: {r['scenario']}")
     cols = ["solver", "derivatives", "horizon", "median_ms", "p99_ms", "max_ms", "mean_ms",
             "iterations_median", "setup_s", "mae_m"]
-    rows = [r["default"]] + [r[k] for k in ("reference", "reference_plain") if k in r]
+    rows = [r["default"]] + [r[k] for k in (*QP_SOLVERS, "reference", "reference_plain")
+                             if k in r]
     print("  ".join(f"{c:>17s}" for c in cols))
     for row in rows:
         print("  ".join(f"{row[c]:>17.4g}" if isinstance(row[c], float) else f"{row[c]!s:>17s}"
                         for c in cols))
-    if "breakdown_median_ms" in r["default"]:
-        print("default breakdown (median ms):", {k: round(v, 3) for k, v in
-                                                 r["default"]["breakdown_median_ms"].items()})
+    for key in ("default", *QP_SOLVERS):
+        if key in r and "breakdown_median_ms" in r[key]:
+            print(f"{key} ({r[key]['qp']}) breakdown (median ms):",
+                  {k: round(v, 3) for k, v in r[key]["breakdown_median_ms"].items()})
     if "speedup_median" in r:
         plain = (f", {r['speedup_median_plain']:.1f}x against the uncompiled one"
                  if "speedup_median_plain" in r else "")

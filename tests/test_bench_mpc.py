@@ -13,7 +13,8 @@ def test_bench_mpc_json_has_the_documented_figures():
     2-core machine), and CI starts from an empty cache. Their equivalence is tested below
     on a small problem."""
     out = subprocess.run([sys.executable, "-m", "dfav_fc.cli", "bench", "mpc", "--json",
-                          "--duration", "0.5", "--no-reference"], capture_output=True,
+                          "--duration", "0.5", "--no-reference", "--no-alternatives"],
+                         capture_output=True,
                          text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
@@ -22,10 +23,10 @@ def test_bench_mpc_json_has_the_documented_figures():
         assert key in side
     for key in ("median_ms", "p99_ms", "max_ms", "mae_m"):
         assert math.isfinite(side[key]) and side[key] > 0
-    assert side["horizon"] == 20 and side["solver"] == "sqp-rti+hpipm"
+    assert side["horizon"] == 20 and side["solver"] == "sqp-rti+piqp"
     assert side["derivatives"] == ("compiled" if shutil.which("gcc") or shutil.which("cc")
                                    else "plain")
-    assert "reference" not in r and r["paper_mean_ms"] == 18.62
+    assert not {"reference", "hpipm", "daqp"} & set(r) and r["paper_mean_ms"] == 18.62
 
 
 def test_compiled_ipopt_solves_the_same_nlp_as_the_expanded_one():

@@ -96,7 +96,8 @@ def _assert_actions_safe(log):
 
 
 def test_forced_solver_failure_falls_back_and_keeps_flying():
-    cfg = ControllerConfig(kind="nominal", mpc=MpcConfig(qp_iter_max=1))
+    cfg = ControllerConfig(kind="nominal", mpc=MpcConfig(qp_active_set_iter_max=0,
+                                                                 qp_iter_max=1))
     _, log = hover_flight("nominal", PlantConfig(), 4.0, config=cfg)
     assert "fallback_lqr" in log.mode and "mpc" not in log.mode
     _assert_actions_safe(log)
@@ -289,7 +290,8 @@ def test_dob_holds_its_estimate_through_ground_contact_and_goes_on_from_it():
 
 def test_lqr_fallback_survives_a_large_position_step():
     """With the solver failing every step, a 5 m step is flown on the saturated LQR law."""
-    cfg = ControllerConfig(kind="nominal", mpc=MpcConfig(qp_iter_max=1))
+    cfg = ControllerConfig(kind="nominal", mpc=MpcConfig(qp_active_set_iter_max=0,
+                                                                 qp_iter_max=1))
     _, log = hover_flight("nominal", PlantConfig(), 14.0, offset=(5.0, 0.0, 0.0), config=cfg)
     assert "fallback_lqr" in log.mode and "mpc" not in log.mode
     a = log.arrays()

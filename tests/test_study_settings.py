@@ -26,12 +26,16 @@ LEARNER_KEYS = {"learner_baseline_samples", "learner_recovery_samples",
 
 
 def test_study_keys_are_the_controller_settings_without_the_deadline():
-    assert {"q_pos", "q_vel", "q_att", "mpc_dt", "terminal_radius"} | LEARNER_KEYS == set(
-        reg.STUDY_KEYS)
+    assert {"q_pos", "q_vel", "q_att", "mpc_dt", "qp_solver", "terminal_radius"} | LEARNER_KEYS \
+        == set(reg.STUDY_KEYS)
     cfg = reg.controller_config({"q_pos": 12.0, "q_att": 3.0, "terminal_radius": 0.1})
     assert cfg.mpc.q_diag[:3] == (12.0,) * 3 and cfg.mpc.q_diag[6:8] == (3.0, 3.0)
     assert cfg.mpc.q_diag[3:6] == reg._sections()["mpc"].q_diag[3:6]
     assert cfg.terminal_radius == 0.1
+    assert reg.controller_config({}).mpc.qp_solver == "piqp"
+    assert reg.controller_config({"qp_solver": "hpipm"}).mpc.qp_solver == "hpipm"
+    with pytest.raises(reg.SettingsError, match="must be one of"):
+        reg.controller_config({"qp_solver": "osqp"})
     with pytest.raises(reg.SettingsError, match="not a controller setting"):
         reg.controller_config({"sysid": 3})
     with pytest.raises(reg.SettingsError, match="outside"):

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 
 def default_cache_dir() -> Path:
@@ -153,3 +154,44 @@ def compile_dependencies(solver: ca.Function, key: str, cache_dir: Path | None =
             return None
         os.replace(out, so)
     return Compiled(solver, True, False, so)
+
+
+class BufferedFunction:
+    """Call a CasADi function on preallocated numpy buffers (``Function.buffer``).
+
+    Why: converting a dense 300 x 100 DM result to numpy costs milliseconds through the
+    SWIG layer, more than the compiled function itself. Here the function writes straight
+    into arrays that live as long as this object. Every output must be dense, unless
+    ``sparse_ok``: a sparse output is then returned as its nonzeros (column-compressed
+    order, as ``fn.sparsity_out(i)`` describes them). The returned arrays are reused by the
+    next call: copy what must outlive it."""
+
+    def __init__(self, fn: ca.Function, sparse_ok: bool = False) -> None:
+        for i in range(fn.n_out()):
+            sp = fn.sparsity_out(i)
+            if sp.nnz() != sp.numel() and not sparse_ok:
+                raise ValueError(f"output {fn.name_out(i)} of {fn.name()} is not dense")
+        self.fn = fn
+        self._buf, self._eval = fn.buffer()
+        self._ins = [np.zeros(fn.sparsity_in(i).numel()) for i in range(fn.n_in())]
+        self._in_shapes = [fn.sparsity_in(i).shape for i in range(fn.n_in())]
+        for i, a in enumerate(self._ins):
+            self._buf.set_arg(i, memoryview(a))
+        self._outs = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(fn.n_out())]
+        for i, a in enumerate(self._outs):
+            self._buf.set_res(i, memoryview(a))
+        self._views = [a.reshape(fn.sparsity_out(i).shape, order="F")
+                       if a.size == fn.sparsity_out(i).numel() else a
+                       for i, a in enumerate(self._outs)]
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        if len(args) != len(self._ins):
+            raise ValueError(f"{self.fn.name()} takes {len(self._ins)} inputs")
+        for dst, shape, a in zip(self._ins, self._in_shapes, args, strict=True):
+            a = np.asarray(a, dtype=float)
+            if a.size != dst.size:
+                raise ValueError(f"{self.fn.name()}: input of size {a.size}, expected "
+                                 f"{shape}")
+            dst[:] = a.ravel(order="F") if a.ndim > 1 else a
+        self._eval()
+        return self._views

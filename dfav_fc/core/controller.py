@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 
 from dfav_fc.core.actuators import input_bounds
-from dfav_fc.core.codegen import compile_function
+from dfav_fc.core.codegen import BufferedFunction, compile_function
 from dfav_fc.core.dob import DisturbanceObserver, DobConfig
 from dfav_fc.core.kinds import kind as controller_kind
 from dfav_fc.core.model import NU, NX
@@ -189,10 +189,11 @@ class Controller:
         r = self.problem.fpred(x, u, d, coef)[list(DYN_ROWS)]
         jac = ca.jacobian(r, ca.vertcat(x, u))
         cols = [6, 7, NX, NX + 1, NX + 2, NX + 3]  # phi, theta and the four inputs
-        fn = ca.Function("dfav_target", [x, u, d, coef], [r, jac[:, cols]])
-        if not self.config.mpc.compile:
-            return fn
-        return compile_function(fn, "target|" + self.problem.problem_key()).function
+        fn = ca.Function("dfav_target", [x, u, d, coef], [ca.densify(r),
+                                                           ca.densify(jac[:, cols])])
+        if self.config.mpc.compile:
+            fn = compile_function(fn, "target-v2|" + self.problem.problem_key()).function
+        return BufferedFunction(fn)
 
     def _target(self, ref: ReferenceWindow, d: np.ndarray, coef: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -207,11 +208,14 @@ class Controller:
         x_t[6:8] += self._target_dx
         u_t += self._target_du
         for _ in range(self.config.target_newton_iter):
-            r, j = (np.asarray(v) for v in self._target_fns(x_t, u_t, d, coef))
+            r, j = self._target_fns(x_t, u_t, d, coef)
             res = r.ravel() - acc_ref
             if np.max(np.abs(res)) < 1e-4:  # m/s^2, rad/s^2: far below what the MPC feels
                 break
-            step = np.linalg.lstsq(j, -res, rcond=None)[0]
+            try:
+                step = np.linalg.solve(j, -res)         # square: 6 rows, 6 unknowns
+            except np.linalg.LinAlgError:
+                step = np.linalg.lstsq(j, -res, rcond=None)[0]
             if not np.all(np.isfinite(step)):
                 return xr, ur
             x_t[6:8] += step[:2]

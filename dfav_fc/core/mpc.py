@@ -42,7 +42,7 @@ import numpy as np
 import scipy.linalg
 
 from dfav_fc.core.actuators import input_bounds
-from dfav_fc.core.codegen import compile_function
+from dfav_fc.core.codegen import BufferedFunction, compile_function
 from dfav_fc.core.model import NU, NX, model_functions, rk4_step
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.trim import trim_hover
@@ -51,7 +51,8 @@ NS = 1                      # one slack per stage, shared by state bounds and co
 NUE = NU + NS               # extended control per stage
 DYN_ROWS = (3, 4, 5, 9, 10, 11)
 _BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
-_MODULE_VERSION = "mpc-v6"
+_MODULE_VERSION = "mpc-v7"
+QP_SOLVERS = ("piqp", "daqp", "hpipm")
 
 
 @contextlib.contextmanager
@@ -107,7 +108,14 @@ class MpcConfig:
     solver: str = "sqp"                # 'sqp' | 'ipopt'
     sqp_iter: int = 1
     sqp_tol: float = 1e-6
-    qp_iter_max: int = 40
+    # 'piqp': the sparse QP by PIQP (multistage KKT, workspace kept, updated in place);
+    # 'daqp': the QP condensed onto the inputs in the same compiled call that linearises,
+    # solved by DAQP (dual active set, warm workspace; the sparse QP where it fails);
+    # 'hpipm': the sparse QP through CasADi's HPIPM interface (docs/controller.md).
+    qp_solver: str = "piqp"
+    qp_iter_max: int = 40               # HPIPM, PIQP: interior-point iterations
+    qp_tol: float = 1e-6                # PIQP: absolute residual and duality-gap tolerance
+    qp_active_set_iter_max: int = 400   # DAQP: active-set changes; then the sparse QP
     ipopt_max_iter: int = 200
     ipopt_tol: float = 1e-8
     # 'plain': the NLP expanded to one SX graph, evaluated by CasADi's virtual machine
@@ -128,6 +136,10 @@ class MpcConfig:
             raise ValueError("weights: Q >= 0, P > 0")
         if self.solver not in ("sqp", "ipopt"):
             raise ValueError(f"solver must be 'sqp' or 'ipopt', got {self.solver!r}")
+        if self.qp_solver not in QP_SOLVERS:
+            raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
+        if not (math.isfinite(self.qp_tol) and 1e-12 <= self.qp_tol <= 1e-2):
+            raise ValueError(f"qp_tol must be in [1e-12, 1e-2], got {self.qp_tol}")
         if self.sqp_iter < 1:
             raise ValueError("sqp_iter must be >= 1")
         if self.ipopt_derivatives not in ("plain", "compiled"):
@@ -182,6 +194,11 @@ class ProblemOne:
         self.n_coef = self.discrepancy.n_coef
         self.n = config.horizon
         self.nw = self.n * (NX + NUE) + NX
+        # Where the stacked states and extended inputs sit in w (stage-major).
+        self._x_idx = np.concatenate([np.arange(self._ix(k).start, self._ix(k).stop)
+                                      for k in range(self.n + 1)])
+        self._ue_idx = np.concatenate([np.arange(self._iu(k).start, self._iu(k).stop)
+                                       for k in range(self.n)])
         self._c2 = config.contraction_bounds()
         self._u_lo, self._u_hi = input_bounds(params, self.limits)
         self._q = np.diag(config.q_diag)
@@ -202,6 +219,7 @@ class ProblemOne:
         ProblemOne.builds += 1
         self._warm = _Warm()
         self.last_timing: dict[str, float] = {}
+        self.qp_fallbacks = 0     # condensed QPs that the sparse QP had to solve instead
 
     # ------------------------------------------------------------------ model
     def _stage_function(self) -> ca.Function:
@@ -351,6 +369,10 @@ class ProblemOne:
     # ------------------------------------------------------------------ SQP + HPIPM
     def _build_sqp(self) -> None:
         """QP in deviations dw = w - wbar from the linearisation point (well scaled)."""
+        self._h = self._hessian_gradient(ca.SX.sym("xr", NX, self.n + 1),
+                                         ca.SX.sym("ur", NU, self.n))[0]
+        if self.config.qp_solver == "daqp":
+            self._build_condensed()
         n, nc = self.n, self.n_coef
         stage_map = self._stage.map(n)
         # Symbolic QP assembly in SX from the stage linearisations (linear in w).
@@ -364,10 +386,16 @@ class ProblemOne:
         dw = ca.SX.sym("dw", self.nw)
         w = wbar + dw
         rows, lo, hi = [], [], []
+        # The stage Jacobians' exact zeros (translation and yaw invariance: 1260 of the
+        # QP's 7980 nonzeros at N = 20), which the MX chain rule through RK4 cannot see; the
+        # SX step function can. Masked out, they leave the QP's pattern, so the sparse
+        # solvers factorise less.
+        mask_a = ca.DM(self._next_sx.sparsity_jac(0, 0), 1.0)
+        mask_b = ca.DM(self._next_sx.sparsity_jac(1, 0), 1.0)
         for k in range(n):
             xk, uk = w[self._ix(k)], w[self._iu(k)]
-            ak = am[:, k * NX:(k + 1) * NX]
-            bk = bm[:, k * NU:(k + 1) * NU]
+            ak = am[:, k * NX:(k + 1) * NX] * mask_a
+            bk = bm[:, k * NU:(k + 1) * NU] * mask_b
             xn_lin = fb[:, k] + ak @ (xk - wbar[self._ix(k)]) + bk @ (
                 uk[:NU] - wbar[self._iu(k)][:NU])
             rows.append(xn_lin - w[self._ix(k + 1)])   # gap, linearised at wbar
@@ -401,12 +429,25 @@ class ProblemOne:
                               outs)
         if self.config.compile:
             comp = compile_function(qp_data, self.problem_key())
-            self._qp_data, self.compiled, self.cache_hit = (comp.function, comp.compiled,
-                                                             comp.cache_hit)
-            self.compile_reason = comp.reason
+            self._sparse_data = comp.function
+            if self.config.qp_solver != "daqp":
+                self.compiled, self.cache_hit = comp.compiled, comp.cache_hit
+                self.compile_reason = comp.reason
+            else:
+                self.compiled = self.compiled and comp.compiled
+                self.compile_reason = self.compile_reason or comp.reason
         else:
-            self._qp_data = qp_data
+            self._sparse_data = qp_data
         self._h = h
+        if self.config.qp_solver == "piqp":
+            from dfav_fc.core.sparse_qp import PiqpQp
+
+            per_stage = len(lo) // n          # the dynamics' NX rows first, then the rest
+            eq_rows = np.concatenate([np.arange(k * per_stage, k * per_stage + NX)
+                                      for k in range(n)])
+            self._piqp = PiqpQp(h, a_qp.sparsity(), eq_rows, self._x_idx[:NX],
+                                self.config.qp_iter_max, self.config.qp_tol)
+            self._sparse_buf = BufferedFunction(self._sparse_data, sparse_ok=True)
         with _quiet_stdout():  # the HPIPM interface prints its detected structure
             self._qp = ca.conic("dfav_qp", "hpipm", {"h": h.sparsity(), "a": a_qp.sparsity()},
                 {"inf": 1e4,  # HPIPM boxes every variable; 1e8 stalls its IPM
@@ -416,6 +457,17 @@ class ProblemOne:
                  "error_on_fail": False, "print_problem": False, "print_time": False,
                  "verbose": False})
             self._qp(h=h, a=ca.DM(a_qp.sparsity(), 0.0))  # first call prints too
+
+    def _build_condensed(self) -> None:
+        from dfav_fc.core.condensing import VERSION, DaqpQp, build_condensed
+
+        fn = build_condensed(self)[0]
+        if self.config.compile:
+            comp = compile_function(fn, f"{self.problem_key()}|{VERSION}")
+            fn, self.compiled, self.cache_hit = comp.function, comp.compiled, comp.cache_hit
+            self.compile_reason = comp.reason
+        self._dense_data = BufferedFunction(fn)
+        self._dense_qp = DaqpQp(self, self.config.qp_active_set_iter_max)
 
     def problem_key(self) -> str:
         c = self.config
@@ -540,28 +592,28 @@ class ProblemOne:
 
     def reset_warm_start(self) -> None:
         self._warm = _Warm()
+        for qp in (getattr(self, "_dense_qp", None), getattr(self, "_piqp", None)):
+            if qp is not None:
+                qp.reset()
 
     def _initial_guess(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray) -> np.ndarray:
         """Shifted previous solution (primal); the reference when there is none."""
-        w = np.zeros(self.nw)
+        w = np.empty(self.nw)
         prev = self._warm.w
-        for k in range(self.n + 1):
-            if prev is not None:
-                src = min(k + 1, self.n)
-                w[self._ix(k)] = prev[self._ix(src)]
-            else:
-                w[self._ix(k)] = xref[k]
-        for k in range(self.n):
-            if prev is not None:
-                w[self._iu(k)] = prev[self._iu(min(k + 1, self.n - 1))]
-            else:
-                w[self._iu(k)] = np.concatenate([uref[k], np.zeros(NS)])
+        if prev is not None:
+            xs = prev[self._x_idx].reshape(self.n + 1, NX)
+            ue = prev[self._ue_idx].reshape(self.n, NUE)
+            w[self._x_idx] = np.vstack([xs[1:], xs[-1:]]).ravel()
+            w[self._ue_idx] = np.vstack([ue[1:], ue[-1:]]).ravel()
+        else:
+            w[self._x_idx] = np.asarray(xref, float).ravel()
+            w[self._ue_idx] = np.hstack([uref, np.zeros((self.n, NS))]).ravel()
         w[self._ix(0)] = x0
         return w
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        xs = np.array([w[self._ix(k)] for k in range(self.n + 1)])
-        ue = np.array([w[self._iu(k)] for k in range(self.n)])
+        xs = w[self._x_idx].reshape(self.n + 1, NX)
+        ue = w[self._ue_idx].reshape(self.n, NUE)
         return xs, ue[:, :NU], float(np.max(ue[:, NU:])) if self.n else 0.0
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray,
@@ -589,26 +641,62 @@ class ProblemOne:
         xs, us, smax = self._unpack(w)
         return MpcResult(success, status, xs, us, smax, iters, time.perf_counter() - t0, cost)
 
+    def _timed(self, t0: float, t1: float) -> None:
+        """Accumulate linearise (t0..t1) and QP (t1..now) time into ``last_timing``."""
+        lt = self.last_timing
+        lt["linearise_s"] = lt.get("linearise_s", 0.0) + t1 - t0
+        lt["qp_s"] = lt.get("qp_s", 0.0) + time.perf_counter() - t1
+
+    def _qp_dense(self, args) -> tuple[bool, str, np.ndarray, float]:
+        t0 = time.perf_counter()
+        data = self._dense_data(*args)
+        t1 = time.perf_counter()
+        qp = self._dense_qp.solve(data)
+        self._timed(t0, t1)
+        return qp.success, qp.status, qp.dw, qp.cost
+
+    def _qp_piqp(self, args) -> tuple[bool, str, np.ndarray, float]:
+        t0 = time.perf_counter()
+        data = self._sparse_buf(*args)
+        t1 = time.perf_counter()
+        qp = self._piqp.solve(*data)
+        self._timed(t0, t1)
+        return qp.success, qp.status, qp.dw, qp.cost
+
+    def _qp_sparse(self, args) -> tuple[bool, str, np.ndarray, float]:
+        t0 = time.perf_counter()
+        a, lba, uba, g, lbx, ubx = self._sparse_data(*args)
+        t1 = time.perf_counter()
+        sol = self._qp(h=self._h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        self._timed(t0, t1)
+        st = self._qp.stats()
+        dw = np.asarray(sol["x"]).ravel()
+        ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(dw)))
+        return ok, str(st.get("return_status", "")) or "qp_failed", dw, float(sol["cost"])
+
     def _solve_sqp(self, w, x0, xref, uref, d, coef):
         xr, ur = xref.T, uref.T
         status, success, it = "", False, 0
         cost = float("nan")
-        t_data = t_qp = 0.0
+        self.last_timing = {}
         for it in range(1, self.config.sqp_iter + 1):
-            t0 = time.perf_counter()
-            a, lba, uba, g, lbx, ubx = self._qp_data(w, x0, xr, ur, d, coef)
-            t1 = time.perf_counter()
-            sol = self._qp(h=self._h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
-            t_data += t1 - t0
-            t_qp += time.perf_counter() - t1
-            self.last_timing = {"linearise_s": t_data, "qp_s": t_qp}
-            st = self._qp.stats()
-            success = bool(st.get("success", False))
-            status = str(st.get("return_status", ""))
-            dw = np.asarray(sol["x"]).ravel()
-            cost = float(sol["cost"])
-            if not success or not np.all(np.isfinite(dw)):
-                return False, status or "qp_failed", w, it, cost
+            args = (w, x0, xr, ur, d, coef)
+            if self.config.qp_solver == "daqp":
+                success, status, dw, cost = self._qp_dense(args)
+                if not success:
+                    # Condensing is ill-conditioned when the predicted dynamics grow fast
+                    # over the horizon (a learned model can make them so): the dual active
+                    # set then runs out of iterations. The sparse QP has no such trouble.
+                    self.qp_fallbacks += 1
+                    first = status
+                    success, status, dw, cost = self._qp_sparse(args)
+                    status = f"{first}>hpipm:{status}"
+            elif self.config.qp_solver == "piqp":
+                success, status, dw, cost = self._qp_piqp(args)
+            else:
+                success, status, dw, cost = self._qp_sparse(args)
+            if not success:
+                return False, status, w, it, cost
             w = w + dw
             if np.max(np.abs(dw)) < self.config.sqp_tol:
                 break

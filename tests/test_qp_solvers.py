@@ -1,0 +1,187 @@
+"""The RTI QP solvers: PIQP (sparse, the default) and DAQP (condensed) solve the sparse RTI
+QP of Problem 1 exactly, against an independent solver; HPIPM agrees to its tolerance."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from dfav_fc.core.codegen import BufferedFunction
+from dfav_fc.core.mpc import MpcConfig, ProblemOne
+from dfav_fc.core.params import VehicleParams
+from dfav_fc.core.trim import trim_hover
+
+P = VehicleParams()
+N = 8
+
+
+def _sparse_solution(prob: ProblemOne, args) -> np.ndarray:
+    """The sparse QP of the HPIPM path, solved to high accuracy by IPOPT (an independent
+    solver on the uncondensed form): the reference the condensed QP must reproduce."""
+    a, lba, uba, g, lbx, ubx = prob._sparse_data(*args)
+    qp = ca.conic("ref", "nlpsol", {"h": prob._h.sparsity(), "a": a.sparsity()},
+                  {"nlpsol": "ipopt", "error_on_fail": True,
+                   "nlpsol_options": {"print_time": False, "ipopt": {
+                       "print_level": 0, "sb": "yes", "tol": 1e-12}}})
+    return np.asarray(qp(h=prob._h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)["x"]).ravel()
+
+
+def _problem_pair():
+    dense = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="daqp"), P)
+    sparse = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm"), P)
+    return dense, sparse
+
+
+@pytest.mark.parametrize("offset_m, tilt_rad, gust", [
+    (0.3, 0.05, 0.0),     # near hover: nothing active
+    (4.0, 0.3, 3.0),      # far off, tilted, in a gust: inputs saturate, slacks open
+])
+def test_the_condensed_qp_is_the_sparse_qp(offset_m, tilt_rad, gust):
+    dense, sparse = _problem_pair()
+    tr = trim_hover(P)
+    x0 = tr.x.copy()
+    x0[0] += offset_m
+    x0[3] = -offset_m
+    x0[6] = tilt_rad
+    x0[10] = 0.5
+    xref = np.tile(tr.x, (N + 1, 1))
+    uref = np.tile(tr.u, (N, 1))
+    d = np.array([gust, -gust, 0.5, 0.0, 0.0, 0.0])
+    w = dense._initial_guess(x0, xref, uref)
+    args = (w, x0, xref.T, uref.T, d, np.zeros(0))
+    ref = _sparse_solution(sparse, args)
+    got = dense._dense_qp.solve(dense._dense_data(*args))
+    assert got.success
+    assert np.max(np.abs(got.dw - ref)) < 1e-6 * max(1.0, np.max(np.abs(ref)))
+    if offset_m > 1:       # the far case does exercise the bounds: something is active
+        ue = (w + got.dw).reshape(-1)[[i for k in range(N) for i in range(
+            dense._iu(k).start, dense._iu(k).stop)]].reshape(N, -1)
+        lo, hi = dense._u_lo, dense._u_hi
+        assert np.any(np.isclose(ue[:, :4], lo) | np.isclose(ue[:, :4], hi)) or np.max(
+            ue[:, 4]) > 1e-6
+
+
+def test_one_rti_step_with_either_qp_gives_the_same_plan():
+    """The condensed (DAQP) and the previous default (sparse, HPIPM) take the same RTI step;
+    they differ by HPIPM's interior-point tolerance only."""
+    dense, sparse = _problem_pair()
+    tr = trim_hover(P)
+    x0 = tr.x.copy()
+    x0[0:3] += [0.2, -0.1, 0.1]
+    xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
+    a, b = dense.solve(x0, xref, uref), sparse.solve(x0, xref, uref)
+    assert a.success and b.success
+    du = np.abs(a.u_plan - b.u_plan)
+    assert np.max(du[:, 0]) < 1e-3 * tr.u[0]                 # thrust (N)
+    assert np.max(du[:, 1:]) < 0.01                          # vane commands
+    dx = np.abs(a.x_plan - b.x_plan)
+    assert np.max(dx[:, 0:3]) < 1e-3 and np.max(dx) < 0.05    # m; m/s, rad, rad/s
+
+
+def test_a_warm_solve_reuses_the_active_set():
+    """The second solve of the same problem starts from the first one's active set."""
+    dense, _ = _problem_pair()
+    tr = trim_hover(P)
+    x0 = tr.x.copy()
+    x0[0] += 4.0
+    xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
+    w = dense._initial_guess(x0, xref, uref)
+    args = (w, x0, xref.T, uref.T, np.zeros(6), np.zeros(0))
+    cold = dense._dense_qp.solve(dense._dense_data(*args))
+    warm = dense._dense_qp.solve(dense._dense_data(*args))
+    assert cold.success and warm.success
+    assert cold.iterations > 1 and warm.iterations <= 1
+    assert np.allclose(cold.dw, warm.dw, atol=1e-9)
+
+
+def test_buffered_function_writes_numpy_in_place_and_checks_its_inputs():
+    x = ca.MX.sym("x", 2, 3)
+    fn = BufferedFunction(ca.Function("f", [x], [ca.densify(2 * x.T)]))
+    a = np.arange(6.0).reshape(2, 3)
+    out = fn(a)[0]
+    assert np.array_equal(out, 2 * a.T)
+    assert fn(a + 1)[0] is out                      # the same buffer, overwritten
+    assert np.array_equal(out, 2 * (a + 1).T)
+    with pytest.raises(ValueError, match="expected"):
+        fn(np.zeros(5))
+    sparse = ca.Function("g", [x], [ca.MX.eye(3)])
+    with pytest.raises(ValueError, match="not dense"):
+        BufferedFunction(sparse)
+
+
+def test_a_condensed_qp_the_active_set_cannot_finish_is_solved_sparse():
+    """Condensing is ill-conditioned when the predicted dynamics grow fast over the horizon
+    (seen after a learned-model update: Hessian condition number 2e15, DAQP out of
+    iterations). Such a step is solved by the sparse QP instead, and counted."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="daqp",
+                                qp_active_set_iter_max=0), P)
+    tr = trim_hover(P)
+    x0 = tr.x.copy()
+    x0[0] += 1.0
+    xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
+    res = prob.solve(x0, xref, uref)
+    assert res.success and res.status.startswith("daqp_exitflag_-4>hpipm")
+    assert prob.qp_fallbacks == 1
+    ref = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm"), P)
+    assert np.allclose(res.u_plan, ref.solve(x0, xref, uref).u_plan)
+
+
+def _far_state():
+    tr = trim_hover(P)
+    x0 = tr.x.copy()
+    x0[0], x0[3], x0[6], x0[10] = 4.0, -4.0, 0.3, 0.5
+    return tr, x0
+
+
+@pytest.mark.parametrize("far", [False, True])
+def test_piqp_solves_the_sparse_qp_exactly(far):
+    """The default solver, on the same sparse QP the HPIPM path assembles, with its initial
+    state fixed by equal bounds, matches the independent IPOPT solution to its tolerance."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False), P)
+    assert prob.config.qp_solver == "piqp"
+    tr, x0 = _far_state()
+    if not far:
+        x0 = tr.x.copy()
+        x0[0] += 0.3
+    xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
+    d = np.array([3.0, -3.0, 0.5, 0.0, 0.0, 0.0]) if far else np.zeros(6)
+    w = prob._initial_guess(x0, xref, uref)
+    args = (w, x0, xref.T, uref.T, d, np.zeros(0))
+    ref = _sparse_solution(prob, args)
+    got = prob._piqp.solve(*prob._sparse_buf(*args))
+    assert got.success, got.status
+    assert np.max(np.abs(got.dw - ref)) < 1e-4 * max(1.0, np.max(np.abs(ref)))
+    second = prob._piqp.solve(*prob._sparse_buf(*args))     # the updated workspace
+    assert second.success and np.allclose(second.dw, got.dw, atol=1e-6)
+
+
+def test_piqp_failure_is_a_failed_solve_not_an_exception():
+    """A QP the interior point cannot finish (iteration limit) is reported as a failed
+    solve, which Algorithm 1 answers with its fallbacks; non-finite data never reaches it."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_iter_max=1), P)
+    tr, x0 = _far_state()
+    xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
+    res = prob.solve(x0, xref, uref)
+    assert not res.success and res.status.startswith("piqp_")
+    bad = x0.copy()
+    bad[9] = np.nan
+    w = prob._initial_guess(bad, xref, uref)
+    got = prob._piqp.solve(*prob._sparse_buf(w, bad, xref.T, uref.T, np.zeros(6), np.zeros(0)))
+    assert not got.success and got.status == "qp_data_not_finite"
+
+
+def test_the_qp_pattern_holds_no_structural_zeros_of_the_dynamics():
+    """The stage Jacobians' exact zeros (translation and yaw invariance) are out of the QP's
+    pattern: every entry the pattern keeps is nonzero somewhere over a flight-like set of
+    linearisation points (random states, inputs and disturbances)."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False), P)
+    pat = prob._sparse_data.sparsity_out(0)
+    seen = np.zeros(pat.nnz(), dtype=bool)
+    rng = np.random.default_rng(0)
+    tr = trim_hover(P)
+    for _ in range(5):
+        x0 = tr.x + rng.normal(0, 0.3, 12)
+        xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1)) * (1 + 0.1 * rng.normal())
+        w = prob._initial_guess(x0, xref, uref) + rng.normal(0, 0.05, prob.nw)
+        a_nz = prob._sparse_buf(w, x0, xref.T, uref.T, rng.normal(0, 1, 6), np.zeros(0))[0]
+        seen |= a_nz != 0
+    assert seen.mean() > 0.99
