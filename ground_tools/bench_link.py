@@ -33,9 +33,12 @@ from typing import Any
 os.environ["MAVLINK20"] = "1"
 
 
+from dfav_fc.core.kinds import KINDS  # noqa: E402
 from dfav_fc.core.kinds import NAMES as KIND_NAMES  # noqa: E402
 from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
 from ground_tools.launcher import Stack  # noqa: E402
+
+LEARNING_KINDS = tuple(k.name for k in KINDS.values() if k.learner)
 
 
 def run_bench(duration_s: float = 10.0, controller: str = "learned-dob") -> dict[str, Any]:
@@ -78,6 +81,10 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob") -> dict
         "relay_hop_us_median": round(hop_us, 1),
         "daemon_step_compute_ms_median": daemon.get("step_compute_ms_median"),
         "daemon_step_compute_ms_p99": daemon.get("step_compute_ms_p99"),
+        # The same p99 under the name the speed goals use; the learner runs (built-in
+        # thread) whenever the controller is a learning kind, as the default is.
+        "daemon_step_p99_ms": daemon.get("step_compute_ms_p99"),
+        "learner_running": controller in LEARNING_KINDS,
         "controller": controller,
         "mpc_compiled": compiled,
         "controller_modes": daemon.get("controller_modes"),

@@ -71,9 +71,13 @@ def measure() -> dict[str, Any]:
 
 # (what, figure from the results, command): the README's table, row by row.
 ROWS: tuple[tuple[str, Any, str], ...] = (
-    ("MPC per control action, N = 20 (SQP-RTI + HPIPM)",
+    ("MPC per control action, N = 20 (SQP-RTI, default QP solver)",
      lambda b: f"median {b['mpc']['default']['median_ms']:.2f} ms, "
-               f"p99 {b['mpc']['default']['p99_ms']:.2f} ms", "dfav-fc bench mpc"),
+               f"p99 {b['mpc']['default']['p99_ms']:.2f} ms ({b['mpc']['default']['qp']})",
+     "dfav-fc bench mpc"),
+    ("the same with the other QP solvers, same run",
+     lambda b: "; ".join(f"{b['mpc'][k]['qp']}: median {b['mpc'][k]['median_ms']:.2f} ms"
+                         for k in ("hpipm", "daqp") if k in b["mpc"]), "dfav-fc bench mpc"),
     ("the paper's configuration (IPOPT, exact NLP), same run",
      lambda b: f"median {b['mpc']['reference']['median_ms']:.0f} ms "
                f"({b['mpc']['speedup_median']:.0f}x slower; "

@@ -56,16 +56,14 @@ class DisturbanceObserver:
         lg = self.config.gain_1_s
         x = np.asarray(x, float)
         if not self._initialised:
-            self.z = -lg * x[_DYN]  # d_hat = 0 at start
-            self._initialised = True
-        else:
-            if not 0 < lg * dt_s < 2:
-                raise ValueError(f"DOB unstable: L*dt = {lg * dt_s:.3f} (needs < 2)")
-            xp = self._x_prev
-            f = 0.5 * (xdot(xp, u_prev, self.params) + xdot(x, u_prev, self.params))[_DYN]
-            if self.correction is not None:
-                f = f + 0.5 * (self.correction(xp, u_prev) + self.correction(x, u_prev))[_DYN]
-            self.z = self.z + dt_s * (-lg * self.z - lg * (lg * xp[_DYN] + f))
+            return self._start(x, u_prev)
+        if not 0 < lg * dt_s < 2:
+            raise ValueError(f"DOB unstable: L*dt = {lg * dt_s:.3f} (needs < 2)")
+        xp = self._x_prev
+        f = 0.5 * (xdot(xp, u_prev, self.params) + xdot(x, u_prev, self.params))[_DYN]
+        if self.correction is not None:
+            f = f + 0.5 * (self.correction(xp, u_prev) + self.correction(x, u_prev))[_DYN]
+        self.z = self.z + dt_s * (-lg * self.z - lg * (lg * xp[_DYN] + f))
         self._x_prev = x.copy()
         self._u_last = np.asarray(u_prev, float).copy()
         self._d = np.clip(self.z + lg * x[_DYN], -self.config.limit, self.config.limit)

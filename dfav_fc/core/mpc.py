@@ -15,9 +15,11 @@ Two solvers answer the same problem:
 
 * ``"sqp"`` (default): Gauss-Newton SQP in real-time-iteration form. Each iteration
   linearises the horizon with one compiled, stage-mapped CasADi function and solves the QP
-  with HPIPM (Riccati-based interior point that exploits the OCP structure). The Hessian is
-  the constant Gauss-Newton one of the least-squares cost. ``sqp_iter`` iterations per step
-  (1 = RTI); iterated to convergence it solves Problem 1 itself.
+  with ``qp_solver``: PIQP on the sparse QP (default, ``sparse_qp.py``), DAQP on the
+  condensed QP (``condensing.py``) or CasADi's HPIPM interface. The Hessian is the constant
+  Gauss-Newton one of the least-squares cost. ``sqp_iter`` iterations per step (1 = RTI).
+  Full Gauss-Newton steps need not converge: from a 0.2 m offset at N = 8 the iterates
+  oscillate with every QP solver (tests/test_qp_solvers.py compares single steps).
 * ``"ipopt"``: the paper's configuration (CasADi + IPOPT, exact Hessian, full convergence)
   on the exact NLP, as the reference.
 
@@ -366,7 +368,7 @@ class ProblemOne:
             ubx[iu] = np.concatenate([self._u_hi, [np.inf] * NS])
         return lbx, ubx
 
-    # ------------------------------------------------------------------ SQP + HPIPM
+    # ------------------------------------------------------------------ SQP + QP solvers
     def _build_sqp(self) -> None:
         """QP in deviations dw = w - wbar from the linearisation point (well scaled)."""
         self._h = self._hessian_gradient(ca.SX.sym("xr", NX, self.n + 1),
