@@ -23,10 +23,10 @@ def test_bench_mpc_json_has_the_documented_figures():
         assert key in side
     for key in ("median_ms", "p99_ms", "max_ms", "mae_m"):
         assert math.isfinite(side[key]) and side[key] > 0
-    assert side["horizon"] == 20 and side["solver"] == "sqp-rti+piqp"
+    assert side["horizon"] == 20 and side["solver"] == "sqp-rti+hpipm"
     assert side["derivatives"] == ("compiled" if shutil.which("gcc") or shutil.which("cc")
                                    else "plain")
-    assert not {"reference", "hpipm", "daqp"} & set(r) and r["paper_mean_ms"] == 18.62
+    assert not {"reference", "piqp", "daqp"} & set(r) and r["paper_mean_ms"] == 18.62
 
 
 def test_compiled_ipopt_solves_the_same_nlp_as_the_expanded_one():

@@ -1,5 +1,6 @@
-"""The RTI QP solvers: PIQP (sparse, the default) and DAQP (condensed) solve the sparse RTI
-QP of Problem 1 exactly, against an independent solver; HPIPM agrees to its tolerance."""
+"""The RTI QP solvers: PIQP (sparse) and DAQP (condensed) solve the sparse RTI QP of
+Problem 1 exactly, against an independent solver; HPIPM (the default) agrees to its
+tolerance; a step PIQP or DAQP fails falls back to HPIPM."""
 
 import casadi as ca
 import numpy as np
@@ -134,10 +135,9 @@ def _far_state():
 
 @pytest.mark.parametrize("far", [False, True])
 def test_piqp_solves_the_sparse_qp_exactly(far):
-    """The default solver, on the same sparse QP the HPIPM path assembles, with its initial
-    state fixed by equal bounds, matches the independent IPOPT solution to its tolerance."""
-    prob = ProblemOne(MpcConfig(horizon=N, compile=False), P)
-    assert prob.config.qp_solver == "piqp"
+    """PIQP, on the same sparse QP the HPIPM path assembles, with its initial state fixed by
+    equal bounds, matches the independent IPOPT solution to its tolerance."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="piqp"), P)
     tr, x0 = _far_state()
     if not far:
         x0 = tr.x.copy()
@@ -157,11 +157,12 @@ def test_piqp_solves_the_sparse_qp_exactly(far):
 def test_piqp_failure_is_a_failed_solve_not_an_exception():
     """A QP the interior point cannot finish (iteration limit) is reported as a failed
     solve, which Algorithm 1 answers with its fallbacks; non-finite data never reaches it."""
-    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_iter_max=1), P)
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="piqp", qp_iter_max=1), P)
     tr, x0 = _far_state()
     xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
-    res = prob.solve(x0, xref, uref)
-    assert not res.success and res.status.startswith("piqp_")
+    res = prob.solve(x0, xref, uref)        # HPIPM, its fallback, has the same limit
+    assert not res.success and res.status.startswith("piqp_") and ">hpipm:" in res.status
+    assert prob.qp_fallbacks == 1
     bad = x0.copy()
     bad[9] = np.nan
     w = prob._initial_guess(bad, xref, uref)
@@ -173,7 +174,7 @@ def test_the_qp_pattern_holds_no_structural_zeros_of_the_dynamics():
     """The stage Jacobians' exact zeros (translation and yaw invariance) are out of the QP's
     pattern: every entry the pattern keeps is nonzero somewhere over a flight-like set of
     linearisation points (random states, inputs and disturbances)."""
-    prob = ProblemOne(MpcConfig(horizon=N, compile=False), P)
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="piqp"), P)
     pat = prob._sparse_data.sparsity_out(0)
     seen = np.zeros(pat.nnz(), dtype=bool)
     rng = np.random.default_rng(0)

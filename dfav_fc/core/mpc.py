@@ -15,8 +15,8 @@ Two solvers answer the same problem:
 
 * ``"sqp"`` (default): Gauss-Newton SQP in real-time-iteration form. Each iteration
   linearises the horizon with one compiled, stage-mapped CasADi function and solves the QP
-  with ``qp_solver``: PIQP on the sparse QP (default, ``sparse_qp.py``), DAQP on the
-  condensed QP (``condensing.py``) or CasADi's HPIPM interface. The Hessian is the constant
+  with ``qp_solver``: CasADi's HPIPM interface (default), PIQP on the same sparse QP
+  (``sparse_qp.py``) or DAQP on the condensed QP (``condensing.py``). The Hessian is the constant
   Gauss-Newton one of the least-squares cost. ``sqp_iter`` iterations per step (1 = RTI).
   Full Gauss-Newton steps need not converge: from a 0.2 m offset at N = 8 the iterates
   oscillate with every QP solver (tests/test_qp_solvers.py compares single steps).
@@ -54,7 +54,7 @@ NUE = NU + NS               # extended control per stage
 DYN_ROWS = (3, 4, 5, 9, 10, 11)
 _BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
 _MODULE_VERSION = "mpc-v7"
-QP_SOLVERS = ("piqp", "daqp", "hpipm")
+QP_SOLVERS = ("hpipm", "piqp", "daqp")
 
 
 @contextlib.contextmanager
@@ -110,11 +110,12 @@ class MpcConfig:
     solver: str = "sqp"                # 'sqp' | 'ipopt'
     sqp_iter: int = 1
     sqp_tol: float = 1e-6
-    # 'piqp': the sparse QP by PIQP (multistage KKT, workspace kept, updated in place);
-    # 'daqp': the QP condensed onto the inputs in the same compiled call that linearises,
-    # solved by DAQP (dual active set, warm workspace; the sparse QP where it fails);
-    # 'hpipm': the sparse QP through CasADi's HPIPM interface (docs/controller.md).
-    qp_solver: str = "piqp"
+    # 'hpipm' (default): the sparse QP through CasADi's HPIPM interface; 'piqp': the same
+    # QP by PIQP (multistage KKT, workspace kept, updated in place); 'daqp': the QP
+    # condensed onto the inputs in the same compiled call that linearises, solved by DAQP
+    # (dual active set, warm workspace). piqp and daqp fall back to hpipm on a step they
+    # fail. Faster, exact, and worse in transients: docs/controller.md.
+    qp_solver: str = "hpipm"
     qp_iter_max: int = 40               # HPIPM, PIQP: interior-point iterations
     qp_tol: float = 1e-6                # PIQP: absolute residual and duality-gap tolerance
     qp_active_set_iter_max: int = 400   # DAQP: active-set changes; then the sparse QP
@@ -221,7 +222,7 @@ class ProblemOne:
         ProblemOne.builds += 1
         self._warm = _Warm()
         self.last_timing: dict[str, float] = {}
-        self.qp_fallbacks = 0     # condensed QPs that the sparse QP had to solve instead
+        self.qp_fallbacks = 0     # QPs the default solver failed and HPIPM answered instead
 
     # ------------------------------------------------------------------ model
     def _stage_function(self) -> ca.Function:
@@ -683,20 +684,21 @@ class ProblemOne:
         self.last_timing = {}
         for it in range(1, self.config.sqp_iter + 1):
             args = (w, x0, xr, ur, d, coef)
-            if self.config.qp_solver == "daqp":
-                success, status, dw, cost = self._qp_dense(args)
-                if not success:
-                    # Condensing is ill-conditioned when the predicted dynamics grow fast
-                    # over the horizon (a learned model can make them so): the dual active
-                    # set then runs out of iterations. The sparse QP has no such trouble.
-                    self.qp_fallbacks += 1
-                    first = status
-                    success, status, dw, cost = self._qp_sparse(args)
-                    status = f"{first}>hpipm:{status}"
-            elif self.config.qp_solver == "piqp":
-                success, status, dw, cost = self._qp_piqp(args)
-            else:
+            if self.config.qp_solver == "hpipm":
                 success, status, dw, cost = self._qp_sparse(args)
+            else:
+                first = self._qp_dense if self.config.qp_solver == "daqp" else self._qp_piqp
+                success, status, dw, cost = first(args)
+                if not success:
+                    # The hard QPs of a transient (a velocity step at a trajectory's end, a
+                    # learned model whose prediction grows fast over the horizon) can stop
+                    # PIQP at its iteration limit or make DAQP's condensed Hessian
+                    # ill-conditioned; HPIPM's interior point, which stops at a looser
+                    # tolerance, then answers the step (as it did before it was replaced).
+                    self.qp_fallbacks += 1
+                    failed = status
+                    success, status, dw, cost = self._qp_sparse(args)
+                    status = f"{failed}>hpipm:{status}"
             if not success:
                 return False, status, w, it, cost
             w = w + dw
