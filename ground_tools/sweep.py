@@ -112,7 +112,7 @@ def parse_param(text: str) -> SweepParam:
     out = []
     for v in vals.split(","):
         try:
-            raw = int(v) if s.kind == "int" else float(v)
+            raw = {"int": int, "float": float}.get(s.kind, str.strip)(v)
             out.append(reg.convert(s, raw, f"--param {key}"))
         except (ValueError, reg.SettingsError) as exc:
             raise argparse.ArgumentTypeError(str(exc)) from None

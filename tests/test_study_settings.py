@@ -87,6 +87,9 @@ def test_run_specs_carry_the_settings_and_the_stack_flies_them():
 def test_sweep_parameters_and_seeds():
     assert parse_param("q_pos=20,40") == SweepParam("q_pos", (20.0, 40.0))
     assert parse_param("terminal-radius=0.02") == SweepParam("terminal_radius", (0.02,))
+    assert parse_param("qp_solver=hpipm,piqp") == SweepParam("qp_solver", ("hpipm", "piqp"))
+    with pytest.raises(argparse.ArgumentTypeError, match="must be one of"):
+        parse_param("qp_solver=osqp")
     for bad, msg in (("sysid=1,2", "not a controller setting"), ("q_pos=-1", "outside"),
                      ("q_pos=1,1", "repeated"), ("q_pos", "KEY=V1"), ("q_pos=x", "convert")):
         with pytest.raises(argparse.ArgumentTypeError, match=msg):
