@@ -260,6 +260,11 @@ class Demo:
             step = "disarm after landing"
             if not g.wait_disarmed(link, 60.0):
                 raise g.GcsError(g.EXIT_TIMEOUT, "did not disarm after landing")
+            # A failsafe on the way down also ends 'on ground' and disarmed (motors cut):
+            # that is a lost vehicle, not a landing.
+            lost = g.flight_lost(link, n_texts, ignore=("landed: disarmed",))
+            if lost:
+                raise g.GcsError(g.EXIT_REFUSED, f"vehicle lost while landing: {lost}")
         except g.GcsError as exc:
             raise RuntimeError(f"{run.vid}: {step} failed: {exc}") from None
         finally:

@@ -137,13 +137,15 @@ class Link:
         return self.wait_for("LOCAL_POSITION_NED", timeout)
 
 
-def flight_lost(link: Link, since: int) -> str:
+def flight_lost(link: Link, since: int, ignore: tuple[str, ...] = ()) -> str:
     """The daemon's STATUSTEXT (after ``since``) saying the flight is over, or ''.
 
     Every failsafe and every disarm is reported that way (``dfav_fc/core/modes.py``), so a
-    lost vehicle ends the command at once instead of when its wait runs out."""
+    lost vehicle ends the command at once instead of when its wait runs out. Texts holding
+    one of ``ignore`` do not count (a normal landing's 'landed: disarmed')."""
     for t in link.texts[since:]:
-        if any(k in t.lower() for k in LOST_TEXTS):
+        low = t.lower()
+        if any(k in low for k in LOST_TEXTS) and not any(k in low for k in ignore):
             return t
     return ""
 

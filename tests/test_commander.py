@@ -55,6 +55,45 @@ def airborne(alt: float = 5.0) -> tuple[Commander, float]:
     return c, 0.2
 
 
+def test_land_and_hold_from_a_moving_vehicle_brake_first_without_a_velocity_step():
+    """A landing (or hold) entered at 1.2 m/s starts at that velocity and brakes to rest at
+    brake_accel_m_s2; a rest-to-rest ramp from there made the MPC bang the fan 0 <-> full
+    thrust and once lost the demo's vehicle during the landing."""
+    cfg = CommanderConfig()
+    for enter in ("land", "hold"):
+        c, t = airborne(5.0)
+        moving = state((1.0, 2.0, -5.0), vel=(1.2, -0.5, 0.0))
+        feed(c, t, moving)
+        if enter == "land":
+            assert c.land(t).accepted and c.mode == Mode.LAND
+        else:   # hold from another mode (set_mode(HOLD) in HOLD changes nothing)
+            assert c.land(t).accepted
+            t += 0.05
+            feed(c, t, moving)
+            assert c.set_mode(t, Mode.HOLD).accepted and c.mode == Mode.HOLD
+        ref = c.guidance(t).reference
+        assert isinstance(ref, RampReference)
+        w = ref.window(t, 40, 0.05)
+        assert np.allclose(w.x_ref[0, 0:3], (1.0, 2.0, -5.0))
+        assert np.allclose(w.x_ref[0, 3:6], (1.2, -0.5, 0.0))       # no velocity step
+        acc = np.diff(w.x_ref[:, 3:6], axis=0) / 0.05
+        assert np.max(np.linalg.norm(acc, axis=1)) <= cfg.brake_accel_m_s2 + 1e-9
+        tb = 1.3 / cfg.brake_accel_m_s2                            # |v| = 1.3 m/s
+        stop = np.array([1.0, 2.0, -5.0]) + np.array([1.2, -0.5, 0.0]) * tb / 2
+        x_stop = ref.window(t + tb, 1, 0.05).x_ref[0]
+        assert np.allclose(x_stop[0:3], stop) and np.allclose(x_stop[3:6], 0.0)
+        x_end = ref.window(t + ref.duration_s + 1.0, 1, 0.05).x_ref[0]
+        if enter == "land":   # lands below where it stopped
+            assert np.allclose(x_end[0:2], stop[0:2]) and x_end[2] > 0
+        else:
+            assert np.allclose(x_end[0:3], stop) and np.allclose(x_end[3:6], 0.0)
+    c, t = airborne(5.0)            # slower than brake_min_speed_m_s: as before, no brake
+    feed(c, t, state((0.0, 0.0, -5.0), vel=(0.1, 0.0, 0.0)))
+    assert c.land(t).accepted
+    w = c.guidance(t).reference.window(t, 1, 0.05)
+    assert np.allclose(w.x_ref[0, 3:6], 0.0)
+
+
 # ------------------------------------------------------------------ arming
 def test_arming_needs_state_and_disarm_in_air_needs_force():
     c = Commander()

@@ -121,6 +121,10 @@ class CommanderConfig:
     land_speed_m_s: float = 0.7
     goto_speed_m_s: float = 3.0
     ramp_accel_m_s2: float = 1.0
+    # A landing or hold entered while moving faster than brake_min_speed_m_s first brakes
+    # to rest at brake_accel_m_s2 (PX4 brakes the same way), then lands or holds there.
+    brake_accel_m_s2: float = 2.0
+    brake_min_speed_m_s: float = 0.2
     ground_z_ned_m: float = 0.0         # the local frame's origin (home) is on the ground
     landed_height_m: float = 0.15
     landed_speed_m_s: float = 0.3
@@ -140,8 +144,9 @@ class CommanderConfig:
     def __post_init__(self) -> None:
         for name in ("offboard_timeout_s", "offboard_loss_land_s", "state_loss_timeout_s",
                      "failsafe_trim_s", "takeoff_alt_m", "takeoff_speed_m_s", "land_speed_m_s",
-                     "goto_speed_m_s", "ramp_accel_m_s2", "landed_height_m", "landed_speed_m_s",
-                     "land_disarm_s", "idle_disarm_s", "arrive_radius_m", "land_target_below_m",
+                     "goto_speed_m_s", "ramp_accel_m_s2", "brake_accel_m_s2", "brake_min_speed_m_s",
+                     "landed_height_m", "landed_speed_m_s", "land_disarm_s", "idle_disarm_s",
+                     "arrive_radius_m", "land_target_below_m",
                      "setpoint_horizon_s", "setpoint_step_m", "ground_link_timeout_s",
                      "ground_loss_land_s"):
             v = getattr(self, name)
@@ -194,9 +199,23 @@ def trapezoid(distance_m: float, v_max: float, a_max: float, tau_s: np.ndarray
     return s, v, a, total
 
 
+def brake_distance(vel_ned_m_s: np.ndarray, accel_m_s2: float) -> np.ndarray:
+    """Where a constant deceleration ``accel_m_s2`` from ``vel_ned_m_s`` comes to rest,
+    relative to the start (m, NED)."""
+    v = np.asarray(vel_ned_m_s, dtype=float)
+    return v * (float(np.linalg.norm(v)) / (2.0 * accel_m_s2))
+
+
 @dataclass(frozen=True)
 class RampReference:
-    """Straight line start -> end, rest to rest (take-off, landing, go-to)."""
+    """Straight line start -> end, rest to rest (take-off, landing, go-to).
+
+    With ``vel0_ned_m_s`` the reference starts at that velocity and first brakes to rest
+    at ``brake_accel_m_s2`` (default ``accel_m_s2``) along it; the line then starts where it stopped
+    (``start + brake_distance``; give ``end`` from there). A landing or hold entered at
+    the end of a trajectory flown at 1.2 m/s is then no velocity step: a step made the
+    MPC saturate the fan (0 <-> full thrust) and once spun the vehicle out of control.
+    """
 
     start_ned_m: tuple[float, float, float]
     end_ned_m: tuple[float, float, float]
@@ -206,24 +225,50 @@ class RampReference:
     yaw_rad: float
     params: VehicleParams
     name: str = "ramp"
+    vel0_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    brake_accel_m_s2: float | None = None
+
+    @property
+    def _brake_accel(self) -> float:
+        return self.accel_m_s2 if self.brake_accel_m_s2 is None else self.brake_accel_m_s2
+
+    @property
+    def brake_s(self) -> float:
+        return float(np.linalg.norm(self.vel0_ned_m_s)) / self._brake_accel
+
+    @property
+    def stop_ned_m(self) -> np.ndarray:
+        return np.asarray(self.start_ned_m, dtype=float) + brake_distance(
+            np.asarray(self.vel0_ned_m_s, dtype=float), self._brake_accel)
 
     @property
     def duration_s(self) -> float:
-        d = float(np.linalg.norm(np.subtract(self.end_ned_m, self.start_ned_m)))
-        return trapezoid(d, self.speed_m_s, self.accel_m_s2, np.zeros(1))[3]
+        d = float(np.linalg.norm(np.subtract(self.end_ned_m, self.stop_ned_m)))
+        return self.brake_s + trapezoid(d, self.speed_m_s, self.accel_m_s2, np.zeros(1))[3]
 
     def window(self, t_s: float, n: int, dt_s: float) -> ReferenceWindow:
-        p0 = np.asarray(self.start_ned_m, dtype=float)
+        p0 = self.stop_ned_m
         delta = np.asarray(self.end_ned_m, dtype=float) - p0
         dist = float(np.linalg.norm(delta))
         unit = delta / dist if dist > 0 else np.zeros(3)
         tau = t_s + dt_s * np.arange(n + 1) - self.t_start_s
-        s, v, a, _ = trapezoid(dist, self.speed_m_s, self.accel_m_s2, tau)
+        tb = self.brake_s
+        s, v, a, _ = trapezoid(dist, self.speed_m_s, self.accel_m_s2, tau - tb)
         x = np.zeros((n + 1, NX))
         x[:, 0:3] = p0 + s[:, None] * unit
         x[:, 3:6] = v[:, None] * unit
+        acc = a[:, None] * unit
+        if tb > 0:
+            braking = tau < tb
+            v0 = np.asarray(self.vel0_ned_m_s, dtype=float)
+            dec = -v0 / tb                   # constant deceleration to rest in tb
+            tt = np.clip(tau[braking], 0.0, None)[:, None]
+            x[braking, 0:3] = (np.asarray(self.start_ned_m, dtype=float) + v0 * tt
+                               + 0.5 * dec * tt**2)
+            x[braking, 3:6] = v0 + dec * tt
+            acc[braking] = dec
         x[:, 8] = self.yaw_rad
-        u = _hover_input(self.params, a[:-1, None] * unit)
+        u = _hover_input(self.params, acc[:-1])
         return ReferenceWindow(x, u, t_s, {"source": self.name})
 
 
@@ -448,16 +493,40 @@ class Commander:
         self.mode = Mode.HOLD
         self._takeoff = self._traj = None
         self._goto_target = None
+        yaw = self._yaw() if yaw is None else yaw
+        vel = self._braking_vel() if target is None else None
+        if vel is not None:      # moving: brake to rest, then hold where it stopped
+            ramp = self._ramp(now_s, None, self.config.goto_speed_m_s, "hold", yaw, vel)
+            self._hold_target = ramp.stop_ned_m
+            self._set_ref(ramp)
+            return
         p = self._pos() if target is None else np.asarray(target, dtype=float)
         self._hold_target = p
-        self._set_ref(HoldReference(tuple(float(v) for v in p),
-                                    self._yaw() if yaw is None else yaw, self.config.params))
+        self._set_ref(HoldReference(tuple(float(v) for v in p), yaw, self.config.params))
 
-    def _ramp(self, now_s: float, end: np.ndarray, speed: float, name: str,
-              yaw: float | None = None) -> RampReference:
-        return RampReference(tuple(float(v) for v in self._pos()), tuple(float(v) for v in end),
-                             now_s, speed, self.config.ramp_accel_m_s2,
-                             self._yaw() if yaw is None else yaw, self.config.params, name)
+    def _braking_vel(self) -> np.ndarray | None:
+        """The vehicle's velocity when it is fast enough to brake for (else None)."""
+        st = self._state
+        if st is None or not self._state_valid:
+            return None
+        v = np.asarray(st.vel_ned_m_s, dtype=float)
+        if not np.all(np.isfinite(v)) or np.linalg.norm(v) <= self.config.brake_min_speed_m_s:
+            return None
+        return v
+
+    def _ramp(self, now_s: float, end: np.ndarray | None, speed: float, name: str,
+              yaw: float | None = None, vel0: np.ndarray | None = None) -> RampReference:
+        """A ramp from here to ``end``; with ``vel0``, braked first (at
+        ``brake_accel_m_s2``) and ``end=None`` meaning where it stops."""
+        cfg = self.config
+        pos = self._pos()
+        v0 = (0.0, 0.0, 0.0) if vel0 is None else tuple(float(v) for v in vel0)
+        if end is None:
+            end = pos + brake_distance(np.asarray(v0), cfg.brake_accel_m_s2)
+        return RampReference(tuple(float(v) for v in pos), tuple(float(v) for v in end),
+                             now_s, speed, cfg.ramp_accel_m_s2,
+                             self._yaw() if yaw is None else yaw, cfg.params, name, v0,
+                             cfg.brake_accel_m_s2)
 
     def _offboard_reference(self, now_s: float, sp: OffboardSetpoint) -> SetpointReference:
         prev = self._ref if isinstance(self._ref, SetpointReference) else None
@@ -668,13 +737,14 @@ class Commander:
             return Decision(DENIED, "land refused: failsafe active (no state)")
         if not self._state_valid:
             return Decision(TEMPORARILY_REJECTED, "land refused: no vehicle state")
-        pos = self._pos()
+        vel = self._braking_vel()     # moving (a trajectory's end): brake first
+        pos = self._pos() + (0.0 if vel is None else brake_distance(vel, cfg.brake_accel_m_s2))
         end = np.array([pos[0], pos[1], cfg.ground_z_ned_m + cfg.land_target_below_m])
         self.mode = Mode.LAND
         self._offboard_lost_s = None
         self._takeoff = self._traj = None
         self._hold_target = None
-        self._set_ref(self._ramp(now_s, end, cfg.land_speed_m_s, "land"))
+        self._set_ref(self._ramp(now_s, end, cfg.land_speed_m_s, "land", vel0=vel))
         self._event("info", "landing")
         return Decision(ACCEPTED)
 
