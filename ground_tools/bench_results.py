@@ -19,6 +19,7 @@ import json
 import os
 import platform
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -40,12 +41,24 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def python_loop_s(n: int = 10_000_000) -> float:
+    """Wall seconds of ``n`` pure-Python additions: a yardstick of how fast this machine is
+    right now (shared virtual machines of the same model name differed 3x here), printed
+    next to the figures so that two bench files can be compared."""
+    t0 = time.perf_counter()
+    acc = 0
+    for i in range(n):
+        acc += i
+    return round(time.perf_counter() - t0, 3)
+
+
 def machine() -> dict[str, Any]:
     import casadi
 
     return {"cpus": os.cpu_count(), "cpu": _cpu_model(), "machine": platform.machine(),
             "python": platform.python_version(), "casadi": casadi.__version__,
             "load_average_1min_at_start": round(os.getloadavg()[0], 2),
+            "python_loop_10m_s_at_start": python_loop_s(),
             "date": datetime.date.today().isoformat()}
 
 
@@ -66,6 +79,7 @@ def measure() -> dict[str, Any]:
     for k, v in out["link"].items():
         print(f"  {k:32s} {v}")
     out["machine"]["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)
+    out["machine"]["python_loop_10m_s_at_end"] = python_loop_s()
     return out
 
 
@@ -107,9 +121,15 @@ def render(bench: dict[str, Any]) -> str:
     load = f"{m['load_average_1min_at_start']:g} at the start"
     if "load_average_1min_at_end" in m:
         load += f" and {m['load_average_1min_at_end']:g} at the end"
+    speed = ""
+    if "python_loop_10m_s_at_start" in m:
+        speed = (f"; 10 million pure-Python additions took "
+                 f"{m['python_loop_10m_s_at_start']:.2f} s at the start"
+                 + (f" and {m['python_loop_10m_s_at_end']:.2f} s at the end"
+                    if "python_loop_10m_s_at_end" in m else ""))
     lines = [BEGIN, "",
              f"Measured by `make bench` on {m['cpus']} cores ({m['cpu']}), 1-minute load "
-             f"average {load} (other jobs shared the machine), {m['date']}; every figure "
+             f"average {load} (other jobs shared the machine){speed}, {m['date']}; every figure "
              "with its context in [docs/results/bench.json](docs/results/bench.json). "
              "Other machines give other figures.", "",
              "| what | figure | command |", "|---|---|---|"]
