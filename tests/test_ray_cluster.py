@@ -12,6 +12,7 @@ import contextlib
 import csv
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -39,10 +40,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _env() -> dict[str, str]:
-    # Ray's single-machine mode: the node keeps 127.0.0.1 and listens on it only.
-    return {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-            "RAY_USAGE_STATS_ENABLED": "0"}
+def _env(token: Path | None = None) -> dict[str, str]:
+    """Ray's single-machine mode (the node keeps 127.0.0.1 and listens on it only) and,
+    for the head and its clients, the cluster's token (Ray >= 2.61 authenticates every
+    cluster by token and ``ray start --head`` refuses to start without one)."""
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+           "RAY_USAGE_STATS_ENABLED": "0"}
+    if token is not None:
+        env["RAY_AUTH_TOKEN_PATH"] = str(token)
+    return env
 
 
 def _stat(pid: int) -> list[str] | None:
@@ -114,19 +120,25 @@ def ray_head():
     port = _free_port()
     tmp = tempfile.mkdtemp(prefix="dfavray", dir="/tmp")   # short: Ray's socket paths
     head_log = Path(tmp) / "head.log"
+    # A token of the test's own (as `ray get-auth-token --generate` makes one), never the
+    # user's ~/.ray/auth_token.
+    token = Path(tmp) / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    env = _env(token)
     with open(head_log, "w") as log:
         proc = subprocess.Popen(
             [str(RAY), "start", "--head", "--block", f"--port={port}",
              "--node-ip-address=127.0.0.1", "--num-cpus=2", "--include-dashboard=false",
              "--disable-usage-stats", f"--temp-dir={tmp}"],
-            stdout=log, stderr=subprocess.STDOUT, env=_env(), start_new_session=True)
+            stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     try:
         deadline = time.monotonic() + 180
         while "Ray runtime started" not in head_log.read_text():
             assert proc.poll() is None, head_log.read_text()[-3000:]
             assert time.monotonic() < deadline, "the Ray head did not start"
             time.sleep(0.5)
-        yield {"address": f"127.0.0.1:{port}", "pid": proc.pid}
+        yield {"address": f"127.0.0.1:{port}", "pid": proc.pid, "env": env}
     finally:
         ours = _tree(proc.pid)
         proc.send_signal(signal.SIGTERM)          # ray start --block stops its children
@@ -145,9 +157,9 @@ def ray_head():
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _eval(out: Path, *extra: str) -> subprocess.Popen:
+def _eval(out: Path, *extra: str, env: dict[str, str] | None = None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "ground_tools.evaluation", *GRID,
-                             "--out", str(out), *extra], cwd=ROOT, env=_env(),
+                             "--out", str(out), *extra], cwd=ROOT, env=env or _env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -157,13 +169,27 @@ def test_the_ray_head_listens_on_loopback_only(ray_head):
     assert set(addrs) <= LOOPBACK_HEX, addrs
 
 
+def test_joining_without_the_clusters_token_is_a_clear_error(ray_head, tmp_path):
+    """Ray >= 2.61 refuses a client without the cluster's token: eval says so and what to
+    do (one line, no traceback), and writes no results."""
+    env = {k: v for k, v in ray_head["env"].items() if k != "RAY_AUTH_TOKEN_PATH"}
+    env["HOME"] = str(tmp_path)                  # no ~/.ray/auth_token of the user's
+    proc = _eval(tmp_path / "out", "--ray", ray_head["address"], env=env)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1, err[-3000:]
+    assert f"cannot join the Ray cluster at {ray_head['address']}" in err
+    assert "auth_token" in err and "Traceback" not in err
+    assert not (tmp_path / "out" / "table2.csv").exists()
+
+
 def test_eval_on_ray_matches_the_local_pool_byte_for_byte_when_a_worker_dies(
         ray_head, tmp_path):
     local = _eval(tmp_path / "local", "--jobs", "2")
     out_l, err_l = local.communicate(timeout=900)
     assert local.returncode == 0, err_l[-3000:]
 
-    proc = _eval(tmp_path / "ray", "--ray", ray_head["address"], "--ray-attempts", "3")
+    proc = _eval(tmp_path / "ray", "--ray", ray_head["address"], "--ray-attempts", "3",
+                 env=ray_head["env"])
     killed = None
     deadline = time.monotonic() + 600
     while proc.poll() is None and killed is None and time.monotonic() < deadline:
@@ -199,7 +225,7 @@ def test_a_tiny_sweep_end_to_end_and_its_toml_flies_the_same_in_eval(ray_head, t
          "--param", "terminal_radius=0.04,0.08", "--controller", "cfc",
          "--train-seeds", "0", "--test-seeds", "1", "--quick", "--duration", "3",
          "--fault-time", "1.5", "--ray", ray_head["address"], "--out", str(out)],
-        capture_output=True, text=True, timeout=900, cwd=ROOT, env=_env())
+        capture_output=True, text=True, timeout=900, cwd=ROOT, env=ray_head["env"])
     assert proc.returncode == 0, proc.stderr[-3000:]
 
     with open(out / "trials.csv") as f:

@@ -127,8 +127,16 @@ class RayRuntime:
                      _node_ip_address=LOOPBACK, object_store_memory=cfg.object_store_bytes,
                      log_to_driver=False, configure_logging=False, runtime_env=env)
         else:
-            ray.init(address=cfg.address, log_to_driver=False, configure_logging=False,
-                     runtime_env=env)
+            try:
+                ray.init(address=cfg.address, log_to_driver=False, configure_logging=False,
+                         runtime_env=env)
+            except ray.exceptions.AuthenticationError as exc:
+                # Ray >= 2.61 authenticates every cluster: say what to do, not a traceback.
+                raise SystemExit(f"cannot join the Ray cluster at {cfg.address}: {exc} "
+                                 "(docs/deployment.md, 'A cluster')") from None
+            except ConnectionError as exc:
+                raise SystemExit(f"cannot join the Ray cluster at {cfg.address}: {exc}") \
+                    from None
         self._owned = True
         return ray
 
