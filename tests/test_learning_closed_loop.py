@@ -107,12 +107,14 @@ def _helix():
 #   1      3.33      1.65 (0.37 / 3.57)                         0.56
 #   2      3.72      2.10 (0.53 / 3.99)                         0.73
 # Seed 2 is the run the campaign once lost (rolled back at 4.3 s, lost at 9.1 s).
-# On an Intel Xeon (OpenBLAS SkylakeX kernels; the numbers above are from another CPU) seed
-# 2's online learner flies 3 models that the watchdog rolls back: online 3.35 cm (late 3.47
-# / 3.99), identified 0.52 cm; seeds 0 and 1: 1.33 (0.46 / 2.69) and 1.67 (0.43 / 3.56),
-# identified 0.47 and 0.84. Online learning from physics alone with a 4 s baseline is
-# marginal on seed 2 (the rounding of the CPU's kernels decides); the identified baseline,
-# the study's set-up, is not.
+# The numbers above are from the machine of cb551d5. On the machines of 2026-12-20 (an
+# Intel Xeon and an AMD EPYC, family 25) seed 2's online learner flies models that the
+# watchdog rolls back (2-3 rollbacks): online 3.28-3.35 cm (late 3.30-3.47 / 3.99), also at
+# the commits before the QP pattern change (7c387b0), so the CPU decides, not the code;
+# seeds 0 and 1: 1.33 (0.46 / 2.69) and 1.66-1.67 (0.43-0.44 / 3.56), identified 0.47-0.84.
+# Online learning from physics alone with a 4 s baseline is marginal on seed 2 (the
+# rounding of the CPU's floating-point code decides, docs/results.md, determinism); the
+# identified baseline, the study's set-up, is not.
 BENEFIT_SEEDS = (0, 1, 2)
 
 

@@ -63,9 +63,10 @@ def test_learner_process_flies_as_the_thread_even_under_load(tmp_path):
         hog.kill()
         hog.wait()
     # Learning is what is tested: the learner published more than one model, and at least
-    # one flew (an AMD EPYC's flight accepted 2; an Intel Xeon's accepts the first and its
-    # governance refuses the second: the CPU's BLAS kernels change the digits,
-    # docs/results.md, determinism).
+    # one flew (the machine this test was written on accepted 2; an AMD EPYC of 2026-12-20
+    # accepts the first and its governance refuses the second, the same before the braking
+    # landing: the CPU's floating-point code changes the digits, docs/results.md,
+    # determinism).
     assert thread["models_published"] >= 2, thread
     assert thread["model_updates_accepted"] >= 1, thread
     for key in ("mae_m", "model_versions_flown", "models_published",
