@@ -286,14 +286,49 @@ def test_named_trajectory_is_shifted_checked_and_reports_progress():
     assert c.fly_trajectory(t, traj, 8.0).reason == "already flying it"
     x0 = c.guidance(t).reference.window(t, 1, 0.05).x_ref[0]
     assert np.allclose(x0[0:3], [0.0, 0.0, -5.0], atol=1e-9)
-    for k in range(1, 90):
+    for k in range(1, 89):       # 8 s plus half the lead-in (1.95 s): not finished yet
         feed(c, t + 0.1 * k, state((0, 0, -5)))
+    assert c.mode == Mode.TRAJECTORY
+    feed(c, t + 9.0, state((0, 0, -5)))
     texts = [e.text for e in c.drain_events()]
     assert any("25 %" in s for s in texts) and any("finished" in s for s in texts)
+    assert any("entered from rest over" in s for s in texts), texts
     assert c.mode == Mode.HOLD
     printed = make_trajectory("helix", "printed", 20.0)   # climbs 50 m/s: refused
     d = c.fly_trajectory(t + 10, printed, 20.0)
     assert d.result == DENIED and ("speed" in d.reason or "geofence" in d.reason)
+
+
+def test_a_trajectory_that_starts_moving_is_entered_from_rest_on_its_path():
+    """The feasible helix starts at 1.3 m/s: flown from a hover, its reference starts at
+    rest with no acceleration, adds at most ramp_accel_m_s2 while it speeds up, follows
+    the same path, and after the lead-in is the helix delayed by half the lead-in."""
+    cfg = CommanderConfig()
+    c, t = airborne(5.0)
+    traj = make_trajectory("helix", "feasible", 20.0)
+    v0 = np.asarray(traj.sample(0.0).vel_ned_m_s)
+    assert np.linalg.norm(v0) > 1.0
+    assert c.fly_trajectory(t, traj, 20.0).accepted
+    ref = c.guidance(t).reference
+    start = np.array([0.0, 0.0, -5.0]) - np.asarray(traj.sample(0.0).pos_ned_m)
+    w = ref.window(t, 80, 0.05)                      # 4 s of preview from the start
+    assert np.allclose(w.x_ref[0, 3:6], 0.0) and np.allclose(w.x_ref[0, 0:3], (0, 0, -5))
+    acc = np.diff(w.x_ref[:, 3:6], axis=0) / 0.05
+    inner_acc = np.linalg.norm(traj.sample_many(np.linspace(0, 4, 81)).acc_ned_m_s2, axis=1)
+    assert np.linalg.norm(acc[0]) < 0.2                  # no step at the start
+    assert np.max(np.linalg.norm(acc, axis=1)) <= inner_acc.max() + cfg.ramp_accel_m_s2
+    lead = 1.5 * np.linalg.norm(v0) / cfg.ramp_accel_m_s2
+    for tau in (1.0, 3.0, 10.0):                     # past the lead-in: delayed by lead/2
+        x = ref.window(t + tau + lead / 2, 1, 0.05).x_ref[0]
+        s = traj.sample(tau)
+        assert np.allclose(x[0:3], np.asarray(s.pos_ned_m) + start, atol=1e-9)
+        assert np.allclose(x[3:6], s.vel_ned_m_s, atol=1e-9)
+    # a trajectory that starts at rest (the take-off bank turn) is flown as it is
+    c, t = airborne(5.0)
+    still = make_trajectory("takeoff_bank_turn", "feasible", 10.0)
+    if np.linalg.norm(still.sample(0.0).vel_ned_m_s) <= cfg.brake_min_speed_m_s:
+        assert c.fly_trajectory(t, still, 10.0).accepted
+        assert c.guidance(t).reference.trajectory is still
 
 
 # ------------------------------------------------------------------ safety

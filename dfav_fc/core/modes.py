@@ -35,7 +35,7 @@ import numpy as np
 from dfav_fc.core.model import NX
 from dfav_fc.core.mpc import ReferenceWindow
 from dfav_fc.core.params import VehicleParams
-from dfav_fc.core.reference import Trajectory
+from dfav_fc.core.reference import LeadIn, Trajectory, lead_in_s
 from dfav_fc.core.safety import (
     Envelope,
     OffboardSetpoint,
@@ -815,15 +815,23 @@ class Commander:
         why = check_trajectory(traj, offset, duration_s, cfg.envelope)
         if why:
             return Decision(DENIED, f"trajectory refused: {why}")
-        ref = TrajectoryReference(traj, cfg.params, now_s, tuple(float(v) for v in offset))
+        # A trajectory that starts moving is entered from rest (LeadIn): begun from a hover,
+        # its velocity would step, and the controller answers a step with a transient.
+        flown, fly_s, lead = traj, duration_s, ""
+        speed0 = float(np.linalg.norm(traj.sample(0.0).vel_ned_m_s))  # type: ignore[attr-defined]
+        if speed0 > cfg.brake_min_speed_m_s:
+            flown = LeadIn(traj, lead_in_s(speed0, cfg.ramp_accel_m_s2))
+            fly_s = duration_s + 0.5 * flown.lead_s
+            lead = f", entered from rest over {flown.lead_s:.1f} s"
+        ref = TrajectoryReference(flown, cfg.params, now_s, tuple(float(v) for v in offset))
         self.mode = Mode.TRAJECTORY
         self._offboard_lost_s = None
         self._takeoff = None
         self._hold_target = None
-        self._traj = _Trajectory(key, ref, duration_s, then_land=bool(then_land))
+        self._traj = _Trajectory(key, ref, fly_s, then_land=bool(then_land))
         self._set_ref(ref)
         self._event("info", f"trajectory {traj.name} ({traj.form}, {duration_s:g} s) started"
-                            + (", then land" if then_land else ""))
+                            + lead + (", then land" if then_land else ""))
         return Decision(ACCEPTED)
 
     # ------------------------------------------------------------ time

@@ -399,6 +399,74 @@ def make_trajectory(
     return traj_cls(form=form, duration_s=duration_s, config=config)  # type: ignore[call-arg]
 
 
+@dataclass(frozen=True)
+class LeadIn:
+    """``inner`` entered from rest, for a vehicle that starts it hovering.
+
+    Why: the feasible helix starts at 1.2 m/s; begun from a hover its reference steps in
+    velocity, and every controller answered with a 25-30 cm transient (docs/results.md).
+    The inner trajectory's time runs through a smooth warp ``tau(t)``: ``tau' = 3u^2 - 2u^3``
+    (``u = t / lead_s``), so the reference starts at rest with zero acceleration and reaches
+    the inner trajectory's speed at ``lead_s`` with no acceleration step; from then on it is
+    the inner trajectory delayed by ``lead_s / 2``. The warp adds at most
+    ``1.5 |v(0)| / lead_s`` of acceleration. Positions are the inner trajectory's (the path
+    is the same, only its timing changes).
+    """
+
+    inner: Trajectory
+    lead_s: float
+
+    def __post_init__(self) -> None:
+        _positive("lead_s", self.lead_s)
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    @property
+    def form(self) -> str:
+        return self.inner.form
+
+    @property
+    def duration_s(self) -> float:
+        """The inner trajectory's duration plus the lead-in's delay."""
+        return self.inner.duration_s + 0.5 * self.lead_s
+
+    def warp(self, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``tau`` and its first three time derivatives at times ``t`` (rest before 0)."""
+        T = self.lead_s
+        u = np.clip(t / T, 0.0, 1.0)
+        lead = t < T
+        tau = np.where(lead, T * (u**3 - 0.5 * u**4), t - 0.5 * T)
+        d1 = np.where(lead, 3 * u**2 - 2 * u**3, 1.0)
+        d2 = np.where(lead, 6 * u * (1 - u) / T, 0.0)
+        d3 = np.where(lead & (t >= 0), (6 - 12 * u) / T**2, 0.0)
+        return tau, d1, d2, d3
+
+    def sample_many(self, t_s: npt.ArrayLike) -> TrajectorySample:
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        if t.ndim != 1 or not np.all(np.isfinite(t)):
+            raise ValueError("t_s must be a finite scalar or 1-D array")
+        tau, d1, d2, d3 = (w[:, None] for w in self.warp(t))
+        s = self.inner.sample_many(tau[:, 0])
+        v, a, j = s.vel_ned_m_s, s.acc_ned_m_s2, s.jerk_ned_m_s3
+        return TrajectorySample(
+            s.pos_ned_m, v * d1, a * d1**2 + v * d2, j * d1**3 + 3 * a * d1 * d2 + v * d3,
+            yaw_rad=s.yaw_rad, yaw_rate_rad_s=s.yaw_rate_rad_s * d1[:, 0])
+
+    def sample(self, t_s: float) -> TrajectorySample:
+        many = self.sample_many(np.array([_finite("t_s", t_s)]))
+        return TrajectorySample(
+            *(getattr(many, f.name)[0] for f in dataclasses.fields(TrajectorySample))
+        )
+
+
+def lead_in_s(speed_m_s: float, accel_m_s2: float, min_s: float = 1.0) -> float:
+    """The lead-in whose warp adds at most ``accel_m_s2`` to a start at ``speed_m_s``."""
+    return max(min_s, 1.5 * _non_negative("speed_m_s", speed_m_s)
+               / _positive("accel_m_s2", accel_m_s2))
+
+
 # --------------------------------------------------------------------------- flatness
 
 
