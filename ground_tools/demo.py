@@ -314,7 +314,7 @@ class Demo:
     def summary(self) -> dict:
         """From the daemon's flight log and the vehicle's true states (complete, in vehicle
         time: the same on every run), plus the learner's events seen on the bus."""
-        from ground_tools.metrics import flight_tracking
+        from ground_tools.metrics import flight_tracking, landing_check
 
         out = {"case": self.args.case, "controller": self.args.controller,
                "learner": self.learner,
@@ -326,6 +326,7 @@ class Demo:
             for run in self.runs:
                 flight, truth = self._logs(run)
                 tr = flight_tracking(flight, truth)
+                landing = landing_check(flight, truth)
                 comp = np.asarray(flight.get("compute_ms", np.zeros(0)), dtype=float)
                 modes = np.asarray(flight.get("mode", np.zeros(0)))
                 div = [e for e in run.events if e[0] == "divergence"]
@@ -350,6 +351,7 @@ class Demo:
                     "compute_p99_ms": float(np.percentile(comp, 99)) if comp.size else None,
                     "modes": {str(m): int(np.count_nonzero(modes == m))
                               for m in sorted(set(modes.tolist()))},
+                    "landing": landing,
                 })
         return out
 
@@ -370,6 +372,11 @@ def _print(s: dict) -> None:
         if v.get("gust_refits") is not None:
             print(f"    refits not flown (gust-driven): {v['gust_refits']}; rollbacks: "
                   f"{v['model_rollbacks']}")
+        ld = v.get("landing") or {}
+        if ld.get("samples"):
+            print(f"    landing: worst descent {ld['max_descent_m_s']:.2f} m/s, ended "
+                  f"{ld['drift_m']:.2f} m from where it began"
+                  + (f"; LOST: {ld['why']}" if ld["why"] else ""))
         if v["compute_median_ms"] is not None:
             print(f"    time per control action: median {v['compute_median_ms']:.2f} ms, "
                   f"p99 {v['compute_p99_ms']:.2f} ms; modes {v['modes']}")
@@ -410,6 +417,11 @@ def main(args: argparse.Namespace) -> int:
         stop_s = demo.stop()
         print(f"demo: stopped {len(demo.group.procs)} processes in {stop_s:.1f} s", file=sys.stderr)
     s = demo.summary()
+    for v in s["vehicles"]:
+        if v["landing"]["why"] and code == 0:     # a crash the telemetry did not show
+            print(f"demo: {v['vehicle_id']}: vehicle lost while landing (true states): "
+                  f"{v['landing']['why']} (logs in {demo.out})", file=sys.stderr)
+            code = EXIT_FAILED
     s["exit_code"] = code
     if args.json:
         print(json.dumps(s, indent=2))

@@ -137,3 +137,37 @@ def flight_tracking(flight: dict, truth: dict, commander_mode: str = "trajectory
                                                   strict=True)},
             "mae_mean_m": float(np.mean(per_axis)), "against": source,
             "model_changes": changes, "versions": sorted({int(v) for v in versions})}
+
+
+# A landing that descends faster than this, or ends farther than this from where it
+# began, is a crash, not a landing: the daemon's land reference descends at
+# ``land_speed`` (0.7 m/s) after braking to rest within about 0.4 m (1.2 m/s at 2 m/s^2).
+LANDING_MAX_DESCENT_M_S = 2.5
+LANDING_MAX_DRIFT_M = 2.0
+
+
+def landing_check(flight: dict, truth: dict) -> dict:
+    """The landing of a recorded flight judged on the true states, not on telemetry.
+
+    Why: the demo once reported exit 0 for a vehicle that fell 17 m at 8.7 m/s and bounced
+    over the ground for 11 s until the commander saw it landed (no failsafe text was sent,
+    so the telemetry check passed). Returns the worst descent speed (m/s, down positive)
+    and the horizontal distance from the landing's start to where it ended (m), and ``why``
+    ('' for a landing)."""
+    t_f = np.asarray(flight.get("t_us", []), dtype=np.int64)
+    modes = np.asarray(flight.get("commander_mode", []))
+    t_v = np.asarray(truth.get("t_us", []), dtype=np.int64)
+    index = {int(t): i for i, t in enumerate(t_v)}
+    rows = [index[int(t_f[i])] for i in np.flatnonzero(modes == "land") if int(t_f[i]) in index]
+    if not rows:
+        return {"samples": 0, "max_descent_m_s": None, "drift_m": None, "why": ""}
+    x = np.asarray(truth["x"])[rows]
+    descent = float(np.max(x[:, 5]))
+    drift = float(np.linalg.norm(x[-1, 0:2] - x[0, 0:2]))
+    why = []
+    if descent > LANDING_MAX_DESCENT_M_S:
+        why.append(f"descended at {descent:.1f} m/s (> {LANDING_MAX_DESCENT_M_S:g})")
+    if drift > LANDING_MAX_DRIFT_M:
+        why.append(f"ended {drift:.1f} m from where it began (> {LANDING_MAX_DRIFT_M:g} m)")
+    return {"samples": len(rows), "max_descent_m_s": descent, "drift_m": drift,
+            "why": "; ".join(why)}

@@ -10,6 +10,7 @@ from ground_tools.metrics import (
     AXES,
     alpha_body_x_rad,
     body_velocity_frd,
+    landing_check,
     mae,
     mae_per_axis,
     theta_rad,
@@ -162,3 +163,35 @@ def test_flight_figure_joins_the_logs_and_writes_the_png(tmp_path):
     np.savez(tmp_path / "a" / "flight-dfav1.npz", **{**flight, "commander_mode": mode[:0]
                                                      .tolist() + ["hold"] * 40})
     assert main([f"{tmp_path / 'a'}:A", "--out", str(tmp_path / "x.png")]) == 1
+
+
+def _landing_logs(vz_m_s: np.ndarray, drift_m: float = 0.0) -> tuple[dict, dict]:
+    """A flight log (hold, then land) and the true states of a descent at ``vz_m_s``."""
+    n = len(vz_m_s)
+    t_us = np.arange(n, dtype=np.int64) * 50_000
+    x = np.zeros((n, 12))
+    x[:, 5] = vz_m_s
+    x[:, 2] = -5.0 + np.cumsum(vz_m_s) * 0.05
+    x[:, 0] = np.linspace(0.0, drift_m, n)
+    modes = np.array(["hold"] * 5 + ["land"] * (n - 5))
+    return {"t_us": t_us, "commander_mode": modes}, {"t_us": t_us, "x": x}
+
+
+def test_landing_check_tells_a_landing_from_a_fall_or_a_wander():
+    ok = landing_check(*_landing_logs(np.full(160, 0.7), drift_m=0.3))
+    assert ok["why"] == "" and ok["samples"] == 155
+    assert ok["max_descent_m_s"] == pytest.approx(0.7) and ok["drift_m"] == pytest.approx(
+        0.3 * 154 / 159)
+    vz = np.full(160, 0.7)
+    vz[60:80] = 8.7                                   # the fall the demo once missed
+    fell = landing_check(*_landing_logs(vz))
+    assert "descended at 8.7 m/s" in fell["why"]
+    wander = landing_check(*_landing_logs(np.full(160, 0.7), drift_m=9.0))
+    assert "m from where it began" in wander["why"] and "descended" not in wander["why"]
+    # the hold before the landing does not count; no landing at all is not a crash
+    vz = np.full(160, 0.7)
+    vz[:5] = 9.0
+    assert landing_check(*_landing_logs(vz))["why"] == ""
+    none = landing_check({"t_us": np.zeros(0), "commander_mode": np.zeros(0)},
+                         {"t_us": np.zeros(0), "x": np.zeros((0, 12))})
+    assert none == {"samples": 0, "max_descent_m_s": None, "drift_m": None, "why": ""}
