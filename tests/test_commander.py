@@ -323,6 +323,13 @@ def test_a_trajectory_that_starts_moving_is_entered_from_rest_on_its_path():
         s = traj.sample(tau)
         assert np.allclose(x[0:3], np.asarray(s.pos_ned_m) + start, atol=1e-9)
         assert np.allclose(x[3:6], s.vel_ned_m_s, atol=1e-9)
+    # a vehicle already moving with the trajectory's start (the study's runs) flies it as
+    # it is: a lead-in from rest would be a velocity step the other way
+    c, t = airborne(5.0)
+    feed(c, t, state((0.0, 0.0, -5.0), vel=tuple(v0)))
+    assert c.fly_trajectory(t, traj, 20.0).accepted
+    assert c.guidance(t).reference.trajectory is traj
+    assert np.allclose(c.guidance(t).reference.window(t, 1, 0.05).x_ref[0, 3:6], v0)
     # a trajectory that starts at rest (the take-off bank turn) is flown as it is
     c, t = airborne(5.0)
     still = make_trajectory("takeoff_bank_turn", "feasible", 10.0)

@@ -815,11 +815,13 @@ class Commander:
         why = check_trajectory(traj, offset, duration_s, cfg.envelope)
         if why:
             return Decision(DENIED, f"trajectory refused: {why}")
-        # A trajectory that starts moving is entered from rest (LeadIn): begun from a hover,
-        # its velocity would step, and the controller answers a step with a transient.
+        # A trajectory that starts moving, begun by a vehicle at rest, is entered from rest
+        # (LeadIn): its velocity would step, and the controller answers a step with a
+        # transient. A vehicle already moving (the study starts each run on its
+        # trajectory's initial state) flies it as it is.
         flown, fly_s, lead = traj, duration_s, ""
         speed0 = float(np.linalg.norm(traj.sample(0.0).vel_ned_m_s))  # type: ignore[attr-defined]
-        if speed0 > cfg.brake_min_speed_m_s:
+        if speed0 > cfg.brake_min_speed_m_s and self._braking_vel() is None:
             flown = LeadIn(traj, lead_in_s(speed0, cfg.ramp_accel_m_s2))
             fly_s = duration_s + 0.5 * flown.lead_s
             lead = f", entered from rest over {flown.lead_s:.1f} s"
