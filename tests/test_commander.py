@@ -330,12 +330,14 @@ def test_a_trajectory_that_starts_moving_is_entered_from_rest_on_its_path():
     assert c.fly_trajectory(t, traj, 20.0).accepted
     assert c.guidance(t).reference.trajectory is traj
     assert np.allclose(c.guidance(t).reference.window(t, 1, 0.05).x_ref[0, 3:6], v0)
-    # a trajectory that starts at rest (the take-off bank turn) is flown as it is
+    # a trajectory that starts at rest (the helix without its north swing and its climb)
+    # is flown as it is
     c, t = airborne(5.0)
-    still = make_trajectory("takeoff_bank_turn", "feasible", 10.0)
-    if np.linalg.norm(still.sample(0.0).vel_ned_m_s) <= cfg.brake_min_speed_m_s:
-        assert c.fly_trajectory(t, still, 10.0).accepted
-        assert c.guidance(t).reference.trajectory is still
+    still = make_trajectory("helix", "feasible", 10.0, amp_north_m=0.0, climb_rate_m_s=0.0)
+    assert np.linalg.norm(still.sample(0.0).vel_ned_m_s) <= cfg.brake_min_speed_m_s
+    assert c.fly_trajectory(t, still, 10.0).accepted
+    assert c.guidance(t).reference.trajectory is still
+    assert not any("entered from rest" in e.text for e in c.drain_events())
 
 
 # ------------------------------------------------------------------ safety

@@ -494,7 +494,7 @@ class Commander:
         self._takeoff = self._traj = None
         self._goto_target = None
         yaw = self._yaw() if yaw is None else yaw
-        vel = self._braking_vel() if target is None else None
+        vel = self._moving_vel() if target is None else None
         if vel is not None:      # moving: brake to rest, then hold where it stopped
             ramp = self._ramp(now_s, None, self.config.goto_speed_m_s, "hold", yaw, vel)
             self._hold_target = ramp.stop_ned_m
@@ -504,8 +504,9 @@ class Commander:
         self._hold_target = p
         self._set_ref(HoldReference(tuple(float(v) for v in p), yaw, self.config.params))
 
-    def _braking_vel(self) -> np.ndarray | None:
-        """The vehicle's velocity when it is fast enough to brake for (else None)."""
+    def _moving_vel(self) -> np.ndarray | None:
+        """The vehicle's velocity when it moves faster than ``brake_min_speed_m_s`` (else
+        None: at rest, or no valid state)."""
         st = self._state
         if st is None or not self._state_valid:
             return None
@@ -737,7 +738,7 @@ class Commander:
             return Decision(DENIED, "land refused: failsafe active (no state)")
         if not self._state_valid:
             return Decision(TEMPORARILY_REJECTED, "land refused: no vehicle state")
-        vel = self._braking_vel()     # moving (a trajectory's end): brake first
+        vel = self._moving_vel()     # moving (a trajectory's end): brake first
         pos = self._pos() + (0.0 if vel is None else brake_distance(vel, cfg.brake_accel_m_s2))
         end = np.array([pos[0], pos[1], cfg.ground_z_ned_m + cfg.land_target_below_m])
         self.mode = Mode.LAND
@@ -821,7 +822,7 @@ class Commander:
         # trajectory's initial state) flies it as it is.
         flown, fly_s, lead = traj, duration_s, ""
         speed0 = float(np.linalg.norm(traj.sample(0.0).vel_ned_m_s))  # type: ignore[attr-defined]
-        if speed0 > cfg.brake_min_speed_m_s and self._braking_vel() is None:
+        if speed0 > cfg.brake_min_speed_m_s and self._moving_vel() is None:
             flown = LeadIn(traj, lead_in_s(speed0, cfg.ramp_accel_m_s2))
             fly_s = duration_s + 0.5 * flown.lead_s
             lead = f", entered from rest over {flown.lead_s:.1f} s"

@@ -221,6 +221,23 @@ class StraightLevelConfig:
 
 # --------------------------------------------------------------------------- trajectories
 
+def _sample_times(t_s: npt.ArrayLike) -> FloatArray:
+    """Sample times as a finite 1-D array (what every ``sample_many`` accepts)."""
+    t = np.atleast_1d(np.asarray(t_s, dtype=float))
+    if t.ndim != 1 or not np.all(np.isfinite(t)):
+        raise ValueError("t_s must be a finite scalar or 1-D array")
+    return t
+
+
+def _one_sample(traj: Trajectory, t_s: float) -> TrajectorySample:
+    """``traj.sample(t_s)`` from its ``sample_many``: vectors (3,), scalar yaw."""
+    many = traj.sample_many(np.array([_finite("t_s", t_s)]))
+    return TrajectorySample(
+        *(getattr(many, f.name)[0] for f in dataclasses.fields(TrajectorySample))
+    )
+
+
+
 
 @runtime_checkable
 class Trajectory(Protocol):
@@ -282,9 +299,7 @@ class _AnalyticTrajectory(ABC):
         Times beyond ``duration_s`` (or before 0) evaluate the same analytic expression;
         ``duration_s`` only bounds reports and demos.
         """
-        t = np.atleast_1d(np.asarray(t_s, dtype=float))
-        if t.ndim != 1 or not np.all(np.isfinite(t)):
-            raise ValueError("t_s must be a finite scalar or 1-D array")
+        t = _sample_times(t_s)
         north, east, alt = self._north_east_alt(t)
         # NED: down = -altitude, for the value and every derivative.
         derivs = [np.stack([north[k], east[k], -alt[k]], axis=-1) for k in range(4)]
@@ -293,10 +308,7 @@ class _AnalyticTrajectory(ABC):
 
     def sample(self, t_s: float) -> TrajectorySample:
         """Sample at one time ``t_s`` (s): vectors (3,), scalar yaw."""
-        many = self.sample_many(np.array([_finite("t_s", t_s)]))
-        return TrajectorySample(
-            *(getattr(many, f.name)[0] for f in dataclasses.fields(TrajectorySample))
-        )
+        return _one_sample(self, t_s)
 
 
 def _const_yaw(yaw_rad: float, t: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -403,7 +415,7 @@ def make_trajectory(
 class LeadIn:
     """``inner`` entered from rest, for a vehicle that starts it hovering.
 
-    Why: the feasible helix starts at 1.2 m/s; begun from a hover its reference steps in
+    Why: the feasible helix starts at 1.3 m/s; begun from a hover its reference steps in
     velocity, and every controller answered with a 25-30 cm transient (docs/results.md).
     The inner trajectory's time runs through a smooth warp ``tau(t)``: ``tau' = 3u^2 - 2u^3``
     (``u = t / lead_s``), so the reference starts at rest with zero acceleration and reaches
@@ -444,10 +456,7 @@ class LeadIn:
         return tau, d1, d2, d3
 
     def sample_many(self, t_s: npt.ArrayLike) -> TrajectorySample:
-        t = np.atleast_1d(np.asarray(t_s, dtype=float))
-        if t.ndim != 1 or not np.all(np.isfinite(t)):
-            raise ValueError("t_s must be a finite scalar or 1-D array")
-        tau, d1, d2, d3 = (w[:, None] for w in self.warp(t))
+        tau, d1, d2, d3 = (w[:, None] for w in self.warp(_sample_times(t_s)))
         s = self.inner.sample_many(tau[:, 0])
         v, a, j = s.vel_ned_m_s, s.acc_ned_m_s2, s.jerk_ned_m_s3
         return TrajectorySample(
@@ -455,10 +464,7 @@ class LeadIn:
             yaw_rad=s.yaw_rad, yaw_rate_rad_s=s.yaw_rate_rad_s * d1[:, 0])
 
     def sample(self, t_s: float) -> TrajectorySample:
-        many = self.sample_many(np.array([_finite("t_s", t_s)]))
-        return TrajectorySample(
-            *(getattr(many, f.name)[0] for f in dataclasses.fields(TrajectorySample))
-        )
+        return _one_sample(self, t_s)
 
 
 def lead_in_s(speed_m_s: float, accel_m_s2: float, min_s: float = 1.0) -> float:
