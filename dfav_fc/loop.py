@@ -7,6 +7,7 @@ tests measure is what flies.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,9 +29,25 @@ class LoopOutput:
     x_ref: np.ndarray
 
 
+# How many of the newest command latencies the expected latency is the median of.
+LATENCY_WINDOW = 10
+
+
 class ControlLoop:
+    """``latency_aware``: use the command latencies the adapter reports
+    (``command_latency``). A command reaches the vehicle some time after the state it was
+    computed for (realtime: the compute time; lockstep: never, the vehicle waits). Two
+    things then go wrong unless the loop knows it. The disturbance observer, told that the
+    newest command acted over the whole last period, reads the difference as a
+    disturbance and feeds it back. And the MPC plans from a state the vehicle has already
+    left. Measured in the in-process harness: 20 ms of latency made MPC-CFC and
+    learned-dob diverge (tilt 75 degrees, 11 m off), nominal MPC did not
+    (docs/controller.md, "Command latency"). With both corrected they fly as without
+    latency up to 40 ms. With no latency reported the loop is exactly as without it."""
+
     def __init__(self, controller: Controller, reference: ReferenceSource,
-                 params: VehicleParams, limits: ActuatorLimits, period_s: float = 0.05) -> None:
+                 params: VehicleParams, limits: ActuatorLimits, period_s: float = 0.05,
+                 latency_aware: bool = True) -> None:
         if not (np.isfinite(period_s) and 0.01 <= period_s <= 0.1):
             raise ValueError(f"control period must be in [0.01, 0.1] s, got {period_s}")
         self.controller = controller
@@ -38,29 +55,74 @@ class ControlLoop:
         self.params = params
         self.limits = limits
         self.period_s = period_s
+        self.latency_aware = latency_aware
         self.u_applied = controller.hover_input()
+        self._u_before = self.u_applied.copy()   # the command before u_applied
+        self._latency_s = 0.0                    # of u_applied: state instant -> sent
+        self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._t_prev: float | None = None
         self.steps = 0
+
+    def command_latency(self, latency_s: float) -> None:
+        """The newest command left ``latency_s`` after the instant of the state it was
+        computed for (the adapter measures it; clipped to [0, one period], non-finite = 0).
+        Until then the vehicle still flew the command before it."""
+        lat = float(latency_s)
+        lat = min(max(lat, 0.0), self.period_s) if np.isfinite(lat) else 0.0
+        self._latency_s = lat
+        self._latencies.append(lat)
+
+    def expected_latency_s(self) -> float:
+        """What the next command's latency will be: the median of the newest ones."""
+        if not (self.latency_aware and self._latencies):
+            return 0.0
+        return float(np.median(self._latencies))
+
+    def _input_over_last_period(self, dt_s: float) -> np.ndarray:
+        """The input the vehicle flew since the last step, as the observer must see it:
+        the command before for the newest command's latency, then the newest (the model
+        is affine in u, so the time-weighted mean is exact for it)."""
+        lag = min(self._latency_s, dt_s) if self.latency_aware else 0.0
+        if lag <= 0.0:
+            return self.u_applied
+        w = lag / dt_s
+        return w * self._u_before + (1.0 - w) * self.u_applied
 
     def set_reference(self, reference: ReferenceSource) -> None:
         self.reference = reference
         self.controller.problem.reset_warm_start()
 
-    def step(self, t_s: float, x_est: np.ndarray, hold_observer: bool = False) -> LoopOutput:
+    def step(self, t_s: float, x_est: np.ndarray, hold_observer: bool = False,
+             state_age_s: float = 0.0) -> LoopOutput:
         """One control period at time t with the estimated state (``hold_observer``: near
-        the ground, see ``Controller.observe``)."""
+        the ground, see ``Controller.observe``). ``state_age_s``: how long before ``t_s``
+        the state was (realtime: its newest sample's age; ``FlightStack``)."""
+        age = min(max(float(state_age_s), 0.0), self.period_s) \
+            if (self.latency_aware and np.isfinite(state_age_s)) else 0.0
+        t_state = t_s - age
         if self._t_prev is not None:
-            dt = t_s - self._t_prev
+            dt = t_state - self._t_prev
             if dt > 0:
-                self.controller.observe(x_est, self.u_applied, dt, hold_observer)
+                self.controller.observe(x_est, self._input_over_last_period(dt), dt,
+                                        hold_observer)
         else:
             self.controller.observe(x_est, self.u_applied, self.period_s, hold_observer)
-        self._t_prev = t_s
+        self._t_prev = t_state
         mpc = self.controller.problem.config
         ref = self.reference.window(t_s, mpc.horizon, mpc.dt_s)
-        action = self.controller.step(x_est, ref)
+        x_now_ref = ref.x_ref[0]
+        lag = self.expected_latency_s() + age
+        x_ctrl = x_est
+        if lag > 0.0:
+            # Plan from where the vehicle will be when this command reaches it, flying
+            # the current one until then, and track the reference of that instant.
+            x_ctrl = self.controller.predict_ahead(x_est, self.u_applied, lag)
+            ref = self.reference.window(t_state + lag, mpc.horizon, mpc.dt_s)
+        action = self.controller.step(x_ctrl, ref)
         alloc = allocate(action.u, self.params, self.limits)
+        self._u_before = self.u_applied
         self.u_applied = alloc.u_achieved
+        self._latency_s = 0.0            # until the adapter reports this command's latency
         self.steps += 1
         return LoopOutput(t_s, alloc.omega_r_rad_s, alloc.delta_rad, alloc.u_achieved, alloc,
-                          action, ref.x_ref[0])
+                          action, x_now_ref)

@@ -87,8 +87,9 @@ class FlightLog:
     """Per control step while the controller flies: the stack's own record of a flight."""
 
     # gust_refits, model_rollbacks: the gate's running counts (dfav_fc.core.governance)
-    FIELDS = ("t_us", "x_est", "x_ref", "u", "mode", "commander_mode", "model_version",
-              "compute_ms", "gust_refits", "model_rollbacks")
+    # reason: why the controller fell back ('' when the MPC or the LQR law answered)
+    FIELDS = ("t_us", "x_est", "x_ref", "u", "mode", "reason", "commander_mode",
+              "model_version", "compute_ms", "gust_refits", "model_rollbacks")
 
     def __init__(self) -> None:
         self.rows: dict[str, list] = {k: [] for k in self.FIELDS}
@@ -290,7 +291,7 @@ class FlightStack:
         if out is not None:
             self.flight_log.append(
                 t_us=int(round(now_s * 1e6)), x_est=est.x.copy(), x_ref=out.x_ref.copy(),
-                u=out.u_achieved.copy(), mode=out.action.mode,
+                u=out.u_achieved.copy(), mode=out.action.mode, reason=out.action.reason,
                 commander_mode=c.mode.value, model_version=self.loop.controller.model_version,
                 compute_ms=dt_ms, gust_refits=self.gate.gust_refits,
                 model_rollbacks=self.gate.counters["rollbacks"])
@@ -300,6 +301,12 @@ class FlightStack:
         self.load += 0.05 * (dt_ms * 1e-3 / (self.config.period_us * 1e-6) - self.load)
         self.counters["control_steps"] += 1
         return StackCommand(omega, delta, armed, self.holding(), out, est)
+
+    def command_latency(self, latency_s: float) -> None:
+        """The newest command left this long after its state's instant (the adapter
+        measures it: the realtime daemon its compute time; lockstep has none)."""
+        if self.loop is not None:
+            self.loop.command_latency(latency_s)
 
     def take_models(self, now_s: float) -> int | None:
         """Models due at ``now_s`` through the hand-off and the gate (top of a period);
@@ -328,6 +335,26 @@ class FlightStack:
         self._observer_grounded = near
         return near
 
+    def _control_state(self, est: StateEstimate) -> tuple[np.ndarray, float]:
+        """The state the control loop starts from, and how old it is.
+
+        Realtime: the estimate at the instant its attitude describes (the newest
+        quaternion), and that instant's age at the query. The loop predicts it to when
+        its command lands (``ControlLoop``). Asked at the query instant, the estimator
+        would give a position predicted to it but attitude and rates as old as their
+        sample. Measured in a realtime flight with one CPU-bound process beside it: up
+        to 60 ms. Lockstep: the estimate as it is; every sample is there when the
+        vehicle waits."""
+        if self.config.lockstep or self.loop is None or not self.loop.latency_aware:
+            return est.x, 0.0
+        t_att = self.estimator.attitude_time_us()
+        if t_att is None or t_att >= est.t_us:
+            return est.x, 0.0
+        at = self.estimator.estimate(t_att)
+        if not at.valid:
+            return est.x, 0.0
+        return at.x, min((est.t_us - t_att) * 1e-6, self.loop.period_s)
+
     def _command_for(self, g: Guidance, now: float, est: StateEstimate
                      ) -> tuple[float, np.ndarray, bool, LoopOutput | None]:
         self.actions[g.action] += 1
@@ -349,7 +376,9 @@ class FlightStack:
                 else:
                     self.loop.reference = g.reference
                 self.take_models(now)
-                out = self.loop.step(now, est.x, hold_observer=self._observer_held())
+                x_ctrl, age_s = self._control_state(est)
+                out = self.loop.step(now, x_ctrl, hold_observer=self._observer_held(),
+                                     state_age_s=age_s)
                 if self.config.controller_fault:
                     out = self._inject_fault(now, out)
                 err = float(np.linalg.norm(np.asarray(est.x)[0:3] - out.x_ref[0:3]))

@@ -72,11 +72,16 @@ class StopFlight(Exception):
 
 def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
         on_step: Callable[[float, StackCommand, np.ndarray], None] | None = None,
-        before_first_step: Callable[[FlightStack, float], None] | None = None
-        ) -> HarnessResult:
+        before_first_step: Callable[[FlightStack, float], None] | None = None,
+        latency_s: float = 0.0) -> HarnessResult:
     """Fly ``duration_s`` of vehicle time in lockstep; ``on_step(t_s, cmd, x_true)`` sees
     each step, ``before_first_step`` (e.g. arm and start a trajectory) runs once the stack
-    has the t = 0 sensors."""
+    has the t = 0 sensors.
+
+    ``latency_s`` (a multiple of the plant step, below one period): each command reaches
+    the vehicle this long after the state it was computed for, which flies the previous
+    one until then; the stack is told, as the realtime daemon tells it its compute time.
+    Deterministic, so a realtime weakness can be tested at any machine speed."""
     if vehicle.config.clock != "lockstep":
         raise ValueError("the in-process harness runs in lockstep")
     period_us = stack.config.period_us
@@ -86,6 +91,11 @@ def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
     vehicle._reset_run_state()
     ts, xs, winds = [], [], []
     n_steps = int(round(duration_s * 1e6 / period_us))
+    lag_ticks = int(round(latency_s / vehicle.dt_s))
+    if not (0 <= lag_ticks < vehicle._period_ticks
+            and abs(lag_ticks * vehicle.dt_s - latency_s) < 1e-9):
+        raise ValueError(f"latency must be a multiple of {vehicle.dt_s} s below one period, "
+                         f"got {latency_s}")
     vehicle._send_due()                     # the samples at t = 0, the trigger IMU last
     started = False
     try:
@@ -101,6 +111,10 @@ def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
             x_true = vehicle.plant.x.copy()
             cmd = stack.step(t_s, t_us)
             controls, armed = stack.actuator_controls(cmd)
+            end = vehicle._tick + vehicle._period_ticks
+            if lag_ticks:
+                _advance(vehicle, vehicle._tick + lag_ticks)    # the previous command
+                stack.command_latency(latency_s)
             vehicle.receive(vehicle.controller_mav.hil_actuator_controls_encode(
                 t_us, controls, encode_mode(armed), HIL_FLAG_LOCKSTEP))
             ts.append(t_s)
@@ -108,16 +122,20 @@ def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
             winds.append(np.asarray(vehicle.plant.wind_frd_m_s, dtype=float))
             if on_step is not None:
                 on_step(t_s, cmd, x_true)
-            end = vehicle._tick + vehicle._period_ticks
-            while vehicle._tick < end:
-                if not vehicle._advance_to(vehicle._next_event_tick(end)):
-                    raise FloatingPointError(vehicle.exit_reason)
-                vehicle._send_due()
+            _advance(vehicle, end)
     except StopFlight:
         pass
     n = len(ts)
     return HarnessResult(n, np.asarray(ts), np.asarray(xs).reshape(n, 12),
                          np.asarray(winds).reshape(n, 3))
+
+
+def _advance(vehicle: InProcessVehicle, end: int) -> None:
+    """Integrate to tick ``end``, sending every sample due on the way."""
+    while vehicle._tick < end:
+        if not vehicle._advance_to(vehicle._next_event_tick(end)):
+            raise FloatingPointError(vehicle.exit_reason)
+        vehicle._send_due()
 
 
 def study_vehicle(plant_config, x0: np.ndarray, sensor_config=None) -> InProcessVehicle:

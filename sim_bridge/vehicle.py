@@ -60,7 +60,8 @@ With ``exit_when_idle`` a stall after the first answer ends the run instead.
 Realtime clock (``clock='realtime'``)
 -------------------------------------
 The plant follows the wall clock in steps of at most ``realtime_step_s`` (and to every sample
-instant), applying the latest accepted command; messages go out on the same sim-time grids.
+instant), applying the latest accepted command from the instant it arrives (the plant step
+is split there); messages go out on the same sim-time grids.
 Before the first command the initial actuator state (hover trim, or off on the ground) is held.
 No command for ``watchdog_timeout_s`` after the first: logged once and counted as a stall, the
 last command stays (or, with ``exit_when_idle``, the run ends).
@@ -307,6 +308,9 @@ class VirtualVehicle:
         self._wall_start = time.monotonic()
         self._last_actuator_wall: float | None = None
         self._max_lag_s = 0.0
+        self._rt_wall0: float | None = None     # realtime: wall time of tick 0
+        self._rt_next_tick = 0                  # realtime: the plant step being waited for
+        self._rt_failed = False
 
     @property
     def dt_s(self) -> float:
@@ -564,6 +568,8 @@ class VirtualVehicle:
             if not int(m.flags) & HIL_FLAG_LOCKSTEP:
                 self._count("no_lockstep_flag")
             self._hold = bool(int(m.flags) & HIL_FLAG_HOLD)
+        else:
+            self._catch_up()
         # Any answer (even a rejected one) means the controller is alive and took the step.
         self._answered = True
         self._ever_answered = True
@@ -589,6 +595,17 @@ class VirtualVehicle:
             return
         self._cmd, self._armed = cmd, True
         self._count("accepted")
+
+    def _catch_up(self) -> None:
+        """Realtime: integrate to the command's arrival with the command before it, so a
+        command acts from when it arrives, as on a vehicle, not from the start of the
+        plant step it arrives in (up to ``realtime_step_s`` earlier, which hid up to 10 ms
+        of the controller's latency)."""
+        if self._rt_wall0 is None or self._rt_failed:
+            return
+        tick = min(int((time.monotonic() - self._rt_wall0) / self.dt_s), self._rt_next_tick)
+        if tick > self._tick and not self._advance_to(tick):
+            self._rt_failed = True
 
     # ---------------------------------------------------------------- running
     def _advance_to(self, tick: int) -> bool:
@@ -711,20 +728,22 @@ class VirtualVehicle:
     def _run_realtime(self) -> bool:
         cfg = self.config
         max_tick = self._max_tick()
-        wall0 = time.monotonic()
+        wall0 = self._rt_wall0 = time.monotonic()
         behind = False
         self._send_due()
         while not self._stop.is_set():
             if self._tick >= max_tick:
                 self.exit_reason = f"max sim time {cfg.max_sim_time_s:g} s reached"
                 return True
-            nxt = self._next_event_tick(self._tick + self._rt_step_ticks)
+            nxt = self._rt_next_tick = self._next_event_tick(self._tick + self._rt_step_ticks)
             deadline = wall0 + nxt * self.dt_s
             while True:
                 rem = deadline - time.monotonic()
                 self._poll(min(max(rem, 0.0), 0.1))
                 if rem <= 0 or self._stop.is_set():
                     break
+            if self._rt_failed:
+                return False
             lag = time.monotonic() - deadline
             self._max_lag_s = max(self._max_lag_s, lag)
             if lag > 0.25 and not behind:

@@ -123,6 +123,7 @@ class Controller:
         self.counters = {m: 0 for m in MODES}
         self.observer_restarts = 0
         self._target_fns = self._build_target_functions()
+        self._ahead = self._build_ahead_function()
         self._target_dx = np.zeros(2)
         self._target_du = np.zeros(NU)
 
@@ -179,6 +180,35 @@ class Controller:
                 self.dob.reset()
                 self.observer_restarts += 1
             self.dob.update(x, u_applied_prev, dt_s)
+
+    # ---------------------------------------------------------------- latency
+    def _build_ahead_function(self) -> BufferedFunction:
+        """x(t + tau) from x(t) under a held input, by the prediction model (RK4, 2 steps:
+        tau is at most one control period)."""
+        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        d, coef = ca.SX.sym("d", 6), ca.SX.sym("coef", self.n_coef)
+        tau = ca.SX.sym("tau")
+        h, xc = tau / 2, x
+        for _ in range(2):
+            k1 = self.problem.fpred(xc, u, d, coef)
+            k2 = self.problem.fpred(xc + h / 2 * k1, u, d, coef)
+            k3 = self.problem.fpred(xc + h / 2 * k2, u, d, coef)
+            k4 = self.problem.fpred(xc + h * k3, u, d, coef)
+            xc = xc + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return BufferedFunction(ca.Function("dfav_ahead", [x, u, d, coef, tau],
+                                            [ca.densify(xc)]))
+
+    def predict_ahead(self, x: np.ndarray, u: np.ndarray, tau_s: float) -> np.ndarray:
+        """Where the prediction model (with this controller's observer estimate and
+        learned coefficients) puts the vehicle ``tau_s`` from now under the input ``u``.
+        The state itself if that is not finite (a model that blows up must not stop the
+        step)."""
+        x = np.asarray(x, dtype=float)
+        d = self.disturbance_estimate if self.kind.observer else np.zeros(6)
+        coef = self.coef if self.kind.coefficients else np.zeros(self.n_coef)
+        out = self._ahead(x, np.asarray(u, dtype=float), d, coef,
+                          np.array([float(tau_s)]))[0].ravel().copy()
+        return out if out.shape == x.shape and np.all(np.isfinite(out)) else x
 
     # ---------------------------------------------------------------- target
     def _build_target_functions(self) -> ca.Function:

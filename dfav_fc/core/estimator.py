@@ -401,6 +401,15 @@ class Estimator:
             x = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
         return StateEstimate(t_us, x, not reasons, "; ".join(reasons), source, pos_age, imu_age)
 
+    def attitude_time_us(self) -> int | None:
+        """The vehicle time the attitude part of ``estimate`` describes: the newest
+        quaternion's, else (the filter) the newest IMU sample's. Attitude and rates are
+        not predicted to a later query (position is, with the velocity), so a realtime
+        controller that asks later gets them this old (``FlightStack.step``)."""
+        if self._att is not None:
+            return int(self._att[0])
+        return None if self._imu_t is None else int(self._imu_t)
+
     def stats(self) -> dict:
         return {"accepted": dict(self.accepted), "rejected": dict(self.rejected),
                 "rejected_total": sum(self.rejected.values()),
