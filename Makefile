@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint venv clean demo demo-quick bench netns
+.PHONY: test test-slow test-all lint venv clean demo demo-quick bench netns
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -19,7 +19,17 @@ venv: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# CI's suite (under 15 minutes on 2 cores); the long end-to-end tests (marked slow: Ray
+# cluster, fleet, the identification and learning studies, long fault runs) are
+# `make test-slow`, `make test-all` runs both.
 test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+test-all: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

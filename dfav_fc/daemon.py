@@ -37,7 +37,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-from dfav_fc.adapters.clock import VehicleClock, WallClock
+from dfav_fc.adapters.clock import VehicleClock, VehicleTimeMap, WallClock
 from dfav_fc.adapters.mavlink_link import (
     LinkConfig,
     MavlinkLink,
@@ -164,6 +164,7 @@ class Daemon:
         self._back_trigger: tuple[int, int, float] | None = None   # stamp, count, first wall
         self._latest_imu_us: int | None = None
         self._latest_imu_wall: float | None = None
+        self._vehicle_time = VehicleTimeMap()       # realtime: the vehicle's time now
         self._vehicle_seen_wall: float | None = None
         self._vehicle_silent = False
         self._refused_reported: tuple[int, float | None] = (0, None)
@@ -260,6 +261,7 @@ class Daemon:
                     self._vehicle_seen(wall)
                     if name == "HIGHRES_IMU":
                         self._latest_imu_us, self._latest_imu_wall = int(msg.time_usec), wall
+                        self._vehicle_time.observe(int(msg.time_usec), wall)
                 elif self._held:
                     self._vehicle_seen(wall)     # a held step re-sent: the link is alive
                 elif name == "LOCAL_POSITION_NED" or (
@@ -338,13 +340,18 @@ class Daemon:
             self._back_trigger = None
 
     # ------------------------------------------------------------------ control
-    def _control_step(self, stamp_us: int, query_us: int) -> None:
+    def _control_step(self, stamp_us: int, query_us: int, tick_wall: float | None = None
+                      ) -> None:
+        """``tick_wall`` (realtime): the wall instant the state was estimated for; the
+        command's latency from it is the loop's to know (``ControlLoop``)."""
         now = self.control_now_s()
         cmd = self.stack.step(now, query_us)
         hold = cmd.hold and self.lockstep
         if hold:
             self._idle_disarm_while_held(now, time.monotonic())
         self._send_actuators(stamp_us, cmd, hold)
+        if tick_wall is not None:
+            self.stack.command_latency(time.monotonic() - tick_wall)
         self._held = hold
         if cmd.out is not None and self.bus_link is not None:
             self.bus_link.after_step(now, cmd.estimate.x, cmd.out)
@@ -392,10 +399,9 @@ class Daemon:
 
     def _realtime_tick(self, wall: float) -> None:
         stamp = self._latest_imu_us if self._latest_imu_us is not None else 0
-        query = stamp
-        if self._latest_imu_wall is not None:
-            query = stamp + int((wall - self._latest_imu_wall) * 1e6)
-        self._control_step(stamp, query)
+        now_us = self._vehicle_time.now_us(wall)
+        query = stamp if now_us is None else max(stamp, now_us)
+        self._control_step(stamp, query, wall)
 
     # ------------------------------------------------------------------ housekeeping
     def _check_vehicle_silence(self, wall: float) -> None:
@@ -612,7 +618,9 @@ def _learner_summary(daemon: Daemon, args: argparse.Namespace, learner) -> str:
     if learner is None:
         return f"learner none (controller {daemon.config.controller} takes no learned model)"
     v = learner.status()["current_version"]
-    return f"learner builtin (models {models}" + (f"; resumed v{v})" if v else ")")
+    where = getattr(args, "learner_worker", "process")
+    return (f"learner builtin in a {where} (models {models}"
+            + (f"; resumed v{v})" if v else ")"))
 
 
 def _attach_learner(daemon: Daemon, args: argparse.Namespace):
@@ -625,11 +633,20 @@ def _attach_learner(daemon: Daemon, args: argparse.Namespace):
     if getattr(args, "learner", "builtin") != "builtin" or not daemon.stack.wants_learner:
         return None
     registry_dir = getattr(args, "registry", None)
-    registry = ModelRegistry(Path(registry_dir)) if registry_dir else None
     ctrl = daemon.loop.controller
-    learner = LearnerThread(daemon.config.commander.params,
-                            daemon.config.learner_config or STACK_LEARNER, registry=registry,
-                            library=ctrl.problem.discrepancy.library)
+    params = daemon.config.commander.params
+    config = daemon.config.learner_config or STACK_LEARNER
+    if getattr(args, "learner_worker", "process") == "process":
+        from dfav_fc.learner_worker import LearnerWorker
+
+        # Its own process: the control loop keeps the interpreter to itself
+        # (dfav_fc.learner_worker). The worker builds the same library from the params.
+        learner = LearnerWorker(params, config, registry_dir,
+                                library_names=tuple(ctrl.problem.discrepancy.library.names))
+    else:
+        registry = ModelRegistry(Path(registry_dir)) if registry_dir else None
+        learner = LearnerThread(params, config, registry=registry,
+                                library=ctrl.problem.discrepancy.library)
     # Resumed from the registry: the controller starts on it (when models are applied).
     daemon.stack.attach_learner(learner, initial=learner.current)
     return learner

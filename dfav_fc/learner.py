@@ -326,23 +326,32 @@ class LearnerThread:
                 sample = self._queue.get(timeout=cfg.poll_timeout_s)
             except queue.Empty:
                 continue
-            try:
-                self.process(sample)
-                self._consecutive_errors = 0
-            except Exception as exc:  # the learner must survive anything
-                self._consecutive_errors += 1
-                with self._lock:
-                    self._counters["errors"] += 1
-                    self._last_error = "".join(
-                        traceback.format_exception_only(type(exc), exc)).strip()
-                if self._consecutive_errors >= cfg.max_consecutive_errors:
-                    with self._lock:
-                        self._stopped_reason = f"{self._consecutive_errors} consecutive errors"
-                    self._mark_done()
-                    return
+            keep_going = self.process_guarded(sample)
             self._mark_done()
+            if not keep_going:
+                return
         with self._lock:
             self._stopped_reason = self._stopped_reason or "stopped"
+
+    def process_guarded(self, sample: Measurement) -> bool:
+        """``process`` that survives anything: an error is counted (and kept as
+        ``last_error``); False once ``max_consecutive_errors`` follow one another (then
+        the learner stops). The thread's body, and the worker process's
+        (dfav_fc.learner_worker)."""
+        try:
+            self.process(sample)
+            self._consecutive_errors = 0
+        except Exception as exc:  # the learner must survive anything
+            self._consecutive_errors += 1
+            with self._lock:
+                self._counters["errors"] += 1
+                self._last_error = "".join(
+                    traceback.format_exception_only(type(exc), exc)).strip()
+            if self._consecutive_errors >= self.config.max_consecutive_errors:
+                with self._lock:
+                    self._stopped_reason = f"{self._consecutive_errors} consecutive errors"
+                return False
+        return True
 
     def _mark_done(self) -> None:
         cur = self.current

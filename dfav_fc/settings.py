@@ -155,10 +155,13 @@ SETTINGS: tuple[Setting, ...] = (
     S("vehicle_id", "str", "Zenoh namespace dfav/<id>/... of this vehicle", default="dfav1"),
     S("bus", "bool", "the Zenoh bus (--no-bus: no telemetry, no external models; the "
       "built-in learner still runs)", default=True),
-    S("learner", "str", "builtin thread (only for the controllers that learn: "
+    S("learner", "str", "builtin (only for the controllers that learn: "
       f"{', '.join(_learning_kinds())}), external (dfav-fc learner; the only mode that "
       "publishes measurements), or off", default="builtin",
       choices=("builtin", "external", "off")),
+    S("learner_worker", "str", "where the builtin learner runs: a worker process (the "
+      "control loop keeps the interpreter to itself) or a thread of the daemon",
+      default="process", choices=("process", "thread")),
     S("learned_models", "str", "shadow: learn and publish, fly on physics; apply: the "
       "controller takes the learned models (watchdog-guarded)", default="shadow",
       choices=("shadow", "apply")),

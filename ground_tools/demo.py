@@ -55,9 +55,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="learned-dob", choices=list(KIND_NAMES),
                    help="controller kind (default: learned-dob, the daemon's; proposed: the "
                         "paper's; docs/results.md)")
-    p.add_argument("--learner", default="builtin", choices=["builtin", "external"],
-                   help="the daemon's learner thread, or a 'dfav-fc learner' process per "
-                        "vehicle (lockstep flies the same either way)")
+    p.add_argument("--learner", default="builtin", choices=["builtin", "thread", "external"],
+                   help="the daemon's built-in learner in its worker process (the "
+                        "daemon's default), in a thread of the daemon, or a 'dfav-fc "
+                        "learner' process per vehicle (lockstep flies the same each way)")
     p.add_argument("--vehicles", type=int, default=1, help="vehicle/daemon pairs")
     p.add_argument("--zenoh-port", type=int, default=0,
                    help="loopback port of the Zenoh hub the first daemon hosts (default: a "
@@ -126,7 +127,9 @@ class Demo:
             self.group.spawn(f"fc-{vid}", launcher.daemon_command(
                 (lo, fc_port), (lo, sim_port), (lo, gnd_port), "--clock", "lockstep",
                 "--controller", a.controller, "--sysid", str(i + 1), "--vehicle-id", vid,
-                "--learned-models", "apply", "--learner", self.learner,
+                "--learned-models", "apply",
+                "--learner", "builtin" if self.learner == "thread" else self.learner,
+                *(["--learner-worker", "thread"] if self.learner == "thread" else []),
                 "--flight-log", str(self.out / f"flight-{vid}.npz"),
                 *(zen if i == 0 else role)))
             if self.learner == "external":

@@ -6,6 +6,8 @@ import shutil
 import subprocess
 import sys
 
+import pytest
+
 
 def test_bench_mpc_json_has_the_documented_figures():
     """The default solver's figures; the IPOPT references are in ``make bench`` only: the
@@ -29,6 +31,7 @@ def test_bench_mpc_json_has_the_documented_figures():
     assert not {"reference", "piqp", "daqp"} & set(r) and r["paper_mean_ms"] == 18.62
 
 
+@pytest.mark.slow
 def test_compiled_ipopt_solves_the_same_nlp_as_the_expanded_one():
     """The fair reference (a map of one stage, compiled derivatives) is the same Problem 1
     as the expanded SX NLP: same solution, same iterations, from the same start."""

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from helpers import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,6 +63,7 @@ def _in_flight(proc: subprocess.Popen, out_dir: Path) -> list[int]:
     return kids
 
 
+@pytest.mark.slow
 def test_a_flight_that_loses_its_vehicle_ends_at_the_timeout_with_a_summary(tmp_path):
     out_dir = tmp_path / "lost"
     proc = _start_demo(out_dir, "--timeout", "45")

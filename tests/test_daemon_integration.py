@@ -422,6 +422,7 @@ def _ping_sync(sock: socket.socket, addr: tuple[str, int], seq: int,
     return False
 
 
+@pytest.mark.slow
 def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
     n_per_port = 100_000
     stack = Stack(daemon_args=("--log-level", "warning")).start()

@@ -126,6 +126,7 @@ def test_seed_arguments():
     assert parse_seeds(None) is None
 
 
+@pytest.mark.slow
 def test_the_oracle_flies_the_true_parameters_and_no_vehicle_can_choose_it():
     """The study's reference row: MPC-CFC with the true plant's parameters. In calm air
     (case 1) on the same vehicle it tracks better than nominal MPC and at least as well

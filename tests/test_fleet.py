@@ -211,6 +211,7 @@ def test_without_the_option_no_model_is_taken_from_the_bus(fleet_bus, stacks):
 # --------------------------------------------------------------------------- fleet flight
 
 
+@pytest.mark.slow
 def test_three_vehicles_fly_concurrently_on_separate_topics(tmp_path):
     """``dfav-gcs demo --vehicles 3`` in lockstep on loopback: dfav1 and dfav3 fly the helix,
     dfav2 the take-off bank turn, all at once; a wildcard subscriber on the fleet's hub sees

@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 from helpers import free_port
 
 from ground_tools.launcher import Stack
@@ -18,6 +19,7 @@ def gcs(*args: str, ok: bool = True) -> subprocess.CompletedProcess:
     return out
 
 
+@pytest.mark.slow
 def test_params_list_get_set_with_units_and_watch_frames():
     zport = free_port()
     # 60 s idle disarm: lockstep runs several times faster than real time, and a separate

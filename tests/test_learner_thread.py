@@ -211,3 +211,70 @@ def test_rejected_baseline_is_retried_with_backoff(stream):
     assert st["current_version"] is None and "bound" in st["last_gate_reason"]
     # 398 buffered samples: fits at 200, 250, 300, 350 (not one per sample).
     assert st["counters"]["baseline_fits"] == 4 and st["counters"]["gate_rejections"] == 4
+
+
+def test_worker_process_publishes_exactly_what_the_thread_publishes(stream, tmp_path):
+    """The daemon's default learner runs in a worker process (dfav_fc.learner_worker): the
+    same samples give the same models, bit for bit, persisted the same way; every model
+    arrives before the progress mark of the sample that produced it."""
+    from dfav_fc.learner_worker import LearnerWorker
+
+    cfg = LearnerConfig(queue_size=N_SAMPLES, baseline_samples=1500, recovery_samples=250,
+                        **OPEN_LOOP)
+    thread_records = []
+    thread = LearnerThread(P, cfg, registry=ModelRegistry(tmp_path / "thread"),
+                           on_update=[thread_records.append])
+    for m in stream:
+        thread.process(m)
+    worker_records, seen_at = [], []
+    worker = LearnerWorker(P, cfg, str(tmp_path / "worker"), library_names=tuple(LIB.names))
+    worker.add_callback(worker_records.append)
+    worker.add_callback(lambda rec: seen_at.append(worker.progress()[0]))
+    worker.start()
+    try:
+        for m in stream:
+            assert worker.offer(m, block_s=5.0)
+        assert worker.samples_queued == N_SAMPLES
+        assert worker.wait_processed(N_SAMPLES, 60.0)
+        st = worker.status()
+    finally:
+        worker.stop()
+    assert len(thread_records) >= 2 and len(worker_records) == len(thread_records)
+    for a, b in zip(thread_records, worker_records, strict=True):
+        assert (a.version, a.parent_version, a.created_t_us) == \
+            (b.version, b.parent_version, b.created_t_us)
+        assert a.metrics["kind"] == b.metrics["kind"]
+        np.testing.assert_array_equal(a.model.coef, b.model.coef)
+    # a model is handed over while its sample is in hand: before that sample's progress
+    assert all(n < N_SAMPLES for n in seen_at)
+    assert worker.progress() == (N_SAMPLES, stream[-1].t_us, worker_records[-1].version)
+    assert st["alive"] and st["worker"] == "process" and st["queue_depth"] == 0
+    assert st["current_version"] == worker_records[-1].version
+    assert st["counters"]["errors"] == 0 and st["counters"]["dropped_queue_full"] == 0
+    assert ModelRegistry(tmp_path / "worker").load_latest().version == \
+        worker_records[-1].version
+    assert not worker.alive
+
+
+def test_a_killed_worker_is_reported_and_nothing_waits_for_it(stream):
+    import os
+    import signal
+    import time
+
+    from dfav_fc.learner_worker import LearnerWorker
+
+    worker = LearnerWorker(P, LearnerConfig(queue_size=64)).start()
+    try:
+        assert worker.offer(stream[0], block_s=1.0)
+        assert worker.wait_processed(1, 30.0)
+        os.kill(worker.status()["worker_pid"], signal.SIGKILL)
+        assert wait_until(lambda: not worker.alive, 10.0)
+        assert not worker.offer(stream[1])                  # dropped, never blocks
+        t0 = time.monotonic()
+        assert not worker.wait_processed(2, 30.0)           # nobody will process it
+        assert time.monotonic() - t0 < 20.0                 # not the whole 30 s
+        st = worker.status()
+        assert not st["alive"] and st["stopped_reason"] == "worker process exited (-9)"
+        assert st["counters"]["dropped_queue_full"] == 1
+    finally:
+        worker.stop()

@@ -118,6 +118,7 @@ def _helix():
 BENEFIT_SEEDS = (0, 1, 2)
 
 
+@pytest.mark.slow
 def test_learning_beats_nominal_mpc_on_every_seed_through_the_flight_stack():
     """The claim "the learned model improves tracking", on several vehicles, each against
     nominal MPC on the same vehicle and seed, flown as the study flies them
@@ -170,6 +171,7 @@ def test_learning_beats_nominal_mpc_on_every_seed_through_the_flight_stack():
     assert len(clean) >= 2, clean
 
 
+@pytest.mark.slow
 def test_identification_flight_gives_a_richer_baseline_that_the_helix_starts_from():
     from sim_bridge.identification import identification_flight
 
@@ -285,6 +287,7 @@ def test_case3_wing_fault_learned_model_recovers_within_2_s_without_a_rebuild(wi
         assert adapted_after < frozen_after
 
 
+@pytest.mark.slow
 def test_identification_flight_aborts_a_departing_vehicle_and_retries_smaller():
     """Seed 2's raw draw (``draw='any'``: the flyable draw redraws it) cannot follow the
     full multisine (nominal MPC departs by > 1 m):

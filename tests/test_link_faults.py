@@ -228,6 +228,7 @@ def test_ground_link_silence_holds_then_lands():
 
 
 # ---------------------------------------------------------------------- vehicle link
+@pytest.mark.slow
 def test_lockstep_over_a_lossy_vehicle_link_resends_and_never_answers_a_step_twice():
     stack = Stack(daemon_args=("--log-level", "warning"), with_tap=False,
                   sim_args=("--watchdog", "0.3", "--resend-interval", "0.2"))

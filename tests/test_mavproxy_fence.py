@@ -20,6 +20,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from helpers import MavproxySession, require_mavproxy
 from pymavlink.dialects.v20 import common as m2
 
@@ -39,6 +40,7 @@ def _fence_lines(lines: list[str]) -> list[str]:
             if re.search(r"\bfence (breach|OK|present|removed|enabled|disabled)\b", ln)]
 
 
+@pytest.mark.slow
 def test_mavproxy_prints_no_fence_message_in_a_ground_idle(tmp_path):
     require_mavproxy()
     realtime = os.environ.get("DFAV_FENCE_IDLE_REALTIME") == "1"

@@ -244,6 +244,7 @@ class _BusWatch:
         self.bus.close()
 
 
+@pytest.mark.slow
 def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_resumes(
         tmp_path):
     """The model the daemon flies on after the kill was learned in this flight.

@@ -182,6 +182,7 @@ def test_joining_without_the_clusters_token_is_a_clear_error(ray_head, tmp_path)
     assert not (tmp_path / "out" / "table2.csv").exists()
 
 
+@pytest.mark.slow
 def test_eval_on_ray_matches_the_local_pool_byte_for_byte_when_a_worker_dies(
         ray_head, tmp_path):
     local = _eval(tmp_path / "local", "--jobs", "2")
@@ -218,6 +219,7 @@ def test_eval_on_ray_matches_the_local_pool_byte_for_byte_when_a_worker_dies(
     assert local_summ["backend"] == {"backend": "pool", "jobs": 2}
 
 
+@pytest.mark.slow
 def test_a_tiny_sweep_end_to_end_and_its_toml_flies_the_same_in_eval(ray_head, tmp_path):
     out = tmp_path / "sweep"
     proc = subprocess.run(

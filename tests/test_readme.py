@@ -389,7 +389,8 @@ def test_readme_walkthrough(tmp_path, make_demo):
         ready = fc.wait_for(r"dfav-fc run: ready", START_S)
         assert f"vehicle link 127.0.0.1:{ports['fc']}" in ready
         assert f"ground link 127.0.0.1:{ports['ground']}" in ready
-        assert "controller learned-dob" in ready and "learner builtin (models shadow)" in ready
+        assert "controller learned-dob" in ready
+        assert "learner builtin in a process (models shadow)" in ready
         sim = Background(on_free_ports(argv_of(sim_cmd), ports))
         line = sim.wait_for(r"dfav-sim run: case", 60)
         assert "case 3" in line and "start ground" in line, line
@@ -546,6 +547,7 @@ def test_quick_start_has_the_two_commands_and_make_demo_does_what_it_says(make_d
 
 
 # ---------------------------------------------------------------------- docs/learner.md
+@pytest.mark.slow
 def test_learner_md_identify_then_fly(tmp_path):
     """docs/learner.md's workflow, three commands as written (registry dir: tmp_path):
     identify, the same vehicle on UDP, the daemon flying the identified model from its
@@ -568,7 +570,7 @@ def test_learner_md_identify_then_fly(tmp_path):
     versions: list[int] = []
     try:
         ready = fc.wait_for("dfav-fc run: ready", START_S)
-        assert "learner builtin (models apply; resumed v1)" in ready, ready
+        assert "learner builtin in a process (models apply; resumed v1)" in ready, ready
         sim = Background(on_free_ports(argv_of(sim_cmd), ports))
         assert "case 1" in sim.wait_for("dfav-sim run: case", 60)
         with Bus(BusConfig.spoke(ports["zenoh"]), "readme-test") as bus:

@@ -53,12 +53,14 @@ def _demo(learner: str, out) -> dict:
 
 def test_learner_process_flies_as_the_thread_even_under_load(tmp_path):
     """The daemon in lockstep with ``--learner external`` (a ``dfav-fc learner`` process
-    over Zenoh, waited for through its progress reports) flies bit for bit the flight of
-    the built-in learner thread, with a CPU-bound process beside it."""
-    thread = _demo("builtin", tmp_path / "thread")
+    over Zenoh, waited for through its progress reports) and with its built-in learner in
+    its worker process (the default, dfav_fc.learner_worker) fly bit for bit the flight of
+    the built-in learner in a thread, with a CPU-bound process beside them."""
+    thread = _demo("thread", tmp_path / "thread")
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
         process = _demo("external", tmp_path / "process")
+        worker = _demo("builtin", tmp_path / "worker")
     finally:
         hog.kill()
         hog.wait()
@@ -70,8 +72,10 @@ def test_learner_process_flies_as_the_thread_even_under_load(tmp_path):
     assert thread["models_published"] >= 2, thread
     assert thread["model_updates_accepted"] >= 1, thread
     for key in ("mae_m", "model_versions_flown", "models_published",
-                "model_updates_accepted", "model_rollbacks", "divergences", "modes"):
+                "model_updates_accepted", "model_rollbacks", "divergences", "modes",
+                "samples"):
         assert process[key] == thread[key], key
+        assert worker[key] == thread[key], key
     assert process["mae_m"] == thread["mae_m"]
     assert process["model_versions_flown"] == thread["model_versions_flown"]
     assert process["samples"] == thread["samples"]
