@@ -19,6 +19,7 @@ from ground_tools.study.runner import run_one
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_quick_campaign_writes_table_csv_figures_and_docs(tmp_path):
     out = tmp_path / "results"
     docs = tmp_path / "results.md"

@@ -198,6 +198,7 @@ def _hover(governance) -> tuple[float, dict]:
     return worst[0], dict(stack.gate.counters)
 
 
+@pytest.mark.slow
 def test_hover_fitted_model_that_flew_the_vehicle_off_is_rolled_back():
     lost, counters = _hover(None)           # without governance: the vehicle is lost
     assert lost > 5.0 and counters["applied"] == 1 and counters["rollbacks"] == 0, counters

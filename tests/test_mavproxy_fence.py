@@ -126,6 +126,7 @@ class _ScriptedVehicle:
         self.link.close()
 
 
+@pytest.mark.slow
 def test_mavproxy_prints_exactly_one_breach_for_one_metre_beyond_the_fence(tmp_path):
     require_mavproxy()
     v = _ScriptedVehicle()

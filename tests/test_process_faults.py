@@ -55,6 +55,7 @@ def _hold(gcs: GroundClient, stack: Stack, target, steps: int,
     return worst
 
 
+@pytest.mark.slow
 def test_vehicle_killed_mid_flight_then_restarted_on_the_same_port():
     stack = Stack(daemon_args=("--log-level", "warning")).start()
     gcs = GroundClient(stack.ground_addr)
@@ -378,6 +379,7 @@ def _registry_stack(registry: Path) -> tuple[Stack, int]:
     return stack, zport
 
 
+@pytest.mark.slow
 def test_daemon_starts_from_an_identified_baseline_in_its_registry(tmp_path):
     """The workflow of docs/learner.md: ``dfav-sim identify --registry DIR`` (here its
     function), then ``dfav-fc run --registry DIR --learned-models apply``: the built-in

@@ -473,6 +473,7 @@ def test_readme_walkthrough(tmp_path, make_demo):
     assert stats["actuator_bounds_violations"] == 0
 
 
+@pytest.mark.slow
 def test_readme_external_learner():
     """`dfav-fc run --learner external` + `dfav-fc learner --vehicle-id dfav1`: the learner
     process gets the daemon's measurements and learns a model (the thread's job)."""

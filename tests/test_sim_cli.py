@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sim_bridge.cli", *args],
@@ -27,6 +29,7 @@ def test_unreachable_trim_fails_with_a_reason():
     assert "negative speed" in out.stderr or "saturated" in out.stderr
 
 
+@pytest.mark.slow
 def test_identify_stores_a_baseline_the_learner_resumes(tmp_path):
     from dfav_fc.core.library import default_library
     from dfav_fc.core.params import VehicleParams
