@@ -41,8 +41,10 @@ from ground_tools.launcher import Stack  # noqa: E402
 LEARNING_KINDS = tuple(k.name for k in KINDS.values() if k.learner)
 
 
-def run_bench(duration_s: float = 10.0, controller: str = "learned-dob") -> dict[str, Any]:
-    stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning"))
+def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
+              learner_worker: str = "process") -> dict[str, Any]:
+    stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning",
+                               "--learner-worker", learner_worker))
     t0 = time.monotonic()
     stack.start()
     startup_s = time.monotonic() - t0
@@ -81,10 +83,12 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob") -> dict
         "relay_hop_us_median": round(hop_us, 1),
         "daemon_step_compute_ms_median": daemon.get("step_compute_ms_median"),
         "daemon_step_compute_ms_p99": daemon.get("step_compute_ms_p99"),
-        # The same p99 under the name the speed goals use; the learner runs (built-in
-        # thread) whenever the controller is a learning kind, as the default is.
+        # The same p99 under the name the speed goals use; the learner runs (built-in,
+        # in its worker process unless --learner-worker thread) whenever the controller
+        # is a learning kind, as the default is.
         "daemon_step_p99_ms": daemon.get("step_compute_ms_p99"),
         "learner_running": controller in LEARNING_KINDS,
+        "learner_worker": learner_worker,
         "controller": controller,
         "mpc_compiled": compiled,
         "controller_modes": daemon.get("controller_modes"),
@@ -102,11 +106,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=10.0,
                    help="wall seconds of armed hover to measure (default 10)")
     p.add_argument("--controller", default="learned-dob", choices=list(KIND_NAMES))
+    p.add_argument("--learner-worker", default="process", choices=["process", "thread"],
+                   help="where the daemon's built-in learner runs (default: its worker "
+                        "process, as the daemon's default)")
 
 
 def main(args: argparse.Namespace) -> int:
     try:
-        res = run_bench(args.duration, args.controller)
+        res = run_bench(args.duration, args.controller, args.learner_worker)
     except (RuntimeError, OSError) as exc:
         print(f"dfav-fc bench link: {exc}", file=sys.stderr)
         return 1

@@ -537,5 +537,6 @@ def test_bench_link_json_has_the_documented_keys():
     assert res["latency_p99_ms"] >= res["latency_median_ms"]
     assert res["daemon_step_p99_ms"] == res["daemon_step_compute_ms_p99"] > 0
     assert res["learner_running"] is True            # the default controller learns
+    assert res["learner_worker"] == "process"          # in its worker, as the daemon's default
     assert res["steps_measured"] > 0 and res["actuator_violations_at_tap"] == 0
     assert res["vehicle_actuators_rejected"] == 0
