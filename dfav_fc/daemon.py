@@ -163,7 +163,6 @@ class Daemon:
         self._last_trigger_us: int | None = None
         self._back_trigger: tuple[int, int, float] | None = None   # stamp, count, first wall
         self._latest_imu_us: int | None = None
-        self._latest_imu_wall: float | None = None
         self._vehicle_time = VehicleTimeMap()       # realtime: the vehicle's time now
         self._vehicle_seen_wall: float | None = None
         self._vehicle_silent = False
@@ -260,7 +259,7 @@ class Daemon:
                 if self.stack.on_vehicle_message(msg):
                     self._vehicle_seen(wall)
                     if name == "HIGHRES_IMU":
-                        self._latest_imu_us, self._latest_imu_wall = int(msg.time_usec), wall
+                        self._latest_imu_us = int(msg.time_usec)
                         self._vehicle_time.observe(int(msg.time_usec), wall)
                 elif self._held:
                     self._vehicle_seen(wall)     # a held step re-sent: the link is alive

@@ -175,7 +175,60 @@ def envelope_column_scale(library: Library, params: VehicleParams, n: int = 2000
     return np.where(std > 1e-9 * rms, std, rms)
 
 
-class LearnerThread:
+class SampleWatermark:
+    """The hand-off's watermark of a learner: samples are numbered as they are queued, and
+    ``_done`` counts those processed (callbacks included), so a caller can wait until every
+    sample up to a vehicle time has had its effect (dfav_fc.handoff). Shared by the thread
+    and the worker process (dfav_fc.learner_worker); ``alive`` says whether anything will
+    still process them."""
+
+    alive: bool
+
+    def _init_watermark(self, version: int = 0) -> None:
+        self._done = threading.Condition(threading.Lock())
+        self._n_queued = 0
+        self._n_done = 0
+        self._progress: tuple[int, int | None, int] = (0, None, version)
+
+    def _queued(self) -> None:
+        with self._done:
+            self._n_queued += 1
+
+    def _processed(self, n: int, t_us: int | None, version: int) -> None:
+        with self._done:
+            self._n_done = n
+            self._progress = (n, t_us, version)
+            self._done.notify_all()
+
+    @property
+    def samples_queued(self) -> int:
+        """How many samples were queued so far (the number of the newest one)."""
+        return self._n_queued
+
+    def wait_processed(self, n: int, timeout_s: float) -> bool:
+        """Wait until the first ``n`` queued samples are processed (their updates published).
+
+        False when ``timeout_s`` passed first, or the learner is not running (then nothing
+        will process them: waiting longer cannot help).
+        """
+        deadline = time.monotonic() + timeout_s
+        with self._done:
+            while self._n_done < n:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self.alive:
+                    return False
+                self._done.wait(min(0.05, remaining))
+        return True
+
+    def progress(self) -> tuple[int, int | None, int]:
+        """(samples processed, vehicle time of the newest, current model version), taken
+        together: every model up to that version was published before that sample was
+        marked processed (an external learner reports this as its watermark)."""
+        with self._done:
+            return self._progress
+
+
+class LearnerThread(SampleWatermark):
     """Background adaptive-SINDy learner; see the module docstring."""
 
     def __init__(self, params: VehicleParams, config: LearnerConfig | None = None,
@@ -195,13 +248,7 @@ class LearnerThread:
         self._buffer = DiscrepancyBuffer(self.library.n_features, cfg.buffer)
         self._stop = threading.Event()
         self._lock = threading.Lock()   # guards the counters and status fields
-        # Hand-off watermark: samples are numbered as they are queued; ``_done`` counts
-        # those the thread has finished (callbacks included), so a caller can wait until
-        # every sample up to a vehicle time has had its effect (dfav_fc.handoff).
-        self._done = threading.Condition(threading.Lock())
-        self._n_queued = 0
-        self._n_done = 0
-        self._progress: tuple[int, int | None, int] = (0, None, 0)
+        self._init_watermark()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._counters = dict.fromkeys(
             ("offered", "dropped_queue_full", "processed", "errors", "callback_errors",
@@ -259,30 +306,9 @@ class LearnerThread:
                 self._counters["offered"] += 1
                 self._counters["dropped_queue_full"] += 1
             return False
-        with self._done:
-            self._n_queued += 1
+        self._queued()
         with self._lock:
             self._counters["offered"] += 1
-        return True
-
-    @property
-    def samples_queued(self) -> int:
-        """How many samples were queued so far (the number of the newest one)."""
-        return self._n_queued
-
-    def wait_processed(self, n: int, timeout_s: float) -> bool:
-        """Wait until the first ``n`` queued samples are processed (their updates published).
-
-        False when ``timeout_s`` passed first, or the thread is not running (then nothing
-        will process them: waiting longer cannot help).
-        """
-        deadline = time.monotonic() + timeout_s
-        with self._done:
-            while self._n_done < n:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or not self._thread.is_alive():
-                    return False
-                self._done.wait(min(0.05, remaining))
         return True
 
     def start(self) -> LearnerThread:
@@ -355,18 +381,8 @@ class LearnerThread:
 
     def _mark_done(self) -> None:
         cur = self.current
-        with self._done:
-            self._n_done += 1
-            self._progress = (self._n_done, self.measurement_t_us,
-                              0 if cur is None else int(cur.version))
-            self._done.notify_all()
-
-    def progress(self) -> tuple[int, int | None, int]:
-        """(samples processed, vehicle time of the newest, current model version), taken
-        together: every model up to that version was published before that sample was
-        marked processed (an external learner reports this as its watermark)."""
-        with self._done:
-            return self._progress
+        self._processed(self._n_done + 1, self.measurement_t_us,
+                        0 if cur is None else int(cur.version))
 
     def process(self, m: Measurement) -> None:
         """One sample, synchronously (the thread's body; also usable without a thread)."""

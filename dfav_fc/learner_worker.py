@@ -28,13 +28,13 @@ import multiprocessing as mp
 import queue
 import struct
 import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from dfav_fc.core.discrepancy import Measurement
+from dfav_fc.learner import SampleWatermark
 
 SAMPLE = struct.Struct("<q22d")
 STATUS_EVERY = 20          # samples between status reports (and one after every model)
@@ -106,7 +106,7 @@ def _worker_main(conn_in, conn_out, params, config, registry_dir: str | None) ->
         conn_out.send(("status", learner.status()))
 
 
-class LearnerWorker:
+class LearnerWorker(SampleWatermark):
     """``LearnerThread``'s control-side interface, backed by a worker process."""
 
     def __init__(self, params, config=None, registry_dir: str | None = None,
@@ -148,11 +148,7 @@ class LearnerWorker:
         self._status: dict[str, Any] = status
         self._callbacks: list[Callable] = []
         self._lock = threading.Lock()
-        self._done = threading.Condition(threading.Lock())
-        self._n_queued = 0
-        self._n_done = 0
-        self._progress: tuple[int, int | None, int] = (
-            0, None, 0 if record is None else int(record.version))
+        self._init_watermark(0 if record is None else int(record.version))
         self._offered = 0
         self._dropped = 0
         self._queue: queue.Queue[bytes] = queue.Queue(maxsize=self.config.queue_size)
@@ -185,27 +181,8 @@ class LearnerWorker:
             with self._lock:
                 self._dropped += 1
             return False
-        with self._done:
-            self._n_queued += 1
+        self._queued()
         return True
-
-    @property
-    def samples_queued(self) -> int:
-        return self._n_queued
-
-    def wait_processed(self, n: int, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        with self._done:
-            while self._n_done < n:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or not self.alive:
-                    return False
-                self._done.wait(min(0.05, remaining))
-        return True
-
-    def progress(self) -> tuple[int, int | None, int]:
-        with self._done:
-            return self._progress
 
     def start(self) -> LearnerWorker:
         self._receiver.start()
@@ -287,10 +264,7 @@ class LearnerWorker:
             elif kind == "progress":
                 _, n, t_us, version = msg
                 self.measurement_t_us = t_us
-                with self._done:
-                    self._n_done = n
-                    self._progress = (n, t_us, version)
-                    self._done.notify_all()
+                self._processed(n, t_us, version)
             elif kind == "status":
                 with self._lock:
                     self._status = msg[1]

@@ -40,10 +40,11 @@ class ControlLoop:
     things then go wrong unless the loop knows it. The disturbance observer, told that the
     newest command acted over the whole last period, reads the difference as a
     disturbance and feeds it back. And the MPC plans from a state the vehicle has already
-    left. Measured in the in-process harness: 20 ms of latency made MPC-CFC and
-    learned-dob diverge (tilt 75 degrees, 11 m off), nominal MPC did not
-    (docs/controller.md, "Command latency"). With both corrected they fly as without
-    latency up to 40 ms. With no latency reported the loop is exactly as without it."""
+    left. Measured in process on the shipped stack (``harness.fly(..., latency_s=)``):
+    20 ms of latency made learned-dob and MPC-CFC diverge (4.0 m off, 39 degrees of tilt),
+    nominal MPC did not; with both corrected they fly as without latency, up to 40 ms in
+    the ideal-state loop (docs/controller.md, "Command latency"). With no latency reported
+    the loop is exactly as without it."""
 
     def __init__(self, controller: Controller, reference: ReferenceSource,
                  params: VehicleParams, limits: ActuatorLimits, period_s: float = 0.05,
@@ -67,10 +68,14 @@ class ControlLoop:
         """The newest command left ``latency_s`` after the instant of the state it was
         computed for (the adapter measures it; clipped to [0, one period], non-finite = 0).
         Until then the vehicle still flew the command before it."""
-        lat = float(latency_s)
-        lat = min(max(lat, 0.0), self.period_s) if np.isfinite(lat) else 0.0
+        lat = self._within_period(latency_s)
         self._latency_s = lat
         self._latencies.append(lat)
+
+    def _within_period(self, v_s: float) -> float:
+        """A reported time clipped to [0, one period]; non-finite counts as 0."""
+        v = float(v_s)
+        return min(max(v, 0.0), self.period_s) if np.isfinite(v) else 0.0
 
     def expected_latency_s(self) -> float:
         """What the next command's latency will be: the median of the newest ones."""
@@ -97,8 +102,7 @@ class ControlLoop:
         """One control period at time t with the estimated state (``hold_observer``: near
         the ground, see ``Controller.observe``). ``state_age_s``: how long before ``t_s``
         the state was (realtime: its newest sample's age; ``FlightStack``)."""
-        age = min(max(float(state_age_s), 0.0), self.period_s) \
-            if (self.latency_aware and np.isfinite(state_age_s)) else 0.0
+        age = self._within_period(state_age_s) if self.latency_aware else 0.0
         t_state = t_s - age
         if self._t_prev is not None:
             dt = t_state - self._t_prev

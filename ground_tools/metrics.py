@@ -101,6 +101,18 @@ def mae_per_axis(x: npt.ArrayLike, x_ref: npt.ArrayLike,
     return {k: float(mae(v)) for k, v in errs.items()}
 
 
+def _steps_in_mode(flight: dict, truth: dict, commander_mode: str
+                   ) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """The flight log's steps in ``commander_mode``, and (log row, truth row) of those
+    whose vehicle time the vehicle recorded."""
+    t_f = np.asarray(flight.get("t_us", []), dtype=np.int64)
+    t_v = np.asarray(truth.get("t_us", []), dtype=np.int64)
+    modes = np.asarray(flight.get("commander_mode", []))
+    sel = np.flatnonzero(modes == commander_mode) if len(modes) else np.zeros(0, dtype=int)
+    index = {int(t): i for i, t in enumerate(t_v)}
+    return sel, [(int(i), index[int(t_f[i])]) for i in sel if int(t_f[i]) in index]
+
+
 def flight_tracking(flight: dict, truth: dict, commander_mode: str = "trajectory") -> dict:
     """Position tracking of a recorded flight: the stack's log joined with the true states.
 
@@ -114,12 +126,7 @@ def flight_tracking(flight: dict, truth: dict, commander_mode: str = "trajectory
         # No true states (the vehicle process died before writing them): the stack's own
         # estimate is the best there is, and the result says so.
         truth, source = {"t_us": flight["t_us"], "x": flight["x_est"]}, "estimate"
-    t_f = np.asarray(flight.get("t_us", []), dtype=np.int64)
-    t_v = np.asarray(truth.get("t_us", []), dtype=np.int64)
-    modes = np.asarray(flight.get("commander_mode", []))
-    sel = np.flatnonzero(modes == commander_mode) if len(modes) else np.zeros(0, dtype=int)
-    index = {int(t): i for i, t in enumerate(t_v)}
-    pairs = [(i, index[int(t_f[i])]) for i in sel if int(t_f[i]) in index]
+    sel, pairs = _steps_in_mode(flight, truth, commander_mode)
     # Model changes up to the end of the tracked phase (what follows, e.g. the landing, is
     # not what is tracked).
     versions = np.asarray(flight.get("model_version", []), dtype=np.int64)
@@ -154,11 +161,7 @@ def landing_check(flight: dict, truth: dict) -> dict:
     so the telemetry check passed). Returns the worst descent speed (m/s, down positive)
     and the horizontal distance from the landing's start to where it ended (m), and ``why``
     ('' for a landing)."""
-    t_f = np.asarray(flight.get("t_us", []), dtype=np.int64)
-    modes = np.asarray(flight.get("commander_mode", []))
-    t_v = np.asarray(truth.get("t_us", []), dtype=np.int64)
-    index = {int(t): i for i, t in enumerate(t_v)}
-    rows = [index[int(t_f[i])] for i in np.flatnonzero(modes == "land") if int(t_f[i]) in index]
+    rows = [v for _, v in _steps_in_mode(flight, truth, "land")[1]]
     if not rows:
         return {"samples": 0, "max_descent_m_s": None, "drift_m": None, "why": ""}
     x = np.asarray(truth["x"])[rows]

@@ -259,7 +259,6 @@ def test_worker_process_publishes_exactly_what_the_thread_publishes(stream, tmp_
 def test_a_killed_worker_is_reported_and_nothing_waits_for_it(stream):
     import os
     import signal
-    import time
 
     from dfav_fc.learner_worker import LearnerWorker
 
@@ -270,9 +269,8 @@ def test_a_killed_worker_is_reported_and_nothing_waits_for_it(stream):
         os.kill(worker.status()["worker_pid"], signal.SIGKILL)
         assert wait_until(lambda: not worker.alive, 10.0)
         assert not worker.offer(stream[1])                  # dropped, never blocks
-        t0 = time.monotonic()
-        assert not worker.wait_processed(2, 30.0)           # nobody will process it
-        assert time.monotonic() - t0 < 20.0                 # not the whole 30 s
+        # nobody will process it: False at once (a wait for the timeout would hang here)
+        assert not worker.wait_processed(2, 3600.0)
         st = worker.status()
         assert not st["alive"] and st["stopped_reason"] == "worker process exited (-9)"
         assert st["counters"]["dropped_queue_full"] == 1

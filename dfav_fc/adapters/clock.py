@@ -9,6 +9,7 @@ both are the wall clock.
 from __future__ import annotations
 
 import time
+from collections import deque
 
 
 class WallClock:
@@ -48,8 +49,6 @@ class VehicleTimeMap:
     (the vehicle restarted) starts over."""
 
     def __init__(self, window_s: float = 2.0) -> None:
-        from collections import deque
-
         self.window_s = window_s
         self._mins: deque[tuple[float, float]] = deque()   # (wall, offset), offsets rising
         self._last_stamp_us: int | None = None

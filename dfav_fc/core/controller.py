@@ -33,7 +33,7 @@ from dfav_fc.core.actuators import input_bounds
 from dfav_fc.core.codegen import BufferedFunction, compile_function
 from dfav_fc.core.dob import DisturbanceObserver, DobConfig
 from dfav_fc.core.kinds import kind as controller_kind
-from dfav_fc.core.model import NU, NX
+from dfav_fc.core.model import NU, NX, rk4_step
 from dfav_fc.core.mpc import DYN_ROWS, Discrepancy, MpcConfig, ProblemOne, ReferenceWindow
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.trim import trim_hover
@@ -188,13 +188,8 @@ class Controller:
         x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
         d, coef = ca.SX.sym("d", 6), ca.SX.sym("coef", self.n_coef)
         tau = ca.SX.sym("tau")
-        h, xc = tau / 2, x
-        for _ in range(2):
-            k1 = self.problem.fpred(xc, u, d, coef)
-            k2 = self.problem.fpred(xc + h / 2 * k1, u, d, coef)
-            k3 = self.problem.fpred(xc + h / 2 * k2, u, d, coef)
-            k4 = self.problem.fpred(xc + h * k3, u, d, coef)
-            xc = xc + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xc = rk4_step(lambda xx, uu, _w, _p: self.problem.fpred(xx, uu, d, coef), x, u,
+                      None, None, tau, 2)
         return BufferedFunction(ca.Function("dfav_ahead", [x, u, d, coef, tau],
                                             [ca.densify(xc)]))
 

@@ -405,7 +405,7 @@ class Estimator:
         """The vehicle time the attitude part of ``estimate`` describes: the newest
         quaternion's, else (the filter) the newest IMU sample's. Attitude and rates are
         not predicted to a later query (position is, with the velocity), so a realtime
-        controller that asks later gets them this old (``FlightStack.step``)."""
+        controller that asks later gets them this old (``FlightStack._control_state``)."""
         if self._att is not None:
             return int(self._att[0])
         return None if self._imu_t is None else int(self._imu_t)

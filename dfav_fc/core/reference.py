@@ -237,8 +237,6 @@ def _one_sample(traj: Trajectory, t_s: float) -> TrajectorySample:
     )
 
 
-
-
 @runtime_checkable
 class Trajectory(Protocol):
     """What the MPC and the reports need from a reference: analytic flat outputs vs time."""
