@@ -240,6 +240,7 @@ class LearnerThread(SampleWatermark):
         self.config = cfg = config or LearnerConfig()
         self.params = params
         self.library = library or default_library(params)
+        self._library_row = self.library.row_function()   # this learner's own buffers
         self.registry = registry
         self._callbacks: list[UpdateCallback] = list(on_update)
         self._instability = instability or default_instability(self.library, params)
@@ -396,7 +397,7 @@ class LearnerThread(SampleWatermark):
         if ds is None:
             return
         # Excluded columns are zero: the fits treat them as dead and never select them.
-        features = self.library.evaluate_one(ds.x, ds.u) * self._allowed
+        features = self._library_row(ds.x, ds.u) * self._allowed
         if not self._buffer.push(ds.t_us, features, ds.target):
             return
         self._recent_xu.append((ds.x, ds.u))

@@ -144,7 +144,7 @@ class FlightStack:
         self.load = 0.0
         self._t_last = 0.0
         self._last_sample_us = -1
-        self._gov_feed = None              # (DiscrepancyEstimator, Library): gate's samples
+        self._gov_feed = None              # (DiscrepancyEstimator, library row): gate's samples
 
     # ------------------------------------------------------------------ set-up
     def build_controller(self) -> None:
@@ -174,7 +174,7 @@ class FlightStack:
         if cfg.governance is not None and kind(cfg.controller).coefficients:
             from dfav_fc.core.discrepancy import DiscrepancyEstimator
 
-            self._gov_feed = (DiscrepancyEstimator(params), library)
+            self._gov_feed = (DiscrepancyEstimator(params), library.row_function())
         self.handoff = ModelHandoff(self.gate, HandoffConfig(budget_s=cfg.handoff_budget_s,
                                                              lockstep=cfg.lockstep))
 
@@ -252,7 +252,7 @@ class FlightStack:
             # the vehicle's data alone (lockstep-deterministic), whatever the learner does.
             ds = self._gov_feed[0].update(m)
             if ds is not None:
-                self.gate.observe_sample(ds.t_us, self._gov_feed[1].evaluate_one(ds.x, ds.u),
+                self.gate.observe_sample(ds.t_us, self._gov_feed[1](ds.x, ds.u),
                                          ds.target)
         if self.learner is not None:
             self.handoff.on_sample(m)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dfav_fc.core.actuators import inputs_from_actuators
+from dfav_fc.core.codegen import BufferedFunction
 from dfav_fc.core.model import NX, model_functions
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from sim_bridge.wind import Wind, WindConfig
@@ -75,8 +76,10 @@ class Plant:
 
     def __init__(self, config: PlantConfig) -> None:
         self.config = config
-        self._rk4 = model_functions().rk4
-        self._forces = model_functions().forces
+        # Called on numpy buffers of their own: through CasADi's DM conversions one RK4
+        # step cost ~10x its evaluation (the plant was most of a lockstep flight's time).
+        self._rk4 = BufferedFunction(model_functions().rk4)
+        self._forces = BufferedFunction(model_functions().forces)
         self._p_healthy = config.params.to_vector()
         if config.fault is not None:
             eff = "wing_right_eff" if config.fault.wing == "right" else "wing_left_eff"
@@ -141,8 +144,8 @@ class Plant:
             self.delta_rad = self.delta_rad + a_vane * (d_cmd - self.delta_rad)
             u = self.inputs()
             self._wind_now = self.wind.at(self.t_s)
-            x_next = np.asarray(
-                self._rk4(self.x, u, self._wind_now, self.params_vector, dt)).ravel()
+            x_next = self._rk4(self.x, u, self._wind_now, self.params_vector,
+                               dt)[0].ravel().copy()
             if not np.all(np.isfinite(x_next)):
                 raise FloatingPointError(f"plant state became non-finite at t={self.t_s:.3f} s")
             self.x = self._ground_contact(x_next)
@@ -168,8 +171,8 @@ class Plant:
 
     def specific_force_frd_m_s2(self) -> np.ndarray:
         """What an ideal accelerometer reads: non-gravitational force / mass, body axes."""
-        force, _, _, _ = self._forces(self.x, self.inputs(), self._wind_now, self.params_vector)
-        sf = np.asarray(force).ravel() / self.config.params.mass_kg
+        force = self._forces(self.x, self.inputs(), self._wind_now, self.params_vector)[0]
+        sf = force.ravel() / self.config.params.mass_kg
         gz = self.config.ground_z_ned_m
         if gz is not None and self.x[2] >= gz and sf[2] > -self.config.params.g_m_s2:
             sf = np.array([0.0, 0.0, -self.config.params.g_m_s2])  # floor reaction

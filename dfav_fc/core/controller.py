@@ -134,10 +134,11 @@ class Controller:
             return None
         x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
         c = ca.SX.sym("c", self.n_coef)
-        fn = ca.Function("learned_correction", [x, u, c], [disc.xdot_correction(x, u, c)])
+        fn = BufferedFunction(ca.Function("learned_correction", [x, u, c],
+                                          [ca.densify(disc.xdot_correction(x, u, c))]))
 
         def corr(xv: np.ndarray, uv: np.ndarray) -> np.ndarray:
-            return np.asarray(fn(xv, uv, self.coef)).ravel()
+            return fn(xv, uv, self.coef)[0].ravel().copy()
 
         return corr
 

@@ -25,6 +25,7 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
+from dfav_fc.core.codegen import BufferedFunction
 from dfav_fc.core.library import N_OUT
 from dfav_fc.core.model import NU, NX, aero, state_derivative
 from dfav_fc.core.params import VehicleParams
@@ -61,20 +62,18 @@ class _NominalModel:
         zero_wind = ca.SX.zeros(3)
         spec_force = aero(x, u, zero_wind, pv).force_frd / params.mass_kg
         rate_dot = state_derivative(x, u, zero_wind, pv)[9:12]
-        self.fn = ca.Function("nominal_residual_model", [x, u], [spec_force, rate_dot])
+        self.fn = BufferedFunction(ca.Function("nominal_residual_model", [x, u],
+                                               [ca.densify(spec_force), ca.densify(rate_dot)]))
 
     def __call__(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sf, wd = self.fn(x, u)
-        return np.asarray(sf).ravel(), np.asarray(wd).ravel()
-
-
-_MODELS: dict[VehicleParams, _NominalModel] = {}
+        return sf.ravel().copy(), wd.ravel().copy()
 
 
 def _nominal_model(params: VehicleParams) -> _NominalModel:
-    if params not in _MODELS:
-        _MODELS[params] = _NominalModel(params)
-    return _MODELS[params]
+    # A new one per call: each holds the buffers it evaluates in, so a shared one would
+    # not be thread-safe (the per-sample path, DiscrepancyEstimator, keeps its own).
+    return _NominalModel(params)
 
 
 def translational_residual_m_s2(x: np.ndarray, u: np.ndarray,

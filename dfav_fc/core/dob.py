@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dfav_fc.core.model import xdot
+from dfav_fc.core.codegen import BufferedFunction
+from dfav_fc.core.model import NW, model_functions
 from dfav_fc.core.params import VehicleParams
 
 _DYN = [3, 4, 5, 9, 10, 11]
@@ -39,6 +40,11 @@ class DisturbanceObserver:
         self.params = params
         self.config = config or DobConfig()
         self.correction = correction
+        # Its own buffers (one observer per controller, one controller per thread): the
+        # model through CasADi's DM conversions took ~10x its evaluation.
+        self._f = BufferedFunction(model_functions().f)
+        self._p = params.to_vector()
+        self._zero_wind = np.zeros(NW)
         self.z = np.zeros(6)
         self._initialised = False
 
@@ -60,7 +66,7 @@ class DisturbanceObserver:
         if not 0 < lg * dt_s < 2:
             raise ValueError(f"DOB unstable: L*dt = {lg * dt_s:.3f} (needs < 2)")
         xp = self._x_prev
-        f = 0.5 * (xdot(xp, u_prev, self.params) + xdot(x, u_prev, self.params))[_DYN]
+        f = 0.5 * (self._xdot(xp, u_prev) + self._xdot(x, u_prev))[_DYN]
         if self.correction is not None:
             f = f + 0.5 * (self.correction(xp, u_prev) + self.correction(x, u_prev))[_DYN]
         self.z = self.z + dt_s * (-lg * self.z - lg * (lg * xp[_DYN] + f))
@@ -68,6 +74,9 @@ class DisturbanceObserver:
         self._u_last = np.asarray(u_prev, float).copy()
         self._d = np.clip(self.z + lg * x[_DYN], -self.config.limit, self.config.limit)
         return self._d.copy()
+
+    def _xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._f(x, u, self._zero_wind, self._p)[0].ravel().copy()
 
     def hold(self, x: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Keep the estimate as it is while the vehicle may touch the ground, re-anchored

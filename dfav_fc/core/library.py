@@ -32,6 +32,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from dfav_fc.core.codegen import BufferedFunction
 from dfav_fc.core.model import NU, NX, model_functions, rotation_body_to_ned
 from dfav_fc.core.params import VehicleParams
 
@@ -181,6 +182,14 @@ class Library:
     def evaluate_one(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One row of Theta through the compiled CasADi function (cheap per-sample path)."""
         return np.asarray(self.casadi_function()(x, u)).ravel()
+
+    def row_function(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """``evaluate_one`` on buffers of its own, ~10x faster (no DM conversions): for
+        a per-sample path. Not thread-safe: one per thread."""
+        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        fn = BufferedFunction(ca.Function("library_row", [x, u], [
+            ca.densify(self.casadi_function()(x, u))]))
+        return lambda x, u: fn(x, u)[0].ravel().copy()
 
     def casadi(self, x: ca.SX, u: ca.SX) -> ca.SX:
         """Theta(x, u) as an SX column (n_features), for embedding in the MPC.

@@ -47,6 +47,7 @@ from dfav_fc.core.actuators import input_bounds
 from dfav_fc.core.codegen import BufferedFunction, compile_function
 from dfav_fc.core.model import NU, NX, model_functions, rk4_step
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
+from dfav_fc.core.sparse_qp import HpipmQp
 from dfav_fc.core.trim import trim_hover
 
 NS = 1                      # one slack per stage, shared by state bounds and contraction
@@ -450,7 +451,7 @@ class ProblemOne:
                                       for k in range(n)])
             self._piqp = PiqpQp(h, a_qp.sparsity(), eq_rows, self._x_idx[:NX],
                                 self.config.qp_iter_max, self.config.qp_tol)
-            self._sparse_buf = BufferedFunction(self._sparse_data, sparse_ok=True)
+        self._sparse_buf = BufferedFunction(self._sparse_data, sparse_ok=True)
         with _quiet_stdout():  # the HPIPM interface prints its detected structure
             self._qp = ca.conic("dfav_qp", "hpipm", {"h": h.sparsity(), "a": a_qp.sparsity()},
                 {"inf": 1e4,  # HPIPM boxes every variable; 1e8 stalls its IPM
@@ -460,6 +461,7 @@ class ProblemOne:
                  "error_on_fail": False, "print_problem": False, "print_time": False,
                  "verbose": False})
             self._qp(h=h, a=ca.DM(a_qp.sparsity(), 0.0))  # first call prints too
+        self._hpipm = HpipmQp(self._qp, h, a_qp.sparsity())
 
     def _build_condensed(self) -> None:
         from dfav_fc.core.condensing import VERSION, DaqpQp, build_condensed
@@ -668,14 +670,11 @@ class ProblemOne:
 
     def _qp_sparse(self, args) -> tuple[bool, str, np.ndarray, float]:
         t0 = time.perf_counter()
-        a, lba, uba, g, lbx, ubx = self._sparse_data(*args)
+        data = self._sparse_buf(*args)
         t1 = time.perf_counter()
-        sol = self._qp(h=self._h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        qp = self._hpipm.solve(*data)
         self._timed(t0, t1)
-        st = self._qp.stats()
-        dw = np.asarray(sol["x"]).ravel()
-        ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(dw)))
-        return ok, str(st.get("return_status", "")) or "qp_failed", dw, float(sol["cost"])
+        return qp.success, qp.status, qp.dw, qp.cost
 
     def _solve_sqp(self, w, x0, xref, uref, d, coef):
         xr, ur = xref.T, uref.T

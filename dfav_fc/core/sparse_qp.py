@@ -136,3 +136,45 @@ class PiqpQp:
                                 int(res.info.iter), np.nan)
         return SparseResult(True, "solved", dw, int(res.info.iter),
                             float(res.info.primal_obj))
+
+
+class HpipmQp:
+    """CasADi's HPIPM conic called on numpy buffers of its own (``Function.buffer``).
+
+    Why: the keyword call converts every argument and result through CasADi matrices and
+    the SWIG layer; here the QP data from the compiled ``dfav_qp_data`` (its nonzeros, in
+    the conic's own pattern) is copied into arrays the conic reads in place, and ``h``
+    (constant: Gauss-Newton) is set once. The same solver, the same numbers."""
+
+    def __init__(self, conic: ca.Function, h: ca.DM, a_pattern: ca.Sparsity) -> None:
+        if conic.sparsity_in("a") != a_pattern:
+            raise ValueError("the conic's constraint pattern is not the QP data's")
+        self.conic = conic
+        self._buf, self._eval = conic.buffer()
+        self._in = {}
+        for i in range(conic.n_in()):
+            self._in[conic.name_in(i)] = np.zeros(conic.sparsity_in(i).nnz())
+        self._in["h"][:] = np.asarray(ca.DM(ca.project(ca.DM(h), conic.sparsity_in("h")))
+                                      .nonzeros())
+        self._out = {conic.name_out(i): np.zeros(conic.sparsity_out(i).nnz())
+                     for i in range(conic.n_out())}
+        self._views_in = [memoryview(a) for a in self._in.values()]
+        self._views_out = [memoryview(a) for a in self._out.values()]
+
+    def solve(self, a_nz: np.ndarray, lba: np.ndarray, uba: np.ndarray, g: np.ndarray,
+              lbx: np.ndarray, ubx: np.ndarray) -> SparseResult:
+        for name, v in (("a", a_nz), ("lba", lba), ("uba", uba), ("g", g), ("lbx", lbx),
+                        ("ubx", ubx)):
+            self._in[name][:] = v.ravel()
+        # The conic may use its argument and result pointer arrays as scratch (CasADi's
+        # calling convention): they are set again before every call.
+        for i, v in enumerate(self._views_in):
+            self._buf.set_arg(i, v)
+        for i, v in enumerate(self._views_out):
+            self._buf.set_res(i, v)
+        self._eval()
+        st = self._buf.stats()
+        dw = self._out["x"].copy()
+        ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(dw)))
+        return SparseResult(ok, str(st.get("return_status", "")) or "qp_failed", dw,
+                            int(st.get("iter_count", 0)), float(self._out["cost"][0]))
