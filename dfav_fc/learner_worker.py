@@ -25,9 +25,11 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import queue
+import os
+import select
 import struct
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -97,9 +99,13 @@ def _worker_main(conn_in, conn_out, params, config, registry_dir: str | None) ->
             except (struct.error, ValueError):
                 learner._counters["errors"] += 1    # a malformed datagram: counted
         n_done += 1
-        cur = learner.current
-        conn_out.send(("progress", n_done, learner.measurement_t_us,
-                       0 if cur is None else int(cur.version)))
+        if not conn_in.poll():
+            # Caught up: one progress mark for everything processed so far (a mark per
+            # sample woke the daemon's receiver, and took its interpreter lock, 100 times
+            # a second). The lockstep hand-off waits for exactly this: all queued samples.
+            cur = learner.current
+            conn_out.send(("progress", n_done, learner.measurement_t_us,
+                           0 if cur is None else int(cur.version)))
         if n_done % STATUS_EVERY == 0 or not running:
             conn_out.send(("status", learner.status()))
     with contextlib.suppress(OSError):
@@ -151,10 +157,11 @@ class LearnerWorker(SampleWatermark):
         self._init_watermark(0 if record is None else int(record.version))
         self._offered = 0
         self._dropped = 0
-        self._queue: queue.Queue[bytes] = queue.Queue(maxsize=self.config.queue_size)
+        # Samples are written by the caller itself, without blocking: a sender thread fed
+        # by a queue cost the control thread ~0.6 ms per sample in lock hand-overs (the
+        # woken thread takes the interpreter lock). The pipe's buffer is the queue.
+        os.set_blocking(self._to_worker.fileno(), False)
         self._stopped = False
-        self._sender = threading.Thread(target=self._send_loop, name="dfav-learner-tx",
-                                        daemon=True)
         self._receiver = threading.Thread(target=self._receive_loop, name="dfav-learner-rx",
                                           daemon=True)
 
@@ -172,31 +179,46 @@ class LearnerWorker(SampleWatermark):
                 self._dropped += 1
             return False
         try:
-            buf = encode_sample(sample)
-            if block_s > 0:
-                self._queue.put(buf, timeout=block_s)
-            else:
-                self._queue.put_nowait(buf)
-        except (queue.Full, ValueError, struct.error):
+            sent = self._write(encode_sample(sample), block_s)
+        except (ValueError, struct.error):
+            sent = False
+        if not sent:
             with self._lock:
                 self._dropped += 1
             return False
         self._queued()
         return True
 
+    def _write(self, buf: bytes, block_s: float) -> bool:
+        """One message into the pipe, or False: full for ``block_s``, or the worker gone.
+
+        A message this small (<= PIPE_BUF with its length header) is written by one
+        ``write``, whole or not at all, so a full pipe never leaves half a message."""
+        deadline = time.monotonic() + block_s
+        while True:
+            try:
+                self._to_worker.send_bytes(buf)
+                return True
+            except BlockingIOError:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                select.select([], [self._to_worker.fileno()], [], min(remaining, 0.05))
+            except (OSError, ValueError):
+                return False                 # the worker is gone: alive says so
+
     def start(self) -> LearnerWorker:
         self._receiver.start()
-        self._sender.start()
         return self
 
     def stop(self, timeout_s: float | None = 5.0) -> None:
         if self._stopped:
             return
         self._stopped = True
-        with contextlib.suppress(queue.Full):
-            self._queue.put(b"stop", timeout=1.0)
-        if self._sender.is_alive():
-            self._sender.join(timeout_s)
+        if not self._write(b"stop", 1.0):
+            # Full (the worker is far behind) or gone: closing the pipe ends it too.
+            with contextlib.suppress(OSError):
+                self._to_worker.close()
         self._proc.join(timeout_s)
         if self._proc.is_alive():
             self._proc.kill()
@@ -225,16 +247,6 @@ class LearnerWorker(SampleWatermark):
         return st
 
     # ------------------------------------------------------------------ threads
-    def _send_loop(self) -> None:
-        while True:
-            buf = self._queue.get()
-            try:
-                self._to_worker.send_bytes(buf)
-            except (OSError, ValueError):
-                return                       # the worker is gone: alive says so
-            if buf == b"stop":
-                return
-
     def _receive_loop(self) -> None:
         while True:
             try:
