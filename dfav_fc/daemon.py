@@ -351,6 +351,7 @@ class Daemon:
         self._send_actuators(stamp_us, cmd, hold)
         if tick_wall is not None:
             self.stack.command_latency(time.monotonic() - tick_wall)
+        self.stack.after_command()
         self._held = hold
         if cmd.out is not None and self.bus_link is not None:
             self.bus_link.after_step(now, cmd.estimate.x, cmd.out)

@@ -193,10 +193,18 @@ class ModelHandoff:
         return True
 
     # -------------------------------------------------------------- control thread
+    def flush_samples(self, force: bool = True) -> None:
+        """Hand the learner what it was offered (a worker process takes them in batches;
+        a thread has them already). ``force=False``: only a full batch."""
+        flush = getattr(self.learner, "flush", None)
+        if flush is not None:
+            flush(force)
+
     def before_step(self, t_s: float) -> int | None:
         """Hand over what is due at ``t_s`` and apply it; returns the applied version."""
         t_us = int(round(t_s * 1e6))
         cutoff_us = t_us - int(round(self.config.budget_s * 1e6))
+        self.flush_samples()
         if self.config.lockstep and self.learner is not None:
             self._wait_for_learner(cutoff_us)
         if self.config.lockstep and self.remote:

@@ -14,11 +14,12 @@ on the same samples, in the same order. Every model it publishes comes back befo
 progress mark of the sample that produced it, so the lockstep hand-off (which waits for
 progress) gives the same flight as with the thread.
 
-Wire format, parent -> worker: one datagram per sample, ``<q22d`` (t_us; x, u, specific
-force, gyro), or ``b"stop"``. Worker -> parent: pickled tuples ``("ready", record, status,
-names)``, ``("record", record, measurement_t_us)``, ``("progress", n_done, t_us,
-version)``, ``("status", status)``. The worker is spawned, never forked: the daemon has
-Zenoh's threads.
+Wire format, parent -> worker: one message per batch of up to ``BATCH_MAX`` samples,
+each ``<q22d`` (t_us; x, u, specific force, gyro), or ``b"stop"``. Worker -> parent:
+pickled tuples ``("ready", record, status, names)``, ``("record", record,
+measurement_t_us)``, ``("progress", n_done, t_us, version)`` (once it has caught up),
+``("status", status)``. The worker is spawned, never forked: the daemon has Zenoh's
+threads.
 """
 
 from __future__ import annotations
@@ -39,6 +40,11 @@ from dfav_fc.core.discrepancy import Measurement
 from dfav_fc.learner import SampleWatermark
 
 SAMPLE = struct.Struct("<q22d")
+# Samples per message at most: one write of <= PIPE_BUF (4096) bytes is atomic.
+BATCH_MAX = 20
+# Samples per message when not forced (0.1 s at the IMU's 100 Hz, the hand-off's budget):
+# every write wakes the worker, which cost the writer ~0.2-2 ms on this 2-core machine.
+BATCH = 10
 STATUS_EVERY = 20          # samples between status reports (and one after every model)
 READY_TIMEOUT_S = 120.0    # a spawned interpreter imports numpy, CasADi, the library
 
@@ -56,6 +62,13 @@ def decode_sample(buf: bytes) -> Measurement:
     t_us, *v = SAMPLE.unpack(buf)
     a = np.asarray(v, dtype=float)
     return Measurement(int(t_us), a[0:12], a[12:16], a[16:19], a[19:22])
+
+
+def decode_samples(buf: bytes) -> list[Measurement]:
+    """A message of one or more samples (a batch, ``LearnerWorker.flush``)."""
+    if not buf or len(buf) % SAMPLE.size:
+        raise ValueError(f"a sample message of {len(buf)} bytes")
+    return [decode_sample(buf[i:i + SAMPLE.size]) for i in range(0, len(buf), SAMPLE.size)]
 
 
 def _worker_main(conn_in, conn_out, params, config, registry_dir: str | None) -> None:
@@ -93,12 +106,17 @@ def _worker_main(conn_in, conn_out, params, config, registry_dir: str | None) ->
             break                                   # the daemon is gone
         if buf == b"stop":
             break
-        if running:
-            try:
-                running = learner.process_guarded(decode_sample(buf))
-            except (struct.error, ValueError):
-                learner._counters["errors"] += 1    # a malformed datagram: counted
-        n_done += 1
+        try:
+            samples = decode_samples(buf)
+        except (struct.error, ValueError):
+            samples = [None]                        # a malformed message: counted
+        for m in samples:
+            if running:
+                if m is None:
+                    learner._counters["errors"] += 1
+                else:
+                    running = learner.process_guarded(m)
+            n_done += 1
         if not conn_in.poll():
             # Caught up: one progress mark for everything processed so far (a mark per
             # sample woke the daemon's receiver, and took its interpreter lock, 100 times
@@ -161,6 +179,11 @@ class LearnerWorker(SampleWatermark):
         # by a queue cost the control thread ~0.6 ms per sample in lock hand-overs (the
         # woken thread takes the interpreter lock). The pipe's buffer is the queue.
         os.set_blocking(self._to_worker.fileno(), False)
+        # And in batches: every write woke the worker, and on this 2-core machine a
+        # wake-up cost the writer ~0.2 ms. The hand-off flushes at each control step
+        # (``flush``), before it waits for the learner.
+        self._pending: list[bytes] = []
+        self._pending_block_s = 0.0
         self._stopped = False
         self._receiver = threading.Thread(target=self._receive_loop, name="dfav-learner-rx",
                                           daemon=True)
@@ -179,15 +202,30 @@ class LearnerWorker(SampleWatermark):
                 self._dropped += 1
             return False
         try:
-            sent = self._write(encode_sample(sample), block_s)
+            buf = encode_sample(sample)
         except (ValueError, struct.error):
-            sent = False
-        if not sent:
             with self._lock:
                 self._dropped += 1
             return False
+        self._pending.append(buf)
+        self._pending_block_s = max(self._pending_block_s, block_s)
         self._queued()
+        if len(self._pending) >= BATCH_MAX:
+            self.flush()
         return True
+
+    def flush(self, force: bool = True) -> None:
+        """Write the samples offered since the last flush as one message; ``force=False``:
+        only once there are ``BATCH`` (the stack asks after every command, the hand-off
+        forces it before it waits). Those the pipe cannot take are dropped, and counted:
+        the worker is gone, or (realtime) so far behind that its pipe is full."""
+        if not self._pending or (not force and len(self._pending) < BATCH):
+            return
+        batch, self._pending = self._pending, []
+        block_s, self._pending_block_s = self._pending_block_s, 0.0
+        if not self._write(b"".join(batch), block_s):
+            with self._lock:
+                self._dropped += len(batch)
 
     def _write(self, buf: bytes, block_s: float) -> bool:
         """One message into the pipe, or False: full for ``block_s``, or the worker gone.
@@ -207,6 +245,10 @@ class LearnerWorker(SampleWatermark):
             except (OSError, ValueError):
                 return False                 # the worker is gone: alive says so
 
+    def wait_processed(self, n: int, timeout_s: float) -> bool:
+        self.flush()              # what it waits for may still be in the batch
+        return super().wait_processed(n, timeout_s)
+
     def start(self) -> LearnerWorker:
         self._receiver.start()
         return self
@@ -214,6 +256,7 @@ class LearnerWorker(SampleWatermark):
     def stop(self, timeout_s: float | None = 5.0) -> None:
         if self._stopped:
             return
+        self.flush()
         self._stopped = True
         if not self._write(b"stop", 1.0):
             # Full (the worker is far behind) or gone: closing the pipe ends it too.

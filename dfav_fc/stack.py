@@ -302,6 +302,12 @@ class FlightStack:
         self.counters["control_steps"] += 1
         return StackCommand(omega, delta, armed, self.holding(), out, est)
 
+    def after_command(self) -> None:
+        """Once the step's command is out: hand the learner its samples (a worker
+        process takes them in batches; its wake-up is then off the command's path)."""
+        if self.handoff is not None:
+            self.handoff.flush_samples(force=False)
+
     def command_latency(self, latency_s: float) -> None:
         """The newest command left this long after its state's instant (the adapter
         measures it: the realtime daemon its compute time; lockstep has none)."""
