@@ -194,6 +194,12 @@ class SampleWatermark:
         with self._done:
             self._n_queued += 1
 
+    def _unqueued(self, n: int) -> None:
+        """``n`` queued samples never reached the learner (a worker's full pipe): nothing
+        will process them, so they are not waited for."""
+        with self._done:
+            self._n_queued -= n
+
     def _processed(self, n: int, t_us: int | None, version: int) -> None:
         with self._done:
             self._n_done = n

@@ -226,6 +226,7 @@ class LearnerWorker(SampleWatermark):
         if not self._write(b"".join(batch), block_s):
             with self._lock:
                 self._dropped += len(batch)
+            self._unqueued(len(batch))
 
     def _write(self, buf: bytes, block_s: float) -> bool:
         """One message into the pipe, or False: full for ``block_s``, or the worker gone.

@@ -120,3 +120,25 @@ def test_bad_inputs_raise() -> None:
         euler_zyx_from_quat([1.0, 0.0, 0.0])
     with pytest.raises(ValueError):
         euler_zyx_from_rotation(np.eye(2))
+
+
+def test_one_quaternion_or_rotation_converts_as_the_broadcast_path_to_the_bit() -> None:
+    """The estimator's single-sample fast paths (scalar arithmetic) are the vectorised
+    conversion exactly: the flights' figures do not move by a bit."""
+    rng = np.random.default_rng(7)
+    qs = rng.normal(size=(3000, 4)) * rng.uniform(0.5, 1.5, size=(3000, 1))
+    qs[0] = [1.0, 0.0, 0.0, 0.0]
+    rot_many = rotation_from_quat(qs)
+    eul_many = euler_zyx_from_quat(qs)
+    for q, r, e in zip(qs, rot_many, eul_many, strict=True):
+        np.testing.assert_array_equal(rotation_from_quat(q), r)
+        np.testing.assert_array_equal(euler_zyx_from_quat(q), e)
+        np.testing.assert_array_equal(euler_zyx_from_rotation(r), euler_zyx_from_rotation(
+            r[None])[0])
+    locked = rotation_from_euler_zyx(0.3, np.pi / 2, 0.2)
+    np.testing.assert_array_equal(euler_zyx_from_rotation(locked),
+                                  euler_zyx_from_rotation(locked[None])[0])
+    with pytest.raises(ValueError):
+        rotation_from_quat(np.zeros(4))
+    with pytest.raises(ValueError):
+        rotation_from_quat(np.array([np.nan, 0.0, 0.0, 1.0]))

@@ -276,3 +276,33 @@ def test_a_killed_worker_is_reported_and_nothing_waits_for_it(stream):
         assert st["counters"]["dropped_queue_full"] == 1
     finally:
         worker.stop()
+
+
+def test_a_stalled_worker_never_blocks_the_control_thread(stream):
+    """Realtime: the worker process is stopped (SIGSTOP, as a starved machine would), so
+    its pipe fills. Offering never blocks; the samples the pipe cannot take are dropped and
+    counted, and not waited for; once it runs again it processes what it was given."""
+    import os
+    import signal
+
+    from dfav_fc.learner_worker import LearnerWorker
+
+    worker = LearnerWorker(P, LearnerConfig(queue_size=64)).start()
+    pid = worker.status()["worker_pid"]
+    try:
+        os.kill(pid, signal.SIGSTOP)
+        n = 2000
+        for m in stream[:n]:
+            assert worker.offer(m)          # taken into the batch at once
+        worker.flush()
+        st = worker.status()
+        dropped = st["counters"]["dropped_queue_full"]
+        assert 0 < dropped < n              # the pipe took some, dropped the rest
+        assert worker.samples_queued == n - dropped
+        os.kill(pid, signal.SIGCONT)
+        assert worker.wait_processed(worker.samples_queued, 120.0)
+        assert worker.status()["queue_depth"] == 0
+        assert worker.progress()[1] is not None
+    finally:
+        os.kill(pid, signal.SIGCONT)
+        worker.stop()

@@ -43,6 +43,13 @@ def test_numpy_and_casadi_evaluations_are_identical():
     # The per-sample path is the CasADi function too.
     np.testing.assert_allclose(LIB.evaluate_one(x[5], u[5]), theta_np[5], rtol=1e-12)
     assert LIB.casadi_function() is f  # cached
+    # The per-sample path on its own buffers (the learner's, the gate's) is that function.
+    row = LIB.row_function()
+    for i in range(0, 400, 37):
+        first = row(x[i], u[i])
+        np.testing.assert_array_equal(first, LIB.evaluate_one(x[i], u[i]))
+        row(x[i + 1], u[i + 1])
+        assert np.array_equal(first, LIB.evaluate_one(x[i], u[i]))  # a copy, not the buffer
 
 
 def test_names_unique_readable_and_cover_eq16_families():

@@ -186,3 +186,27 @@ def test_the_qp_pattern_holds_no_structural_zeros_of_the_dynamics():
         a_nz = prob._sparse_buf(w, x0, xref.T, uref.T, rng.normal(0, 1, 6), np.zeros(0))[0]
         seen |= a_nz != 0
     assert seen.mean() > 0.99
+
+
+def test_the_buffered_hpipm_call_is_the_keyword_call_call_after_call():
+    """``HpipmQp`` (the default path) calls CasADi's HPIPM conic on numpy buffers. The
+    conic uses its pointer arrays as scratch: a buffer set once returned zeros from the
+    second call on. Call after call, on changing data, it must give the keyword call's
+    answer exactly."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False), P)
+    tr = trim_hover(P)
+    rng = np.random.default_rng(3)
+    xref = np.tile(tr.x, (N + 1, 1))
+    uref = np.tile(tr.u, (N, 1))
+    for k in range(4):
+        x0 = tr.x.copy()
+        x0[0:3] += rng.normal(0, 1.0, 3)
+        w = prob._initial_guess(x0, xref, uref)
+        args = (w, x0, xref.T, uref.T, rng.normal(0, 0.5, 6), np.zeros(0))
+        a, lba, uba, g, lbx, ubx = prob._sparse_data(*args)
+        ref = prob._qp(h=prob._h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        got = prob._hpipm.solve(*prob._sparse_buf(*args))
+        assert got.success, (k, got.status)
+        assert np.max(np.abs(got.dw)) > 1e-3            # a real step, not an empty buffer
+        np.testing.assert_array_equal(got.dw, np.asarray(ref["x"]).ravel())
+        assert got.cost == float(ref["cost"])
