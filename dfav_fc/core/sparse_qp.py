@@ -2,9 +2,10 @@
 
 Why PIQP: a proximal interior point whose ``sparse_multistage`` KKT solver factorises the
 stage-structured KKT system block by block, set up once and then only ``update``d with the
-new numbers (the sparsity never changes). CasADi's HPIPM interface, the previous default,
-allocates its workspace and copies the QP into OCP blocks on every call and boxes every
-variable; measured side by side in ``dfav-fc bench mpc`` (docs/controller.md).
+new numbers (the sparsity never changes). CasADi's HPIPM interface allocates its
+workspace and copies the QP into OCP blocks on every call and boxes every variable; it
+stays the default all the same: a robust PIQP (its scaling recomputed at every update) is
+no faster. Measured side by side in ``dfav-fc bench mpc`` (docs/controller.md).
 
 The QP is the one the compiled ``dfav_qp_data`` function assembles for HPIPM (rows per
 stage: 12 dynamics equalities, then 15 inequalities), split here into PIQP's form by fixed
@@ -117,7 +118,12 @@ class PiqpQp:
                 st.kkt_solver = self._piqp.KKTSolver.sparse_multistage
                 st.max_iter = self.iter_max
                 st.eps_abs, st.eps_rel = self.tol, 0.0
-                st.preconditioner_reuse_on_update = True
+                # The preconditioner (Ruiz scaling) is computed again on every update:
+                # reused from the set-up's QP (a flight's first, on the ground), PIQP took
+                # 15 instead of 11 iterations along a flight and stalled in the transient of
+                # a velocity step into a landing (its iteration limit, or a false 'primal
+                # infeasible'; docs/controller.md).
+                st.preconditioner_reuse_on_update = False
                 s.setup(self._p, g, self._a_eq, b, self._a_in, h_l, h_u, x_l, x_u)
                 self._solver = s
             else:
