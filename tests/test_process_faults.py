@@ -274,9 +274,13 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         arm_and_take_off(gcs, 2.5)
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
         assert ok, (last, stack.logs())
-        # started in the hover, so its baseline is fitted on hover data, not the climb
+        # started in the hover, so its baseline is fitted on hover data, not the climb.
+        # Vehicle time is held while it starts (the tap's leash): how much hover it misses
+        # would otherwise depend on the machine's speed, and with it the model it fits.
+        stack.tap.hold_triggers_after_us = stack.tap.newest_trigger_us
         learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_ONCE, gcs=gcs)
         procs.append(learner)
+        stack.tap.hold_triggers_after_us = None
         assert not (registry / "latest.json").exists()    # it starts from nothing
 
         # 1. the learner learns and publishes; the daemon applies it
