@@ -455,9 +455,12 @@ class ProblemOne:
         with _quiet_stdout():  # the HPIPM interface prints its detected structure
             self._qp = ca.conic("dfav_qp", "hpipm", {"h": h.sparsity(), "a": a_qp.sparsity()},
                 {"inf": 1e4,  # HPIPM boxes every variable; 1e8 stalls its IPM
+                 # mu0 = 100: the interior point starts more central, and takes 7-8
+                 # iterations where it took 14 (the study's helix, case 2, MPC-CFC);
+                 # res_m 1e-6 keeps the tracking it had (MAE 6.86 mm, against 6.92).
                  "hpipm": {"iter_max": self.config.qp_iter_max, "mode": "speed_abs",
-                           "res_g_max": 1e-4, "res_b_max": 1e-5, "res_d_max": 1e-5,
-                           "res_m_max": 1e-5},
+                           "mu0": 1e2, "res_g_max": 1e-4, "res_b_max": 1e-5,
+                           "res_d_max": 1e-5, "res_m_max": 1e-6},
                  "error_on_fail": False, "print_problem": False, "print_time": False,
                  "verbose": False})
             self._qp(h=h, a=ca.DM(a_qp.sparsity(), 0.0))  # first call prints too
