@@ -165,19 +165,22 @@ def test_offboard_flight_over_a_ground_link_with_5pc_loss_and_20ms_jitter():
         assert _stream_until_at(gcs, (-1.0, 1.0, -3.0), 0.2, 60), gcs.statustexts
         assert _stream_until_at(gcs, (2.0, -1.0, -3.5), 0.2, 60), gcs.statustexts
         # Holding there in offboard for 5 s of vehicle time (a condition: 100 more steps
-        # answered; the wall bound only ends a hang): armed, in offboard, within 0.2 m.
+        # answered; the wall bound only ends a hang) and until 3 heartbeats came through:
+        # they are sent by wall time (1 Hz), and a fast lockstep flies 5 s in under one.
+        # Armed, in offboard, within 0.2 m all along.
         hbs, worst = [], 0.0
         n_end = len(stack.tap.answer_ns) + 100
         t_hang = time.monotonic() + 120.0
-        while len(stack.tap.answer_ns) < n_end and time.monotonic() < t_hang:
+        while (len(stack.tap.answer_ns) < n_end or len(hbs) < 3) and \
+                time.monotonic() < t_hang:
             _setpoint(gcs, (2.0, -1.0, -3.5))
             for m in gcs.poll(0.05):
                 if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
                     hbs.append(m)
                 elif m.get_type() == "LOCAL_POSITION_NED":
                     worst = max(worst, math.dist((m.x, m.y, m.z), (2.0, -1.0, -3.5)))
-        assert len(stack.tap.answer_ns) >= n_end, stack.logs()
-        assert hbs and all(h.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED and
+        assert len(stack.tap.answer_ns) >= n_end and len(hbs) >= 3, stack.logs()
+        assert all(h.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED and
                            h.custom_mode == px4_custom_mode(PX4_MAIN_OFFBOARD) for h in hbs)
         assert worst < 0.2, worst
         assert _command(gcs, m2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_AUTO, PX4_AUTO_LOITER) == \
