@@ -113,15 +113,18 @@ class ControlLoop:
             self.controller.observe(x_est, self.u_applied, self.period_s, hold_observer)
         self._t_prev = t_state
         mpc = self.controller.problem.config
-        ref = self.reference.window(t_s, mpc.horizon, mpc.dt_s)
-        x_now_ref = ref.x_ref[0]
         lag = self.expected_latency_s() + age
         x_ctrl = x_est
         if lag > 0.0:
             # Plan from where the vehicle will be when this command reaches it, flying
-            # the current one until then, and track the reference of that instant.
+            # the current one until then, and track the reference of that instant (the
+            # reference reported is the one at t_s).
             x_ctrl = self.controller.predict_ahead(x_est, self.u_applied, lag)
             ref = self.reference.window(t_state + lag, mpc.horizon, mpc.dt_s)
+            x_now_ref = self.reference.window(t_s, 1, mpc.dt_s).x_ref[0]
+        else:
+            ref = self.reference.window(t_s, mpc.horizon, mpc.dt_s)
+            x_now_ref = ref.x_ref[0]
         action = self.controller.step(x_ctrl, ref)
         alloc = allocate(action.u, self.params, self.limits)
         self._u_before = self.u_applied

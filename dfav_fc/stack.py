@@ -359,7 +359,7 @@ class FlightStack:
         at = self.estimator.estimate(t_att)
         if not at.valid:
             return est.x, 0.0
-        return at.x, min((est.t_us - t_att) * 1e-6, self.loop.period_s)
+        return at.x, (est.t_us - t_att) * 1e-6      # the loop clips it to one period
 
     def _command_for(self, g: Guidance, now: float, est: StateEstimate
                      ) -> tuple[float, np.ndarray, bool, LoopOutput | None]:
