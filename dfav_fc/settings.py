@@ -89,8 +89,8 @@ SETTINGS: tuple[Setting, ...] = (
     S("mpc_dt", "float", "MPC step (compiled)", "mpc.dt_s", "s", 0.01, 0.2,
       param="DFAV_MPC_DT"),
     S("qp_solver", "str", "RTI QP solver: hpipm (sparse, CasADi's interface; the default), "
-      "piqp (the same QP, faster, worse in transients) or daqp (condensed)",
-      "mpc.qp_solver", choices=("hpipm", "piqp", "daqp")),
+      "hpipm-ocp (the same through HPIPM's own C interface), piqp (the same QP) or daqp "
+      "(condensed)", "mpc.qp_solver", choices=("hpipm", "hpipm-ocp", "piqp", "daqp")),
     S("q_pos", "float", "MPC position weight (compiled)", "mpc.q_diag", "1/m^2", 0.0, 1e4,
       param="DFAV_Q_POS", indices=(0, 1, 2)),
     S("q_vel", "float", "MPC velocity weight (compiled)", "mpc.q_diag", "s^2/m^2", 0.0, 1e4,

@@ -29,7 +29,7 @@ from sim_bridge.lockstep import make_loop, run_lockstep
 from sim_bridge.scenario import plant_config
 
 QP_LABELS = {"piqp": "sparse, PIQP multistage", "daqp": "condensed, DAQP",
-             "hpipm": "sparse, HPIPM (CasADi)"}
+             "hpipm": "sparse, HPIPM (CasADi)", "hpipm-ocp": "OCP, HPIPM (its C interface)"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

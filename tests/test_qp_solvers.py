@@ -210,3 +210,61 @@ def test_the_buffered_hpipm_call_is_the_keyword_call_call_after_call():
         assert np.max(np.abs(got.dw)) > 1e-3            # a real step, not an empty buffer
         np.testing.assert_array_equal(got.dw, np.asarray(ref["x"]).ravel())
         assert got.cost == float(ref["cost"])
+
+
+@pytest.mark.parametrize("far", [False, True])
+def test_hpipm_through_its_own_interface_solves_the_sparse_qp(far):
+    """``HpipmOcpQp`` (HPIPM's C interface, x_0 eliminated, one-sided rows masked) solves
+    the same sparse QP as the independent IPOPT reference, to HPIPM's tolerance, in the
+    iterations CasADi's HPIPM conic takes; its kept workspace gives the same answer on the
+    next call, and an initial state off the linearisation point is eliminated exactly."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp"), P)
+    tr, x0 = _far_state()
+    if not far:
+        x0 = tr.x.copy()
+        x0[0] += 0.3
+    xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
+    d = np.array([3.0, -3.0, 0.5, 0.0, 0.0, 0.0]) if far else np.zeros(6)
+    w = prob._initial_guess(x0, xref, uref)
+    for shift in (0.0, 0.2):          # 0.2: w's x_0 is not the state, dx_0 = -0.2 m
+        w_k = w.copy()
+        w_k[0] += shift
+        args = (w_k, x0, xref.T, uref.T, d, np.zeros(0))
+        ref = _sparse_solution(prob, args)
+        got = prob._ocp.solve(*prob._sparse_buf(*args))
+        casadi = prob._hpipm.solve(*prob._sparse_buf(*args))
+        assert got.success and casadi.success, (got.status, casadi.status)
+        scale = max(1.0, np.max(np.abs(ref)))
+        assert np.max(np.abs(got.dw - ref)) < 2e-3 * scale
+        assert np.max(np.abs(got.dw - ref)) <= 2 * np.max(np.abs(casadi.dw - ref)) + 1e-6
+        assert abs(got.iterations - casadi.iterations) <= 2
+        assert got.dw[0] == pytest.approx(-shift)
+        again = prob._ocp.solve(*prob._sparse_buf(*args))
+        np.testing.assert_array_equal(again.dw, got.dw)
+    if far:                           # the far QP is constrained: inputs at their bounds
+        ue = (w + got.dw)[np.concatenate([np.arange(prob._iu(k).start, prob._iu(k).start + 4)
+                                          for k in range(N)])].reshape(N, 4)
+        assert np.any(np.isclose(ue, prob._u_lo, atol=1e-4) | np.isclose(ue, prob._u_hi,
+                                                                        atol=1e-4))
+
+
+def test_hpipm_ocp_refuses_bad_data_and_flies_the_rti_step():
+    """Non-finite data never reaches the library; a failed solve falls back to CasADi's
+    HPIPM like the other solvers; one RTI step plans what the default plans."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp"), P)
+    ref = ProblemOne(MpcConfig(horizon=N, compile=False), P)
+    tr, x0 = _far_state()
+    xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
+    a, b = prob.solve(x0, xref, uref), ref.solve(x0, xref, uref)
+    assert a.success and b.success and prob.qp_fallbacks == 0
+    np.testing.assert_allclose(a.u_plan, b.u_plan, atol=2e-3 * np.max(np.abs(b.u_plan)))
+    bad = x0.copy()
+    bad[9] = np.inf
+    w = prob._initial_guess(bad, xref, uref)
+    got = prob._ocp.solve(*prob._sparse_buf(w, bad, xref.T, uref.T, np.zeros(6), np.zeros(0)))
+    assert not got.success and got.status == "qp_data_not_finite"
+    one = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp",
+                               qp_iter_max=1), P)
+    res = one.solve(x0, xref, uref)
+    assert not res.success and res.status.startswith("hpipm_max_iter>hpipm:")
+    assert one.qp_fallbacks == 1

@@ -45,6 +45,7 @@ import scipy.linalg
 
 from dfav_fc.core.actuators import input_bounds
 from dfav_fc.core.codegen import BufferedFunction, compile_function
+from dfav_fc.core.hpipm_ocp import HpipmOcpQp, HpipmOptions
 from dfav_fc.core.model import NU, NX, model_functions, rk4_step
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.sparse_qp import HpipmQp
@@ -55,7 +56,7 @@ NUE = NU + NS               # extended control per stage
 DYN_ROWS = (3, 4, 5, 9, 10, 11)
 _BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
 _MODULE_VERSION = "mpc-v7"
-QP_SOLVERS = ("hpipm", "piqp", "daqp")
+QP_SOLVERS = ("hpipm", "hpipm-ocp", "piqp", "daqp")
 
 
 @contextlib.contextmanager
@@ -111,10 +112,11 @@ class MpcConfig:
     solver: str = "sqp"                # 'sqp' | 'ipopt'
     sqp_iter: int = 1
     sqp_tol: float = 1e-6
-    # 'hpipm' (default): the sparse QP through CasADi's HPIPM interface; 'piqp': the same
+    # 'hpipm' (default): the sparse QP through CasADi's HPIPM interface; 'hpipm-ocp': the
+    # same QP and library through HPIPM's own C interface (hpipm_ocp.py); 'piqp': the same
     # QP by PIQP (multistage KKT, workspace kept, updated in place); 'daqp': the QP
     # condensed onto the inputs in the same compiled call that linearises, solved by DAQP
-    # (dual active set, warm workspace). piqp and daqp fall back to hpipm on a step they
+    # (dual active set, warm workspace). The others fall back to hpipm on a step they
     # fail. Faster, exact, and worse in transients: docs/controller.md.
     qp_solver: str = "hpipm"
     qp_iter_max: int = 40               # HPIPM, PIQP: interior-point iterations
@@ -452,19 +454,28 @@ class ProblemOne:
             self._piqp = PiqpQp(h, a_qp.sparsity(), eq_rows, self._x_idx[:NX],
                                 self.config.qp_iter_max, self.config.qp_tol)
         self._sparse_buf = BufferedFunction(self._sparse_data, sparse_ok=True)
+        # mu0 = 100: the interior point starts more central, and takes 7-8 iterations where
+        # it took 14 (the study's helix, case 2, MPC-CFC); res_m 1e-6 keeps the tracking it
+        # had (MAE 6.86 mm, against 6.92). One set of options for both HPIPM paths.
+        hp = HpipmOptions(iter_max=self.config.qp_iter_max)
         with _quiet_stdout():  # the HPIPM interface prints its detected structure
             self._qp = ca.conic("dfav_qp", "hpipm", {"h": h.sparsity(), "a": a_qp.sparsity()},
                 {"inf": 1e4,  # HPIPM boxes every variable; 1e8 stalls its IPM
-                 # mu0 = 100: the interior point starts more central, and takes 7-8
-                 # iterations where it took 14 (the study's helix, case 2, MPC-CFC);
-                 # res_m 1e-6 keeps the tracking it had (MAE 6.86 mm, against 6.92).
-                 "hpipm": {"iter_max": self.config.qp_iter_max, "mode": "speed_abs",
-                           "mu0": 1e2, "res_g_max": 1e-4, "res_b_max": 1e-5,
-                           "res_d_max": 1e-5, "res_m_max": 1e-6},
+                 "hpipm": {"iter_max": hp.iter_max, "mode": hp.mode, "mu0": hp.mu0,
+                           "res_g_max": hp.tol_stat, "res_b_max": hp.tol_eq,
+                           "res_d_max": hp.tol_ineq, "res_m_max": hp.tol_comp},
                  "error_on_fail": False, "print_problem": False, "print_time": False,
                  "verbose": False})
             self._qp(h=h, a=ca.DM(a_qp.sparsity(), 0.0))  # first call prints too
         self._hpipm = HpipmQp(self._qp, h, a_qp.sparsity())
+        if self.config.qp_solver == "hpipm-ocp":
+            per_stage = len(lo) // n          # the dynamics' NX rows first, then the rest
+            self._ocp = HpipmOcpQp(
+                h, a_qp.sparsity(), [np.arange(self._ix(k).start, self._ix(k).stop)
+                                     for k in range(n + 1)],
+                [np.arange(self._iu(k).start, self._iu(k).stop) for k in range(n)],
+                [np.arange(k * per_stage, k * per_stage + NX) for k in range(n)],
+                [np.arange(k * per_stage + NX, (k + 1) * per_stage) for k in range(n)], hp)
 
     def _build_condensed(self) -> None:
         from dfav_fc.core.condensing import VERSION, DaqpQp, build_condensed
@@ -671,6 +682,14 @@ class ProblemOne:
         self._timed(t0, t1)
         return qp.success, qp.status, qp.dw, qp.cost
 
+    def _qp_ocp(self, args) -> tuple[bool, str, np.ndarray, float]:
+        t0 = time.perf_counter()
+        data = self._sparse_buf(*args)
+        t1 = time.perf_counter()
+        qp = self._ocp.solve(*data)
+        self._timed(t0, t1)
+        return qp.success, qp.status, qp.dw, qp.cost
+
     def _qp_sparse(self, args) -> tuple[bool, str, np.ndarray, float]:
         t0 = time.perf_counter()
         data = self._sparse_buf(*args)
@@ -689,7 +708,8 @@ class ProblemOne:
             if self.config.qp_solver == "hpipm":
                 success, status, dw, cost = self._qp_sparse(args)
             else:
-                first = self._qp_dense if self.config.qp_solver == "daqp" else self._qp_piqp
+                first = {"daqp": self._qp_dense, "piqp": self._qp_piqp,
+                         "hpipm-ocp": self._qp_ocp}[self.config.qp_solver]
                 success, status, dw, cost = first(args)
                 if not success:
                     # The hard QPs of a transient (a velocity step at a trajectory's end, a
