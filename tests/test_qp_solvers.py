@@ -217,8 +217,11 @@ def test_hpipm_through_its_own_interface_solves_the_sparse_qp(far):
     """``HpipmOcpQp`` (HPIPM's C interface, x_0 eliminated, one-sided rows masked) solves
     the same sparse QP as the independent IPOPT reference, to HPIPM's tolerance, in the
     iterations CasADi's HPIPM conic takes; its kept workspace gives the same answer on the
-    next call, and an initial state off the linearisation point is eliminated exactly."""
+    next call, and an initial state off the linearisation point is eliminated exactly.
+    Warm-started from its own solution, it converges to it again in fewer iterations."""
     prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp"), P)
+    warm = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp",
+                                qp_warm_start=True), P)
     tr, x0 = _far_state()
     if not far:
         x0 = tr.x.copy()
@@ -241,6 +244,14 @@ def test_hpipm_through_its_own_interface_solves_the_sparse_qp(far):
         assert got.dw[0] == pytest.approx(-shift)
         again = prob._ocp.solve(*prob._sparse_buf(*args))
         np.testing.assert_array_equal(again.dw, got.dw)
+        warm._ocp.reset()
+        first = warm._ocp.solve(*warm._sparse_buf(*args))     # cold after a reset
+        np.testing.assert_array_equal(first.dw, got.dw)
+        second = warm._ocp.solve(*warm._sparse_buf(*args))
+        assert second.success and second.iterations < first.iterations
+        assert np.max(np.abs(second.dw - ref)) < 2e-3 * scale
+        warm._ocp.reset()                                     # cold again
+        np.testing.assert_array_equal(warm._ocp.solve(*warm._sparse_buf(*args)).dw, got.dw)
     if far:                           # the far QP is constrained: inputs at their bounds
         ue = (w + got.dw)[np.concatenate([np.arange(prob._iu(k).start, prob._iu(k).start + 4)
                                           for k in range(N)])].reshape(N, 4)

@@ -53,6 +53,10 @@ class HpipmOptions:
     tol_eq: float = 1e-5
     tol_ineq: float = 1e-5
     tol_comp: float = 1e-6
+    # Start each solve from the previous one's primal-dual solution (HPIPM's warm_start 2;
+    # its multipliers and slacks clipped to >= 0.1). A first solve, and the one after a
+    # failure or ``reset``, starts cold. Helps only where successive QPs are smooth.
+    warm_start: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -92,6 +96,7 @@ def library() -> ct.CDLL:
     for name in ("mu0", "tol_stat", "tol_eq", "tol_ineq", "tol_comp"):
         getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}").argtypes = [ct.POINTER(ct.c_double), _P]
     lib.d_ocp_qp_ipm_arg_set_iter_max.argtypes = [ip, _P]
+    lib.d_ocp_qp_ipm_arg_set_warm_start.argtypes = [ip, _P]
     # HPIPM >= 2025-08 (no nsbx/nsbu/nsg; set_all takes idxs_rev): what CasADi 3.7+ ships.
     lib.d_ocp_qp_set_all.argtypes = ([_DPP] * 8 + [_IPP, _DPP, _DPP, _IPP, _DPP, _DPP]
                                      + [_DPP] * 8 + [_IPP, _IPP, _DPP, _DPP, _P])
@@ -273,6 +278,8 @@ class HpipmOcpQp:
         o = self.options
         lib.d_ocp_qp_ipm_arg_set_default(_MODES[o.mode], self._arg.ptr)
         lib.d_ocp_qp_ipm_arg_set_iter_max(ct.byref(ct.c_int(o.iter_max)), self._arg.ptr)
+        self._warm_flag = None       # HPIPM's warm_start as last set (0 or 2)
+        self._cold = True
         for name in ("mu0", "tol_stat", "tol_eq", "tol_ineq", "tol_comp"):
             getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}")(
                 ct.byref(ct.c_double(getattr(o, name))), self._arg.ptr)
@@ -339,6 +346,15 @@ class HpipmOcpQp:
         self._x_all = np.concatenate(self._x_index[1:])
 
     # ------------------------------------------------------------------ solve
+    def reset(self) -> None:
+        """The next solve starts cold (the previous solution says nothing about it)."""
+        self._cold = True
+
+    def _set_warm(self, flag: int) -> None:
+        if flag != self._warm_flag:
+            self._lib.d_ocp_qp_ipm_arg_set_warm_start(ct.byref(ct.c_int(flag)), self._arg.ptr)
+            self._warm_flag = flag
+
     def _set_masks(self, lg_ok, ug_ok, lbu_ok, ubu_ok) -> None:
         key = np.concatenate([lg_ok, ug_ok, lbu_ok, ubu_ok])
         if self._masks is not None and np.array_equal(key, self._masks):
@@ -357,6 +373,12 @@ class HpipmOcpQp:
 
     def solve(self, a_nz: np.ndarray, lba: np.ndarray, uba: np.ndarray, g: np.ndarray,
               lbx: np.ndarray, ubx: np.ndarray) -> SparseResult:
+        """One QP in ``HpipmQp.solve``'s arguments (CasADi's sparse form, nonzeros)."""
+        res = self._solve(a_nz, lba, uba, g, lbx, ubx)
+        self._cold = not res.success      # a failed solve's iterate is no start
+        return res
+
+    def _solve(self, a_nz, lba, uba, g, lbx, ubx) -> SparseResult:
         fail = SparseResult(False, "qp_data_not_finite", np.zeros(self.nw), 0, np.nan)
         a_nz, g = a_nz.ravel(), g.ravel()
         lba, uba, lbx, ubx = lba.ravel(), uba.ravel(), lbx.ravel(), ubx.ravel()
@@ -397,6 +419,7 @@ class HpipmOcpQp:
         self._rv[:] = 0.5 * g[self._u_all]
         self._rv[:self._nu[0]] = r0
         lib = self._lib
+        self._set_warm(2 if self.options.warm_start and not self._cold else 0)
         lib.d_ocp_qp_set_all(*self._set_args)
         lib.d_ocp_qp_ipm_solve(self._qp.ptr, self._sol.ptr, self._arg.ptr, self._ws.ptr)
         lib.d_ocp_qp_ipm_get_status(self._ws.ptr, ct.byref(self._status))

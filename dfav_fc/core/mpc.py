@@ -32,6 +32,7 @@ x_{k+1} is written at stage k through x_{k+1} = F(x_k, u_k), so each stage owns 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import sys
@@ -120,6 +121,10 @@ class MpcConfig:
     # fail. Faster, exact, and worse in transients: docs/controller.md.
     qp_solver: str = "hpipm"
     qp_iter_max: int = 40               # HPIPM, PIQP: interior-point iterations
+    # hpipm-ocp: start each QP from the previous one's primal-dual solution (cold after a
+    # failure or a reset). 3 interior-point iterations instead of 8 on the ideal-state
+    # bench flight, but 9 through the flight stack (noisy state): off (docs/controller.md)
+    qp_warm_start: bool = False
     qp_tol: float = 1e-6                # PIQP: absolute residual and duality-gap tolerance
     qp_active_set_iter_max: int = 400   # DAQP: active-set changes; then the sparse QP
     ipopt_max_iter: int = 200
@@ -475,7 +480,8 @@ class ProblemOne:
                                      for k in range(n + 1)],
                 [np.arange(self._iu(k).start, self._iu(k).stop) for k in range(n)],
                 [np.arange(k * per_stage, k * per_stage + NX) for k in range(n)],
-                [np.arange(k * per_stage + NX, (k + 1) * per_stage) for k in range(n)], hp)
+                [np.arange(k * per_stage + NX, (k + 1) * per_stage) for k in range(n)],
+                dataclasses.replace(hp, warm_start=self.config.qp_warm_start))
 
     def _build_condensed(self) -> None:
         from dfav_fc.core.condensing import VERSION, DaqpQp, build_condensed
@@ -611,7 +617,8 @@ class ProblemOne:
 
     def reset_warm_start(self) -> None:
         self._warm = _Warm()
-        for qp in (getattr(self, "_dense_qp", None), getattr(self, "_piqp", None)):
+        for qp in (getattr(self, "_dense_qp", None), getattr(self, "_piqp", None),
+                   getattr(self, "_ocp", None)):
             if qp is not None:
                 qp.reset()
 
