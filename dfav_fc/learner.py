@@ -43,6 +43,7 @@ from dfav_fc.core.discrepancy import (
     DiscrepancyEstimator,
     Measurement,
 )
+from dfav_fc.core.effectiveness import EffectivenessCheck
 from dfav_fc.core.library import (
     Library,
     augmented_dynamics,
@@ -250,6 +251,7 @@ class LearnerThread(SampleWatermark):
         self.registry = registry
         self._callbacks: list[UpdateCallback] = list(on_update)
         self._instability = instability or default_instability(self.library, params)
+        self._effectiveness = EffectivenessCheck(self.library, params)
         self._queue: queue.Queue[Measurement] = queue.Queue(maxsize=cfg.queue_size)
         self._estimator = DiscrepancyEstimator(params, cfg.gyro)
         self._buffer = DiscrepancyBuffer(self.library.n_features, cfg.buffer)
@@ -586,6 +588,10 @@ class LearnerThread(SampleWatermark):
         current = None if self.current is None else self.current.model
         ok, reason, metrics = gate(cand, current, th_h, y_h, self.config.max_abs_coef,
                                    probe, np.asarray(self.config.probe_limit))
+        if ok:
+            why = self._effectiveness.violation(flatten_coefficients(cand.coef))
+            if why is not None:
+                ok, reason = False, f"control effectiveness: {why}"
         with self._lock:
             self._last_gate = reason
             if not ok:

@@ -72,6 +72,16 @@ class ControlLoop:
         self._latency_s = lat
         self._latencies.append(lat)
 
+    def input_at(self, t_s: float) -> np.ndarray:
+        """The input the vehicle flew at instant ``t_s`` (the states' time base): the
+        command before ``u_applied`` until ``u_applied`` reached it, its state's instant
+        plus its latency. Realtime, samples measured in that interval arrive after the
+        step; paired with the newest command, they would teach the learner the command's
+        change as a function of the state (docs/learner.md, "Which input a sample flew")."""
+        if self._t_prev is not None and t_s < self._t_prev + self._latency_s:
+            return self._u_before
+        return self.u_applied
+
     def _within_period(self, v_s: float) -> float:
         """A reported time clipped to [0, one period]; non-finite counts as 0."""
         v = float(v_s)

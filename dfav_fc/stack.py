@@ -115,6 +115,7 @@ class FlightStack:
     """Estimator + commander + control loop + model gate + learner hand-off."""
 
     def __init__(self, config: StackConfig) -> None:
+        from dfav_fc.core.actuators import ActuatorLag
         from dfav_fc.core.params import ActuatorLimits
         from dfav_fc.core.trim import trim_hover
 
@@ -122,6 +123,7 @@ class FlightStack:
         self.estimator = Estimator(cfg.estimator)
         self.commander = Commander(cfg.commander)
         self.limits = ActuatorLimits()
+        self._actuator_lag = ActuatorLag(cfg.commander.params, self.limits)
         self.trim = trim_hover(cfg.commander.params, self.limits)
         self.loop = None
         self.gate: ModelGate | None = None
@@ -245,7 +247,8 @@ class FlightStack:
         if not est.valid or self.loop is None:
             return
         self._last_sample_us = t_us
-        m = Measurement(t_us, est.x, np.asarray(self.loop.u_applied, dtype=float),
+        u_act = self._actuator_lag.update(t_us, self.loop.input_at(t_us * 1e-6))
+        m = Measurement(t_us, est.x, u_act,
                         np.asarray(acc, dtype=float), np.asarray(gyro, dtype=float))
         if self._gov_feed is not None:
             # The gate's own Eq. 12 samples, on this thread: its verdicts are a function of
@@ -477,6 +480,7 @@ class FlightStack:
         self.commander.reset()
         self._ref_version = -1
         self._last_sample_us = -1
+        self._actuator_lag.reset()
 
     # ------------------------------------------------------------------ reporting
     @property

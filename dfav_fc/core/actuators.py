@@ -87,3 +87,43 @@ def input_bounds(params: VehicleParams, limits: ActuatorLimits) -> tuple[np.ndar
     lo = -hi
     lo[0] = 0.0
     return lo, hi
+
+
+class ActuatorLag:
+    """Where the actuators are: the commanded input through the fan's and vanes' first-order
+    lags (``ActuatorLimits.tau_*``), in actuator space as the plant integrates them.
+
+    Why: the fan lags its command by 50 ms, a whole control period. Eq. 12's discrepancy,
+    taken with the command, holds the lag's ``B (u_actuators - u_command)``; in closed loop
+    the command follows the state, so the learner fits the lag as state and thrust terms
+    (a thrust effectiveness cut by a quarter to a half, rate 'damping' of either sign, from
+    flight to flight: realtime and lockstep alike, docs/learner.md). The lags are known
+    physics, so the discrepancy is taken with the input the actuators have reached.
+    ``update`` advances it to a sample's time with the command flown since the last one;
+    a first sample, a time that does not increase, or a gap over ``max_gap_us`` restarts
+    it at the command."""
+
+    def __init__(self, params: VehicleParams, limits: ActuatorLimits,
+                 max_gap_us: int = 200_000) -> None:
+        self.params, self.limits, self.max_gap_us = params, limits, int(max_gap_us)
+        self.reset()
+
+    def reset(self) -> None:
+        self._t_us: int | None = None
+        self._omega = 0.0
+        self._delta = np.zeros(4)
+
+    def update(self, t_us: int, u_command: np.ndarray) -> np.ndarray:
+        alloc = allocate(u_command, self.params, self.limits)
+        t_us = int(t_us)
+        if self._t_us is None or not 0 < t_us - self._t_us <= self.max_gap_us:
+            self._omega, self._delta = alloc.omega_r_rad_s, alloc.delta_rad.copy()
+        else:
+            dt = (t_us - self._t_us) * 1e-6
+            lim = self.limits
+            a_fan = 1.0 - np.exp(-dt / lim.tau_fan_s) if lim.tau_fan_s > 0 else 1.0
+            a_vane = 1.0 - np.exp(-dt / lim.tau_vane_s) if lim.tau_vane_s > 0 else 1.0
+            self._omega += a_fan * (alloc.omega_r_rad_s - self._omega)
+            self._delta = self._delta + a_vane * (alloc.delta_rad - self._delta)
+        self._t_us = t_us
+        return inputs_from_actuators(self._omega, self._delta, self.params)

@@ -82,7 +82,8 @@ class ModelGate:
                          "refused_shape": 0, "refused_stale": 0, "refused_values": 0,
                          "refused_bounds": 0, "refused_bad": 0, "rollbacks": 0,
                          "refused_not_better": 0, "superseded": 0, "dwell_waits": 0,
-                         "urgent_replacements": 0, "prediction_rollbacks": 0}
+                         "urgent_replacements": 0, "prediction_rollbacks": 0,
+                         "refused_effectiveness": 0}
         self.last_refusal = ""
         self.events: list[tuple[float, str]] = []
         # Newest (epoch, version) offered per learner id; versions rolled back, per source.
@@ -108,6 +109,7 @@ class ModelGate:
         self._flying_since_us = -1           # samples newer than this judge the flying one
         self._replaced_at = -np.inf          # vehicle time of the last replacement
         self.last_verdict: dict = {}
+        self._effectiveness = None
 
     @property
     def gust_refits(self) -> int:
@@ -167,6 +169,9 @@ class ModelGate:
             return self._refuse("refused_values", "non-finite coefficients")
         if flat.size and float(np.max(np.abs(flat))) > self.max_abs_coef:
             return self._refuse("refused_bounds", f"a coefficient beyond +-{self.max_abs_coef:g}")
+        why = self._effectiveness_violation(flat)
+        if why is not None:
+            return self._refuse("refused_effectiveness", why)
         if src != NO_SOURCE:
             self._newest[src[0]] = (src[1], version)
         if self._pending is not None:
@@ -175,6 +180,20 @@ class ModelGate:
         self._pending_since_us = self._sample_us
         self._pending_dwelled = False
         return True
+
+    def _effectiveness_violation(self, flat: np.ndarray) -> str | None:
+        """The control-effectiveness check (``effectiveness.py``) on the controller's own
+        library and nominal parameters, built on the first offer (any learner's model,
+        the bus's included, passes it before it can fly)."""
+        if self._effectiveness is None:
+            from dfav_fc.core.effectiveness import EffectivenessCheck
+
+            prob = self.controller.problem
+            library = getattr(prob.discrepancy, "library", None)
+            if library is None:
+                return None
+            self._effectiveness = EffectivenessCheck(library, prob.params, prob.limits)
+        return self._effectiveness.violation(flat)
 
     def offer_record(self, record) -> bool:
         """Callback form for ``LearnerThread`` (receives a ``ModelRecord``)."""
