@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -43,6 +44,9 @@ from dfav_fc.loop import LoopOutput
 
 log = logging.getLogger("dfav_fc.stack")
 COMPUTE_RING = 20_000      # step times kept for the stats (the newest)
+# Control steps after which the process has imported what it needs: any module imported
+# later is reported (``FlightStack.imported_in_flight``).
+IMPORTS_SETTLED_STEPS = 20
 
 
 @dataclass(frozen=True)
@@ -124,6 +128,7 @@ class FlightStack:
         self.commander = Commander(cfg.commander)
         self.limits = ActuatorLimits()
         self._actuator_lag = ActuatorLag(cfg.commander.params, self.limits)
+        self._modules_in_flight: set[str] | None = None
         self.trim = trim_hover(cfg.commander.params, self.limits)
         self.loop = None
         self.gate: ModelGate | None = None
@@ -395,6 +400,9 @@ class FlightStack:
                 for obs in self.observers:
                     obs(now, est.x, out)
                 self.modes[out.action.mode] += 1
+                if self._modules_in_flight is None and sum(self.modes.values()) >= \
+                        IMPORTS_SETTLED_STEPS:
+                    self._modules_in_flight = set(sys.modules)
                 if out.action.reason:
                     self.fallback_reasons[out.action.reason] += 1
                 cmd = (float(out.omega_r_rad_s), np.asarray(out.delta_rad, dtype=float))
@@ -512,4 +520,14 @@ class FlightStack:
             # the observer restarted after a gap it could not integrate (L x dt >= 2)
             "observer_restarts": None if self.loop is None
             else self.loop.controller.observer_restarts,
+            "imported_in_flight": self.imported_in_flight(),
         }
+
+    def imported_in_flight(self) -> list[str]:
+        """Modules first imported after the first ``IMPORTS_SETTLED_STEPS`` control steps
+        (names, at most 20). An import on the control thread in flight stalls it: in
+        realtime the vehicle holds its last command meanwhile (a lazy scipy.signal import
+        once held it 0.5-2.7 s, and flights were lost; docs/reliability.md)."""
+        if self._modules_in_flight is None:
+            return []
+        return sorted(set(sys.modules) - self._modules_in_flight)[:20]

@@ -43,6 +43,15 @@ def test_quick_demo_flies_tracks_records_and_leaves_nothing_running(tmp_path):
     assert veh["model_updates_accepted"] >= 1, veh
     assert len(veh["model_versions_flown"]) >= 2 and veh["model_versions_flown"][0] == 0, veh
     assert veh["compute_median_ms"] is not None
+    # Nothing imported for the first time in flight, on the control thread: a lazy
+    # scipy.signal import at the watchdog's first verdict (0.25 s after the first model
+    # flew) once held realtime commands for 0.5-2.7 s, and flights were lost. Lockstep
+    # hides the stall; the daemon's own stats (its last log line) name such modules.
+    (stats_line,) = [ln for ln in (out_dir / "fc-dfav1.log").read_text().splitlines()
+                     if ln.startswith("dfav-fc stats: ")]
+    daemon = json.loads(stats_line.removeprefix("dfav-fc stats: "))
+    assert daemon["model_gate"]["applied"] >= 1
+    assert daemon["imported_in_flight"] == [], daemon["imported_in_flight"]
     rrd = Path(summary["recording"])
     assert rrd.exists() and rrd.stat().st_size > 10_000  # headless: recorded, not shown
     assert _our_processes(str(out_dir)) == []           # every process it started is gone

@@ -51,6 +51,7 @@ from typing import Any
 
 import zenoh
 
+from dfav_fc.adapters.model_key import load_model_key
 from dfav_fc.schema import (
     TYPE_BY_TOPIC,
     Message,
@@ -256,8 +257,6 @@ class Bus:
     def model_key(self) -> bytes:
         """The model signing key (read, or created, on first use; ``ModelKeyError``)."""
         if self._model_key is None:
-            from dfav_fc.adapters.model_key import load_model_key
-
             self._model_key = load_model_key(self.config.model_key_file)
         return self._model_key
 

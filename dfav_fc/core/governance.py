@@ -46,6 +46,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# At import, not in mse_per_output: imported lazily there, scipy.signal took 0.5-2.7 s on
+# the control thread at the watchdog's first verdict, 0.25 s after the first model flew,
+# and realtime flights were lost while the commands stood still (docs/reliability.md).
+from scipy.signal import lfilter
+
 N_OUT = 6
 
 
@@ -147,8 +152,6 @@ def mse_per_output(theta: np.ndarray, y: np.ndarray, coef_flat: np.ndarray | Non
         return np.mean(r ** 2, axis=0)
     if r.shape[0] < 2:
         return np.full(N_OUT, np.nan)
-    from scipy.signal import lfilter
-
     a = float(observer_alpha)
     # est_k = (1 - a) est_{k-1} + a r_k, started at the first residual (the observer has
     # been running before the window).

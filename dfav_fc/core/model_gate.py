@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dfav_fc.core.controller import Controller
+from dfav_fc.core.effectiveness import EffectivenessCheck
 from dfav_fc.core.governance import (
     GovernanceConfig,
     PredictionWindow,
@@ -109,7 +110,11 @@ class ModelGate:
         self._flying_since_us = -1           # samples newer than this judge the flying one
         self._replaced_at = -np.inf          # vehicle time of the last replacement
         self.last_verdict: dict = {}
-        self._effectiveness = None
+        # Built here, not at the first offer: that is on the control thread, in flight.
+        prob = controller.problem
+        library = getattr(prob.discrepancy, "library", None)
+        self._effectiveness = (EffectivenessCheck(library, prob.params, prob.limits)
+                               if library is not None else None)
 
     @property
     def gust_refits(self) -> int:
@@ -183,17 +188,9 @@ class ModelGate:
 
     def _effectiveness_violation(self, flat: np.ndarray) -> str | None:
         """The control-effectiveness check (``effectiveness.py``) on the controller's own
-        library and nominal parameters, built on the first offer (any learner's model,
-        the bus's included, passes it before it can fly)."""
-        if self._effectiveness is None:
-            from dfav_fc.core.effectiveness import EffectivenessCheck
-
-            prob = self.controller.problem
-            library = getattr(prob.discrepancy, "library", None)
-            if library is None:
-                return None
-            self._effectiveness = EffectivenessCheck(library, prob.params, prob.limits)
-        return self._effectiveness.violation(flat)
+        library and nominal parameters: any learner's model, the bus's included, passes it
+        before it can fly."""
+        return None if self._effectiveness is None else self._effectiveness.violation(flat)
 
     def offer_record(self, record) -> bool:
         """Callback form for ``LearnerThread`` (receives a ``ModelRecord``)."""
