@@ -200,8 +200,10 @@ def _hover(governance) -> tuple[float, dict]:
 
 @pytest.mark.slow
 def test_hover_fitted_model_that_flew_the_vehicle_off_is_rolled_back():
-    lost, counters = _hover(None)           # without governance: the vehicle is lost
-    assert lost > 5.0 and counters["applied"] == 1 and counters["rollbacks"] == 0, counters
+    # Without governance the hover-fitted model flies the vehicle metres off (3.6 m since
+    # the learner's samples carry the actuators' lags; beyond the 5 m stop before).
+    off, counters = _hover(None)
+    assert off > 2.0 and counters["applied"] == 1 and counters["rollbacks"] == 0, counters
     worst, counters = _hover(GovernanceConfig())
     assert counters["prediction_rollbacks"] == 1, counters
     assert worst < 0.2, (worst, counters)

@@ -133,18 +133,24 @@ def _far_state():
     return tr, x0
 
 
-@pytest.mark.parametrize("far", [False, True])
-def test_piqp_solves_the_sparse_qp_exactly(far):
-    """PIQP, on the same sparse QP the HPIPM path assembles, with its initial state fixed by
-    equal bounds, matches the independent IPOPT solution to its tolerance."""
-    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="piqp"), P)
+def _qp_case(prob: ProblemOne, far: bool):
+    """Hover 0.3 m off, or far off, tilted and in a gust (inputs saturate, slacks open):
+    the state, references, disturbance and initial guess of one QP."""
     tr, x0 = _far_state()
     if not far:
         x0 = tr.x.copy()
         x0[0] += 0.3
     xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
     d = np.array([3.0, -3.0, 0.5, 0.0, 0.0, 0.0]) if far else np.zeros(6)
-    w = prob._initial_guess(x0, xref, uref)
+    return x0, xref, uref, d, prob._initial_guess(x0, xref, uref)
+
+
+@pytest.mark.parametrize("far", [False, True])
+def test_piqp_solves_the_sparse_qp_exactly(far):
+    """PIQP, on the same sparse QP the HPIPM path assembles, with its initial state fixed by
+    equal bounds, matches the independent IPOPT solution to its tolerance."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="piqp"), P)
+    x0, xref, uref, d, w = _qp_case(prob, far)
     args = (w, x0, xref.T, uref.T, d, np.zeros(0))
     ref = _sparse_solution(prob, args)
     got = prob._piqp.solve(*prob._sparse_buf(*args))
@@ -222,13 +228,7 @@ def test_hpipm_through_its_own_interface_solves_the_sparse_qp(far):
     prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp"), P)
     warm = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp",
                                 qp_warm_start=True), P)
-    tr, x0 = _far_state()
-    if not far:
-        x0 = tr.x.copy()
-        x0[0] += 0.3
-    xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
-    d = np.array([3.0, -3.0, 0.5, 0.0, 0.0, 0.0]) if far else np.zeros(6)
-    w = prob._initial_guess(x0, xref, uref)
+    x0, xref, uref, d, w = _qp_case(prob, far)
     for shift in (0.0, 0.2):          # 0.2: w's x_0 is not the state, dx_0 = -0.2 m
         w_k = w.copy()
         w_k[0] += shift

@@ -112,9 +112,17 @@ class ActuatorLag:
         self._t_us: int | None = None
         self._omega = 0.0
         self._delta = np.zeros(4)
+        self._alloc: tuple[np.ndarray, Allocation] | None = None
+
+    def _actuators(self, u_command: np.ndarray) -> Allocation:
+        """The command's actuators; allocated once per command (5 samples share one)."""
+        u = np.asarray(u_command, dtype=float)
+        if self._alloc is None or not np.array_equal(u, self._alloc[0]):
+            self._alloc = (u.copy(), allocate(u, self.params, self.limits))
+        return self._alloc[1]
 
     def update(self, t_us: int, u_command: np.ndarray) -> np.ndarray:
-        alloc = allocate(u_command, self.params, self.limits)
+        alloc = self._actuators(u_command)
         t_us = int(t_us)
         if self._t_us is None or not 0 < t_us - self._t_us <= self.max_gap_us:
             self._omega, self._delta = alloc.omega_r_rad_s, alloc.delta_rad.copy()

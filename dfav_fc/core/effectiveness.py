@@ -24,12 +24,10 @@ import casadi as ca
 import numpy as np
 
 from dfav_fc.core.library import OUTPUT_NAMES, Library, discrepancy_xdot
-from dfav_fc.core.model import NU, NX, model_functions
+from dfav_fc.core.model import INPUT_NAMES, NU, NX, model_functions
+from dfav_fc.core.mpc import DYN_ROWS
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.trim import trim_hover
-
-DYN_ROWS = (3, 4, 5, 9, 10, 11)      # accelerations and angular accelerations of x_dot
-INPUT_NAMES = ("thrust", "vane_roll", "vane_pitch", "vane_yaw")
 
 
 @dataclass(frozen=True)
@@ -61,10 +59,6 @@ def probe_points(params: VehicleParams, limits: ActuatorLimits | None = None
     return pts
 
 
-def _growth(a: np.ndarray) -> float:
-    return float(np.max(np.linalg.eigvals(a).real))
-
-
 class EffectivenessCheck:
     """``violation(coef)``: why a model's control effectiveness is implausible, or None."""
 
@@ -82,16 +76,8 @@ class EffectivenessCheck:
         self._b_corr = ca.Function("effectiveness_corr", [x, u, c],
                                    [ca.jacobian(corr, u)[rows, :]])
         b_phys = ca.Function("effectiveness_phys", [x, u], [ca.jacobian(phys, u)[rows, :]])
-        self._a_aug = ca.Function("growth_aug", [x, u, c], [ca.jacobian(phys + corr, x)])
-        a_phys = ca.Function("growth_phys", [x, u], [ca.jacobian(phys, x)])
         self._points = probe_points(params, limits)
         self._phys = [np.asarray(b_phys(xp, up)) for xp, up in self._points]
-        self._growth_phys = [_growth(np.asarray(a_phys(xp, up))) for xp, up in self._points]
-
-    def growth_increase_1_s(self, coef_flat: np.ndarray) -> float:
-        """How much faster the model's own fastest mode grows than physics' (1/s)."""
-        return max(_growth(np.asarray(self._a_aug(xp, up, coef_flat))) - g
-                   for (xp, up), g in zip(self._points, self._growth_phys, strict=True))
 
     def violation(self, coef_flat: np.ndarray) -> str | None:
         b = self.band

@@ -77,6 +77,9 @@ def library() -> ct.CDLL:
     if _lib_cache:
         return _lib_cache[0]
     lib = ct.CDLL(os.path.join(os.path.dirname(ca.__file__), "libhpipm.so"))
+    # HPIPM >= 2025-08 (no nsbx/nsbu/nsg; set_all takes idxs_rev): what CasADi 3.7+ ships.
+    if not hasattr(lib, "d_ocp_qp_set_idxs_rev") or hasattr(lib, "d_ocp_qp_dim_set_nsbx"):
+        raise RuntimeError("this libhpipm.so predates the interface dfav binds (2025-08)")
     size = ct.c_size_t
     for name in ("dim", "", "sol", "ipm_arg", "ipm_ws"):
         f = getattr(lib, f"d_ocp_qp{'_' + name if name else ''}_strsize")
@@ -97,7 +100,6 @@ def library() -> ct.CDLL:
         getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}").argtypes = [ct.POINTER(ct.c_double), _P]
     lib.d_ocp_qp_ipm_arg_set_iter_max.argtypes = [ip, _P]
     lib.d_ocp_qp_ipm_arg_set_warm_start.argtypes = [ip, _P]
-    # HPIPM >= 2025-08 (no nsbx/nsbu/nsg; set_all takes idxs_rev): what CasADi 3.7+ ships.
     lib.d_ocp_qp_set_all.argtypes = ([_DPP] * 8 + [_IPP, _DPP, _DPP, _IPP, _DPP, _DPP]
                                      + [_DPP] * 8 + [_IPP, _IPP, _DPP, _DPP, _P])
     for side in ("lg", "ug", "lbu", "ubu"):
@@ -107,8 +109,6 @@ def library() -> ct.CDLL:
     lib.d_ocp_qp_ipm_get_status.argtypes = [_P, ip]
     lib.d_ocp_qp_ipm_get_iter.argtypes = [_P, ip]
     lib.d_ocp_qp_sol_get_all.argtypes = [_P] + [_DPP] * 11
-    if not hasattr(lib, "d_ocp_qp_set_idxs_rev") or hasattr(lib, "d_ocp_qp_dim_set_nsbx"):
-        raise RuntimeError("this libhpipm.so predates the interface dfav binds (2025-08)")
     _lib_cache.append(lib)
     return lib
 

@@ -174,7 +174,9 @@ class ModelGate:
             return self._refuse("refused_values", "non-finite coefficients")
         if flat.size and float(np.max(np.abs(flat))) > self.max_abs_coef:
             return self._refuse("refused_bounds", f"a coefficient beyond +-{self.max_abs_coef:g}")
-        why = self._effectiveness_violation(flat)
+        # Any learner's model, the bus's included, passes the control-effectiveness check
+        # (effectiveness.py) before it can fly.
+        why = None if self._effectiveness is None else self._effectiveness.violation(flat)
         if why is not None:
             return self._refuse("refused_effectiveness", why)
         if src != NO_SOURCE:
@@ -185,12 +187,6 @@ class ModelGate:
         self._pending_since_us = self._sample_us
         self._pending_dwelled = False
         return True
-
-    def _effectiveness_violation(self, flat: np.ndarray) -> str | None:
-        """The control-effectiveness check (``effectiveness.py``) on the controller's own
-        library and nominal parameters: any learner's model, the bus's included, passes it
-        before it can fly."""
-        return None if self._effectiveness is None else self._effectiveness.violation(flat)
 
     def offer_record(self, record) -> bool:
         """Callback form for ``LearnerThread`` (receives a ``ModelRecord``)."""

@@ -681,27 +681,13 @@ class ProblemOne:
         self._timed(t0, t1)
         return qp.success, qp.status, qp.dw, qp.cost
 
-    def _qp_piqp(self, args) -> tuple[bool, str, np.ndarray, float]:
+    def _qp_sparse(self, args, solver=None) -> tuple[bool, str, np.ndarray, float]:
+        """The sparse QP (compiled data on buffers) by ``solver``: HPIPM through CasADi by
+        default, or ``PiqpQp`` / ``HpipmOcpQp`` (the same ``solve`` signature)."""
         t0 = time.perf_counter()
         data = self._sparse_buf(*args)
         t1 = time.perf_counter()
-        qp = self._piqp.solve(*data)
-        self._timed(t0, t1)
-        return qp.success, qp.status, qp.dw, qp.cost
-
-    def _qp_ocp(self, args) -> tuple[bool, str, np.ndarray, float]:
-        t0 = time.perf_counter()
-        data = self._sparse_buf(*args)
-        t1 = time.perf_counter()
-        qp = self._ocp.solve(*data)
-        self._timed(t0, t1)
-        return qp.success, qp.status, qp.dw, qp.cost
-
-    def _qp_sparse(self, args) -> tuple[bool, str, np.ndarray, float]:
-        t0 = time.perf_counter()
-        data = self._sparse_buf(*args)
-        t1 = time.perf_counter()
-        qp = self._hpipm.solve(*data)
+        qp = (solver or self._hpipm).solve(*data)
         self._timed(t0, t1)
         return qp.success, qp.status, qp.dw, qp.cost
 
@@ -712,12 +698,13 @@ class ProblemOne:
         self.last_timing = {}
         for it in range(1, self.config.sqp_iter + 1):
             args = (w, x0, xr, ur, d, coef)
-            if self.config.qp_solver == "hpipm":
+            qp = self.config.qp_solver
+            if qp == "hpipm":
                 success, status, dw, cost = self._qp_sparse(args)
             else:
-                first = {"daqp": self._qp_dense, "piqp": self._qp_piqp,
-                         "hpipm-ocp": self._qp_ocp}[self.config.qp_solver]
-                success, status, dw, cost = first(args)
+                success, status, dw, cost = (
+                    self._qp_dense(args) if qp == "daqp" else
+                    self._qp_sparse(args, self._piqp if qp == "piqp" else self._ocp))
                 if not success:
                     # The hard QPs of a transient (a velocity step at a trajectory's end, a
                     # learned model whose prediction grows fast over the horizon) can stop
