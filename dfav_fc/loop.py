@@ -77,7 +77,7 @@ class ControlLoop:
         command before ``u_applied`` until ``u_applied`` reached it, its state's instant
         plus its latency. Realtime, samples measured in that interval arrive after the
         step; paired with the newest command, they would teach the learner the command's
-        change as a function of the state (docs/learner.md, "Which input a sample flew")."""
+        change as a function of the state (docs/learner.md, "What a sample pairs with")."""
         if self._t_prev is not None and t_s < self._t_prev + self._latency_s:
             return self._u_before
         return self.u_applied
