@@ -242,14 +242,16 @@ def test_three_vehicles_fly_concurrently_on_separate_topics(tmp_path):
     assert list(vehicles) == ["dfav1", "dfav2", "dfav3"]
     assert [vehicles[v]["trajectory"] for v in vehicles] == \
         ["helix", "takeoff_bank_turn", "helix"]
-    # Deterministic in lockstep, measured (largest axis MAE; model updates accepted):
-    # dfav1 3.14 cm, 3; dfav2 1.64 cm, 2; dfav3 2.91 cm, 2. Honest margins over those.
+    # Deterministic in lockstep, measured (largest axis MAE): dfav1 3.14 cm, dfav2 1.64 cm,
+    # dfav3 2.91 cm. Honest margins over those.
     worst_mae_m = {"dfav1": 0.04, "dfav2": 0.022, "dfav3": 0.04}
     for vid, v in vehicles.items():
         assert v["samples"] >= 160, vid             # the whole 8 s trajectory at 20 Hz
         assert max(v["mae_m"].values()) < worst_mae_m[vid], (vid, v["mae_m"])   # its own
-        assert v["model_updates_accepted"] >= 1, (vid, v)      # each learned and flew it
-        assert v["model_versions_flown"][0] == 0 and len(v["model_versions_flown"]) >= 2, v
+        # Case 0: the plant is the controller's model. Each learner fits baselines and its
+        # gate refuses them all (none beats physics), so no model flies: before the
+        # learner's samples carried the actuators' lags, each fitted the lag and flew it.
+        assert v["models_published"] == 0 and v["model_versions_flown"] == [0], (vid, v)
         assert v["foreign_messages"] == 0, vid        # its topics carried only its own id
         assert v["compute_median_ms"] is not None, vid
 
