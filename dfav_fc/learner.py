@@ -134,6 +134,7 @@ class LearnerConfig:
 # collinear, and the fit split them into an anti-drag term (a_x = +2.7 vb_x - 4.6
 # sin(theta)) that flew the helix start off by up to 1.4 m (docs/results.md, daemon
 # flights). ``LearnerConfig()``'s own defaults are the paper's longer windows.
+DETECTIONS_KEPT = 32          # divergence times kept for status(): more than a poll can miss
 STACK_LEARNER = LearnerConfig(baseline_samples=800, recovery_samples=150)
 
 
@@ -266,6 +267,10 @@ class LearnerThread(SampleWatermark):
         self._last_error: str | None = None
         self._last_gate: str | None = None
         self._last_detection_t_us: int | None = None
+        # (detection, onset) times of the newest divergences: a poller that sees the counter
+        # jump by two between its polls reports two events, each at its own time.
+        self._detections: collections.deque[tuple[int, int | None]] = collections.deque(
+            maxlen=DETECTIONS_KEPT)
         self._stopped_reason: str | None = None
         self._consecutive_errors = 0
         self.current: ModelRecord | None = None
@@ -350,6 +355,7 @@ class LearnerThread(SampleWatermark):
                 "current_version": None if cur is None else cur.version,
                 "diverged": bool(self._detector is not None and self._detector.diverged),
                 "last_detection_t_us": self._last_detection_t_us,
+                "detections": [list(d) for d in self._detections],
             }
 
     # ------------------------------------------------------------------ learner side
@@ -430,6 +436,10 @@ class LearnerThread(SampleWatermark):
             with self._lock:
                 self._counters["divergences"] += 1
                 self._last_detection_t_us = st.detection_t_us
+                self._detections.append((int(st.detection_t_us if st.detection_t_us
+                                             is not None else ds.t_us),
+                                         None if st.onset_t_us is None
+                                         else int(st.onset_t_us)))
             # Samples from the first over-bound one on are post-change data.
             dc = self.config.divergence
             recent = self._buffer.window(max(dc.k_on, dc.window) + 1).t_us

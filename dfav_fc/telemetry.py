@@ -326,18 +326,22 @@ class LearnerPublisher:
         version = st.get("current_version")
         for name, kind in (("divergences", "divergence"), ("gate_rejections", "update_rejected")):
             n = int(counters.get(name, 0))
-            if n > self._seen.get(name, 0):
-                if kind == "divergence":
-                    det = st.get("last_detection_t_us")
-                    onset = st.get("last_onset_t_us")   # if the learner reports it
+            new = n - self._seen.get(name, 0)
+            if new > 0 and kind == "divergence":
+                # One event per divergence, each at its own time: two within one poll
+                # period are two (the learner keeps its newest detections for this).
+                kept = [tuple(d) for d in st.get("detections", [])][-new:]
+                if not kept:                    # a learner that reports only the last one
+                    kept = [(st.get("last_detection_t_us"), st.get("last_onset_t_us"))]
+                kept = [(None, None)] * (new - len(kept)) + kept
+                for det, onset in kept:
                     latency = (None if det is None or onset is None
                                else (int(det) - int(onset)) * 1e-6)
                     events.append(self.event(kind, "prediction error grows faster than the "
                                              "model's instability", version, latency,
                                              t_us=det if det is not None else None))
-                else:
-                    events.append(self.event(kind, str(st.get("last_gate_reason") or ""),
-                                             version))
+            elif new > 0:
+                events.append(self.event(kind, str(st.get("last_gate_reason") or ""), version))
             self._seen[name] = n
         alive = bool(st.get("alive"))
         if self._alive is not None and alive != self._alive:

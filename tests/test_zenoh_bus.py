@@ -396,3 +396,44 @@ def test_learner_process_closes_the_loop(loop, tmp_path):
     assert summary["input"]["measurements"] >= 200
     assert summary["learner"]["current_version"] >= 1
     assert (tmp_path / "registry" / "latest.json").exists()   # persisted for a restart
+
+
+def test_two_divergences_between_polls_are_two_events(buses):
+    """The demo and the ground station count divergences as the events on the bus; the
+    publisher polls the learner's status a few times a second, so two detections within one
+    poll period must still arrive as two events, each at its own detection time (CI's
+    learner process polled twice as often as the daemon's thread and counted 5 to its 4)."""
+    hub, spoke = buses
+    got: list[LearnerEvent] = []
+    hub.subscribe("learner", got.append)
+
+    class StatusOnly:            # the status() a LearnerThread reports, at two instants
+        current = None
+        st = {"alive": True, "counters": {"divergences": 0}, "detections": [],
+              "current_version": 3}
+
+        def add_callback(self, fn):
+            pass
+
+        def status(self):
+            return self.st
+
+    learner = StatusOnly()
+    lp = LearnerPublisher(spoke, VID, learner, serve_latest=False)
+    deadline = time.monotonic() + 10.0
+    while not got and time.monotonic() < deadline:   # until the subscription has spread
+        lp.event("learner_up")
+        time.sleep(0.05)
+    assert got
+    assert lp.poll() == []
+    learner.st = {"alive": True, "counters": {"divergences": 2}, "current_version": 3,
+                  "detections": [[1_000_000, 900_000], [1_400_000, 1_300_000]]}
+    events = lp.poll()
+    assert [(e.kind, e.t_us) for e in events] == [("divergence", 1_000_000),
+                                                  ("divergence", 1_400_000)]
+    assert [e.detection_latency_s for e in events] == pytest.approx([0.1, 0.1])
+    assert lp.poll() == []                               # nothing new: nothing sent
+    deadline = time.monotonic() + 5.0
+    while len([e for e in got if e.kind == "divergence"]) < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert sorted(e.t_us for e in got if e.kind == "divergence") == [1_000_000, 1_400_000]
