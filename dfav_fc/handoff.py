@@ -200,9 +200,11 @@ class ModelHandoff:
         if flush is not None:
             flush(force)
 
-    def before_step(self, t_s: float) -> int | None:
-        """Hand over what is due at ``t_s`` and apply it; returns the applied version."""
-        t_us = int(round(t_s * 1e6))
+    def before_step(self, t_s: float, vehicle_t_us: int | None = None) -> int | None:
+        """Hand over what is due at ``t_s`` and apply it; returns the applied version.
+        ``vehicle_t_us``: the same instant in vehicle time, which fit times and sample
+        times are in (realtime the loop's clock is the daemon's; lockstep: the same)."""
+        t_us = int(round(t_s * 1e6)) if vehicle_t_us is None else int(vehicle_t_us)
         cutoff_us = t_us - int(round(self.config.budget_s * 1e6))
         self.flush_samples()
         if self.config.lockstep and self.learner is not None:

@@ -61,7 +61,8 @@ class ControlLoop:
         self._u_before = self.u_applied.copy()   # the command before u_applied
         self._latency_s = 0.0                    # of u_applied: state instant -> sent
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
-        self._t_prev: float | None = None
+        self._t_prev: float | None = None        # the newest step's state instant
+        self._t_step: float | None = None        # the newest step's instant (its command's)
         self.steps = 0
 
     def command_latency(self, latency_s: float) -> None:
@@ -73,12 +74,13 @@ class ControlLoop:
         self._latencies.append(lat)
 
     def input_at(self, t_s: float) -> np.ndarray:
-        """The input the vehicle flew at instant ``t_s`` (the states' time base): the
-        command before ``u_applied`` until ``u_applied`` reached it, its state's instant
-        plus its latency. Realtime, samples measured in that interval arrive after the
-        step; paired with the newest command, they would teach the learner the command's
-        change as a function of the state (docs/learner.md, "What a sample pairs with")."""
-        if self._t_prev is not None and t_s < self._t_prev + self._latency_s:
+        """The input the vehicle flew at instant ``t_s`` (the loop's clock): the command
+        before ``u_applied`` until ``u_applied`` reached it, its step's instant plus its
+        latency (the latency is measured from the step, not from its state's older
+        instant). Realtime, samples measured in that interval arrive after the step; paired
+        with the newest command, they would teach the learner the command's change as a
+        function of the state (docs/learner.md, "What a sample pairs with")."""
+        if self._t_step is not None and t_s < self._t_step + self._latency_s:
             return self._u_before
         return self.u_applied
 
@@ -95,9 +97,12 @@ class ControlLoop:
 
     def _input_over_last_period(self, dt_s: float) -> np.ndarray:
         """The input the vehicle flew since the last step, as the observer must see it:
-        the command before for the newest command's latency, then the newest (the model
-        is affine in u, so the time-weighted mean is exact for it)."""
-        lag = min(self._latency_s, dt_s) if self.latency_aware else 0.0
+        the command before until the newest reached the vehicle (its step's instant plus
+        its latency, from the last state's instant on), then the newest (the model is
+        affine in u, so the time-weighted mean is exact for it)."""
+        age = 0.0 if self._t_step is None or self._t_prev is None else \
+            self._t_step - self._t_prev
+        lag = min(age + self._latency_s, dt_s) if self.latency_aware else 0.0
         if lag <= 0.0:
             return self.u_applied
         w = lag / dt_s
@@ -139,6 +144,7 @@ class ControlLoop:
         alloc = allocate(action.u, self.params, self.limits)
         self._u_before = self.u_applied
         self.u_applied = alloc.u_achieved
+        self._t_step = t_s
         self._latency_s = 0.0            # until the adapter reports this command's latency
         self.steps += 1
         return LoopOutput(t_s, alloc.omega_r_rad_s, alloc.delta_rad, alloc.u_achieved, alloc,

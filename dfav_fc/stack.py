@@ -150,6 +150,10 @@ class FlightStack:
         self._n_compute = 0
         self.load = 0.0
         self._t_last = 0.0
+        # Vehicle time (samples, estimates, fit times) minus the loop's clock, at the newest
+        # step: 0 in lockstep (one clock); realtime the loop runs on the daemon's wall clock
+        # (seconds since it started) and the vehicle stamps its own (since its boot).
+        self._vehicle_ahead_us = 0
         self._last_sample_us = -1
         self._gov_feed = None              # (DiscrepancyEstimator, library row): gate's samples
 
@@ -238,6 +242,14 @@ class FlightStack:
     def on_attitude(self, t_us: int, q_wxyz, rates_frd_rad_s) -> bool:
         return self.estimator.on_attitude_quaternion(t_us, q_wxyz, rates_frd_rad_s)
 
+    def loop_time_s(self, t_us: int) -> float:
+        """A vehicle-time instant on the loop's clock. Realtime the two differ by when the
+        vehicle and the daemon started: compared unconverted, every sample paired with the
+        command before the one it flew (a vehicle started after the daemon; 40 ms late on
+        average, which the learner fitted as extra rate damping) or the newest one too
+        early, and fit times scheduled models as far off as that difference."""
+        return (int(t_us) - self._vehicle_ahead_us) * 1e-6
+
     def _learner_sample(self, t_us: int, acc, gyro) -> None:
         """The discrepancy data of Eq. 12 at the IMU rate, with the commanded input."""
         # Only samples in step with vehicle time reach the learner: in order, and (lockstep)
@@ -252,7 +264,7 @@ class FlightStack:
         if not est.valid or self.loop is None:
             return
         self._last_sample_us = t_us
-        u_act = self._actuator_lag.update(t_us, self.loop.input_at(t_us * 1e-6))
+        u_act = self._actuator_lag.update(t_us, self.loop.input_at(self.loop_time_s(t_us)))
         m = Measurement(t_us, est.x, u_act,
                         np.asarray(acc, dtype=float), np.asarray(gyro, dtype=float))
         if self._gov_feed is not None:
@@ -280,6 +292,8 @@ class FlightStack:
     def observe(self, now_s: float, query_us: int) -> StateEstimate:
         """The state estimate for ``query_us``, handed to the commander (no control)."""
         self._t_last = now_s
+        if not self.config.lockstep:
+            self._vehicle_ahead_us = int(query_us) - int(round(now_s * 1e6))
         est = self.estimator.estimate(query_us)
         self._est = est
         if est.valid:
@@ -327,7 +341,7 @@ class FlightStack:
         in shadow mode nothing is flown (learned, checked, published only)."""
         if not self.config.apply_models or self.handoff is None:
             return None
-        return self.handoff.before_step(now_s)
+        return self.handoff.before_step(now_s, int(round(now_s * 1e6)) + self._vehicle_ahead_us)
 
     def _observer_held(self) -> bool:
         """The disturbance observer (MPC-CFC, learned-dob) holds its estimate while a

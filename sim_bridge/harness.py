@@ -73,7 +73,7 @@ class StopFlight(Exception):
 def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
         on_step: Callable[[float, StackCommand, np.ndarray], None] | None = None,
         before_first_step: Callable[[FlightStack, float], None] | None = None,
-        latency_s: float = 0.0) -> HarnessResult:
+        latency_s: float = 0.0, clock_behind_s: float = 0.0) -> HarnessResult:
     """Fly ``duration_s`` of vehicle time in lockstep; ``on_step(t_s, cmd, x_true)`` sees
     each step, ``before_first_step`` (e.g. arm and start a trajectory) runs once the stack
     has the t = 0 sensors.
@@ -81,7 +81,11 @@ def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
     ``latency_s`` (a multiple of the plant step, below one period): each command reaches
     the vehicle this long after the state it was computed for, which flies the previous
     one until then; the stack is told, as the realtime daemon tells it its compute time.
-    Deterministic, so a realtime weakness can be tested at any machine speed."""
+    Deterministic, so a realtime weakness can be tested at any machine speed.
+
+    ``clock_behind_s``: the stack's clock runs this far behind vehicle time, as the
+    realtime daemon's (seconds since it started) runs behind a vehicle's (since its boot);
+    ``on_step`` still sees vehicle time."""
     if vehicle.config.clock != "lockstep":
         raise ValueError("the in-process harness runs in lockstep")
     period_us = stack.config.period_us
@@ -102,14 +106,15 @@ def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
         for _ in range(n_steps):
             t_us = vehicle._last_imu_us
             t_s = t_us * 1e-6
+            t_loop_s = t_s - clock_behind_s
             if not started:
                 if before_first_step is not None:
-                    stack.observe(t_s, t_us)
-                    before_first_step(stack, t_s)
+                    stack.observe(t_loop_s, t_us)
+                    before_first_step(stack, t_loop_s)
                 started = True
             vehicle._trigger_us, vehicle._answered = t_us, False
             x_true = vehicle.plant.x.copy()
-            cmd = stack.step(t_s, t_us)
+            cmd = stack.step(t_loop_s, t_us)
             controls, armed = stack.actuator_controls(cmd)
             end = vehicle._tick + vehicle._period_ticks
             if lag_ticks:

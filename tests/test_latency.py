@@ -19,14 +19,15 @@ P = VehicleParams()
 TARGET = (2.0, 1.0, -4.0)
 
 
-def _stack(controller: str) -> FlightStack:
+def _stack(controller: str, lockstep: bool = True) -> FlightStack:
     stack = FlightStack(StackConfig(controller=controller, ground_hold=False,
-                                    commander=CommanderConfig(params=P)))
+                                    lockstep=lockstep, commander=CommanderConfig(params=P)))
     stack.build_controller()
     return stack
 
 
-def _go_to(stack: FlightStack, latency_s: float, duration_s: float = 7.0) -> dict:
+def _go_to(stack: FlightStack, latency_s: float, duration_s: float = 7.0,
+           clock_behind_s: float = 0.0) -> dict:
     """From a hover at (0, 0, -2) to TARGET (the MAVProxy session's leg)."""
     x0 = np.zeros(12)
     x0[2] = -2.0
@@ -46,7 +47,7 @@ def _go_to(stack: FlightStack, latency_s: float, duration_s: float = 7.0) -> dic
             raise harness.StopFlight()
 
     res = harness.fly(stack, vehicle, duration_s, on_step=on_step, before_first_step=start,
-                      latency_s=latency_s)
+                      latency_s=latency_s, clock_behind_s=clock_behind_s)
     ctrl = stack.loop.controller
     return {**worst, "end_m": float(np.linalg.norm(res.x_true[-1, 0:3] - TARGET)),
             "fallbacks": sum(v for k, v in ctrl.counters.items() if k.startswith("fallback"))}
@@ -64,6 +65,29 @@ def test_with_20_ms_of_latency_the_observer_controller_flies_as_without_it():
     aware = _go_to(_stack("learned-dob"), 0.02)
     assert aware["err_m"] < 0.05 and aware["tilt_deg"] < 10.0, aware
     assert aware["end_m"] < 0.02 and aware["fallbacks"] == 0, aware
+
+
+def test_what_a_learner_sample_pairs_with_does_not_depend_on_when_the_daemon_started():
+    """Realtime, the loop runs on the daemon's clock and the samples carry the vehicle's.
+    Each sample must pair with the input the vehicle flew at its instant whatever the two
+    clocks' difference: compared unconverted, a vehicle booted after the daemon paired every
+    sample with the command before the one it flew (the realtime learner then fitted
+    -9 1/s of rate damping into a plant that had none), one booted before it paired every
+    sample with the newest command from the step's instant on."""
+    paired = {}
+    for behind_s in (0.0, 30.0, -30.0):
+        stack = _stack("cfc", lockstep=False)
+        got = []
+        stack.sample_sinks.append(lambda m, got=got: got.append((m.t_us, m.u.copy())))
+        _go_to(stack, 0.02, duration_s=3.0, clock_behind_s=behind_s)
+        paired[behind_s] = got
+    t0 = [t for t, _ in paired[0.0]]
+    u0 = np.array([u for _, u in paired[0.0]])
+    assert len(t0) > 200 and np.ptp(u0[:, 1:], axis=0).max() > 1e-3   # the vanes moved
+    for behind_s in (30.0, -30.0):
+        assert [t for t, _ in paired[behind_s]] == t0
+        np.testing.assert_allclose(np.array([u for _, u in paired[behind_s]]), u0,
+                                   rtol=0, atol=1e-6)
 
 
 def test_reported_latency_is_clipped_and_without_it_the_loop_is_unchanged():

@@ -141,6 +141,24 @@ def gate_for(ctrl):
     return gate, ModelHandoff(gate, HandoffConfig(lockstep=False))
 
 
+def test_a_fitted_model_is_due_in_vehicle_time(loop):
+    """A model's due time is its fit time (vehicle time) plus the budget; realtime the
+    loop's clock counts from the daemon's start, so the step says which vehicle instant it
+    is. Compared with the loop's clock, a vehicle booted an hour before the daemon would
+    have its models wait an hour."""
+    ctrl = loop.controller
+    gate, handoff = gate_for(ctrl)
+    v = ctrl.model_version + 1
+    t_fit_us = 3_600_000_000                              # an hour after the vehicle's boot
+    msg = update(v)
+    assert handoff.offer(v, msg.feature_names, msg.coef, output_names=msg.output_names,
+                         t_fit_us=t_fit_us)
+    budget_us = int(round(handoff.config.budget_s * 1e6))
+    assert handoff.before_step(2.0, t_fit_us + budget_us - 1) is None    # loop clock: 2 s
+    assert handoff.before_step(2.05, t_fit_us + budget_us) == v
+    assert ctrl.model_version == v
+
+
 def test_model_update_applied_without_rebuild(buses, loop):
     hub, spoke = buses
     ctrl = loop.controller
