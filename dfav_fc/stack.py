@@ -37,6 +37,7 @@ from dfav_fc.core.modes import (
     Commander,
     CommanderConfig,
     Guidance,
+    Mode,
     VehicleState,
 )
 from dfav_fc.handoff import HandoffConfig, ModelHandoff
@@ -263,6 +264,11 @@ class FlightStack:
         est = self.estimator.estimate(t_us)
         if not est.valid or self.loop is None:
             return
+        if self.commander.touching_down:
+            # The ground's reaction is not free-flight dynamics (as for the observer's hold):
+            # neither the learner nor the governance learns or judges from it.
+            self.counters["learner_samples_touching_down"] += 1
+            return
         self._last_sample_us = t_us
         u_act = self._actuator_lag.update(t_us, self.loop.input_at(self.loop_time_s(t_us)))
         m = Measurement(t_us, est.x, u_act,
@@ -339,6 +345,7 @@ class FlightStack:
     def take_models(self, now_s: float) -> int | None:
         """Models due at ``now_s`` through the hand-off and the gate (top of a period);
         in shadow mode nothing is flown (learned, checked, published only)."""
+        self.gate.set_aside(self.commander.mode == Mode.LAND)
         if not self.config.apply_models or self.handoff is None:
             return None
         return self.handoff.before_step(now_s, int(round(now_s * 1e6)) + self._vehicle_ahead_us)

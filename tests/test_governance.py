@@ -309,3 +309,32 @@ def test_a_model_change_is_bumpless_for_the_observer(dob_loop):
     ctrl.observe(x, u, 0.05)                 # and the observer goes on from there
     assert np.all(np.isfinite(ctrl.disturbance_estimate))
     ctrl.dob.reset()
+
+
+def test_a_landing_sets_the_model_aside_and_a_cancelled_one_brings_it_back(loop):
+    """While landing the controller flies physics (and its observer) and nothing new is
+    applied; when the landing ends without touching down (cancelled: hold) the model that
+    flew comes back, under the same watch."""
+    ctrl = loop.controller
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    gate = ModelGate(ctrl, NAMES, governance=GovernanceConfig())
+    rng = np.random.default_rng(1)
+    t = _feed(gate, 0.0, 1.0, -0.8, rng)
+    assert gate.offer(1, NAMES, _offset_model(-0.8)) and gate.apply_pending(t) == 1
+    flown = ctrl.coef.copy()
+    assert gate.set_aside(True) and gate.aside
+    assert ctrl.model_version == 0 and not np.any(ctrl.coef)         # physics
+    assert not gate.set_aside(True)                                  # already aside
+    t = _feed(gate, t, 2.0, -0.8, rng)
+    assert gate.offer(2, NAMES, _offset_model(-0.9))
+    assert gate.apply_pending(t + 10.0) is None                      # none while landing
+    assert ctrl.model_version == 0
+    assert gate.set_aside(False) and not gate.aside
+    assert ctrl.model_version == 1
+    np.testing.assert_array_equal(ctrl.coef, flown)
+    assert gate.counters["set_aside"] == 1 and gate.counters["rollbacks"] == 0
+    # Nothing flying: aside changes nothing, but still nothing is applied meanwhile.
+    ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+    assert not gate.set_aside(True)
+    assert gate.apply_pending(t + 20.0) is None
+    assert not gate.set_aside(False) and ctrl.model_version == 0

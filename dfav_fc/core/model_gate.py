@@ -84,7 +84,7 @@ class ModelGate:
                          "refused_bounds": 0, "refused_bad": 0, "rollbacks": 0,
                          "refused_not_better": 0, "superseded": 0, "dwell_waits": 0,
                          "urgent_replacements": 0, "prediction_rollbacks": 0,
-                         "refused_effectiveness": 0}
+                         "refused_effectiveness": 0, "set_aside": 0}
         self.last_refusal = ""
         self.events: list[tuple[float, str]] = []
         # Newest (epoch, version) offered per learner id; versions rolled back, per source.
@@ -110,6 +110,8 @@ class ModelGate:
         self._flying_since_us = -1           # samples newer than this judge the flying one
         self._replaced_at = -np.inf          # vehicle time of the last replacement
         self.last_verdict: dict = {}
+        # (version, coef, source, under watch since) of the model set aside for a landing.
+        self._aside: tuple[int, np.ndarray, Source, float | None] | None = None
         # Built here, not at the first offer: that is on the control thread, in flight.
         prob = controller.problem
         library = getattr(prob.discrepancy, "library", None)
@@ -193,9 +195,45 @@ class ModelGate:
         return self.offer(record.version, record.model.feature_names, record.model.coef,
                           output_names=tuple(record.model.output_names))
 
+    @property
+    def aside(self) -> bool:
+        return self._aside is not None
+
+    def set_aside(self, aside: bool) -> bool:
+        """While ``aside`` (a landing) the controller flies physics (and its observer) and
+        no model is applied; the one that flew before comes back when it ends (a landing
+        cancelled). A model is fitted to the data it flew in: a descent to the ground is
+        not in it. Measured: the quick case-1 demo of takeoff_bank_turn, seed 1, landed
+        at 2.6 m/s with its model oscillating the thrust between 8 and 31 N from the
+        descent's start; on physics and the observer (MPC-CFC) at 0.84 m/s.
+        True when this call changed what flies."""
+        if aside == (self._aside is not None):
+            return False
+        ctrl = self.controller
+        if aside:
+            self._aside = (ctrl.model_version, ctrl.coef.copy(), self._flying,
+                           self._applied_at)
+            self.counters["set_aside"] += 1
+            self._applied_at = None
+            if not np.any(ctrl.coef):
+                return False
+            ctrl.set_coefficients(np.zeros_like(ctrl.coef), 0)
+            self._flying = NO_SOURCE
+            return True
+        version, coef, source, applied_at = self._aside
+        self._aside = None
+        if not np.any(coef):
+            return False
+        ctrl.set_coefficients(coef, version)
+        self._flying, self._applied_at = source, applied_at
+        self._flying_since_us = self._sample_us
+        return True
+
     def apply_pending(self, t_s: float | None = None) -> int | None:
         """Apply the newest pending model; returns its version, or None if nothing new."""
         t = self._t if t_s is None else t_s
+        if self._aside is not None:
+            return None
         if t < self._pause_until:
             return None
         if self._pending is None:
