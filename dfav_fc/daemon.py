@@ -91,7 +91,7 @@ class DaemonConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     home: Home = field(default_factory=Home)
     ground_hold: bool = True            # lockstep: vehicle time holds on the ground
-    apply_models: bool = False          # False: learned models in shadow mode
+    apply_models: bool = True           # False: learned models in shadow mode
     flight_log: str | None = None       # write the stack's flight log here (.npz) at exit
     # The controller as configured (kind and horizon above win; see dfav_fc/settings.py).
     controller_config: ControllerConfig = field(default_factory=ControllerConfig)

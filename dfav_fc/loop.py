@@ -59,15 +59,16 @@ class ControlLoop:
         self.latency_aware = latency_aware
         self.u_applied = controller.hover_input()
         self._u_before = self.u_applied.copy()   # the command before u_applied
-        self._latency_s = 0.0                    # of u_applied: state instant -> sent
+        self._latency_s = 0.0                    # of u_applied: its step -> sent
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._t_prev: float | None = None        # the newest step's state instant
         self._t_step: float | None = None        # the newest step's instant (its command's)
         self.steps = 0
 
     def command_latency(self, latency_s: float) -> None:
-        """The newest command left ``latency_s`` after the instant of the state it was
-        computed for (the adapter measures it; clipped to [0, one period], non-finite = 0).
+        """The newest command left ``latency_s`` after its step's instant (``t_s`` of
+        ``step``: the realtime daemon measures its compute time from the tick; its state
+        may be older by ``state_age_s``); clipped to [0, one period], non-finite = 0.
         Until then the vehicle still flew the command before it."""
         lat = self._within_period(latency_s)
         self._latency_s = lat

@@ -162,8 +162,9 @@ SETTINGS: tuple[Setting, ...] = (
     S("learner_worker", "str", "where the builtin learner runs: a worker process (the "
       "control loop keeps the interpreter to itself) or a thread of the daemon",
       default="process", choices=("process", "thread")),
-    S("learned_models", "str", "shadow: learn and publish, fly on physics; apply: the "
-      "controller takes the learned models (watchdog-guarded)", default="shadow",
+    S("learned_models", "str", "apply: the controller takes the learned models "
+      "(governance- and watchdog-guarded, set aside while landing); shadow: learn and "
+      "publish, fly on physics", default="apply",
       choices=("shadow", "apply")),
     S("registry", "str", "persist accepted models here; a restart resumes the last good one",
       default=None),

@@ -337,7 +337,7 @@ class FlightStack:
             self.handoff.flush_samples(force=False)
 
     def command_latency(self, latency_s: float) -> None:
-        """The newest command left this long after its state's instant (the adapter
+        """The newest command left this long after its step's instant (the adapter
         measures it: the realtime daemon its compute time; lockstep has none)."""
         if self.loop is not None:
             self.loop.command_latency(latency_s)

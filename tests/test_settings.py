@@ -31,19 +31,20 @@ def test_defaults_come_from_the_config_dataclasses():
     assert opts["offboard_timeout"] == cc.offboard_timeout_s
     assert opts["geofence_altitude"] == cc.envelope.max_altitude_m
     cfg = build_config(opts)
-    assert cfg.commander == cc and cfg.controller == "learned-dob" and not cfg.apply_models
+    assert cfg.commander == cc and cfg.controller == "learned-dob" and cfg.apply_models
 
 
 def test_every_setting_is_a_toml_key_and_a_flag_including_bus_and_learner(tmp_path):
     toml = tmp_path / "fc.toml"
     toml.write_text('learner = "off"\nbus = false\nvehicle-id = "v7"\n'
-                    'learned_models = "apply"\nadopt_from = "dfav2,dfav3"\nq_pos = 30.0\n'
+                    'learned_models = "shadow"\nadopt_from = "dfav2,dfav3"\nq_pos = 30.0\n'
                     'deadline = 0.02\nrate = 25\n')
     opts = resolve_options(parser().parse_args(["--config", str(toml), "--rate", "50"]))
     assert opts["learner"] == "off" and opts["bus"] is False and opts["vehicle_id"] == "v7"
     assert opts["adopt_from"] == ("dfav2", "dfav3") and opts["rate"] == 50.0   # CLI wins
     cfg = build_config(opts)
-    assert cfg.apply_models and cfg.controller_config.mpc.q_diag[:3] == (30.0, 30.0, 30.0)
+    assert not cfg.apply_models                       # the file's shadow over the default
+    assert cfg.controller_config.mpc.q_diag[:3] == (30.0, 30.0, 30.0)
     assert cfg.controller_config.deadline_s == 0.02
     for s in settings.SETTINGS:
         assert s.flag in parser().format_help(), s.key
