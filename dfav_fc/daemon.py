@@ -408,6 +408,10 @@ class Daemon:
         seen = self._vehicle_seen_wall
         if seen is None or self._vehicle_silent:
             return
+        if self.lockstep:
+            # The vehicle waits for each answer: a step that took long (a lockstep wait for
+            # the learner's fit) is not the vehicle's silence; count from the answer.
+            seen = max(seen, self._last_answer_wall)
         if wall - seen > self.config.vehicle_timeout_s:
             self._vehicle_silent = True
             self.counters["vehicle_silences"] += 1

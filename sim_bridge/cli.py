@@ -94,7 +94,7 @@ RUN_OPTIONS: dict[str, tuple[str, Any, str]] = {
     "uncertainty": ("float", 0.3, "parametric uncertainty fraction (cases 1-3)"),
     "draw": ("str", "flyable", "'flyable': redraw an uncertainty draw whose true plant cannot "
                                "trim hover and 6/10 m/s level flight (with and without the "
-                               "wing fault) inside 80 %% of its actuators; 'any': the raw draw"),
+                               "wing fault) inside 80 % of its actuators; 'any': the raw draw"),
     "fault_time": ("float", 3.0, "case 3: wing-fault time, s"),
     "fault_wing": ("str", "right", "case 3: the wing lost, 'left' or 'right' (the flyable draw "
                                    "checks that fault; dfav-sim identify assumes 'right')"),
@@ -273,7 +273,8 @@ def _add_run_arguments(r: argparse.ArgumentParser) -> None:
                    help="lockstep: write the true state at every step here at exit")
     for k, (kind, default, text) in RUN_OPTIONS.items():
         flag = "--" + k.replace("_", "-")
-        help_text = f"{text} (default: {default})"
+        # argparse formats help with %: a plain "80 %" in the text must reach it as "%%".
+        help_text = f"{text} (default: {default})".replace("%", "%%")
         if kind == "bool":
             r.add_argument(flag, dest=k, action=argparse.BooleanOptionalAction,
                            default=argparse.SUPPRESS, help=help_text)

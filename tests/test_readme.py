@@ -390,7 +390,7 @@ def test_readme_walkthrough(tmp_path, make_demo):
         assert f"vehicle link 127.0.0.1:{ports['fc']}" in ready
         assert f"ground link 127.0.0.1:{ports['ground']}" in ready
         assert "controller learned-dob" in ready
-        assert "learner builtin in a process (models shadow)" in ready
+        assert "learner builtin in a process (models apply)" in ready
         sim = Background(on_free_ports(argv_of(sim_cmd), ports))
         line = sim.wait_for(r"dfav-sim run: case", 60)
         assert "case 3" in line and "start ground" in line, line
@@ -414,7 +414,8 @@ def test_readme_walkthrough(tmp_path, make_demo):
         w = Background(on_free_ports(argv_of(watch), ports),
                        env={**os.environ, "FORCE_COLOR": "1"})
         w.wait_for(r"controller\W+(mpc|lqr)\b", 60)
-        w.wait_for(r"model version\W+0\b", 10)
+        # the flying model's version (the learner's, applied by default: case 3 has wind)
+        w.wait_for(r"model version\W+\d+\b", 10)
         assert w.stop() == 0, w.tail()
         text = "\n".join(w.lines)
         for row in ("mode", "armed", "position NED (m)", "speed (m/s)", "health"):
@@ -488,7 +489,7 @@ def test_readme_external_learner():
     sim = learner = None
     models: list[int] = []
     try:
-        assert "learner external (models shadow)" in fc.wait_for("dfav-fc run: ready", START_S)
+        assert "learner external (models apply)" in fc.wait_for("dfav-fc run: ready", START_S)
         learner = Background(on_free_ports(argv_of(learner_cmd), ports))
         learner.wait_for(r"dfav-fc learner: ready vehicle=dfav1", 60)
         sim = Background(on_free_ports(argv_of(sim_cmd), ports))
