@@ -33,6 +33,7 @@ from __future__ import annotations
 import collections
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,6 +71,10 @@ class ModelHandoff:
         self.counters = {"scheduled": 0, "arrived": 0, "handed": 0, "late": 0,
                          "waits": 0, "wait_timeouts": 0, "samples": 0, "samples_dropped": 0,
                          "remote_waits": 0, "remote_wait_timeouts": 0}
+        # Wall time the newest before_step spent waiting for a learner (lockstep): the
+        # vehicle waits meanwhile too; the stack reports it apart from its compute time.
+        self.last_wait_s = 0.0
+        self.wait_s_total = 0.0
         # The external learner (attach_remote): samples sent, its reported progress.
         self.remote = False
         self._remote_cv = threading.Condition(self._lock)
@@ -207,10 +212,13 @@ class ModelHandoff:
         t_us = int(round(t_s * 1e6)) if vehicle_t_us is None else int(vehicle_t_us)
         cutoff_us = t_us - int(round(self.config.budget_s * 1e6))
         self.flush_samples()
+        t0 = time.perf_counter()
         if self.config.lockstep and self.learner is not None:
             self._wait_for_learner(cutoff_us)
         if self.config.lockstep and self.remote:
             self._wait_for_remote(cutoff_us)
+        self.last_wait_s = time.perf_counter() - t0
+        self.wait_s_total += self.last_wait_s
         with self._lock:
             due = [d for d in self._scheduled if d[0] <= t_us]
             self._scheduled = [d for d in self._scheduled if d[0] > t_us]
@@ -248,6 +256,7 @@ class ModelHandoff:
         late = np.asarray(self.lateness_s) if self.lateness_s else np.zeros(1)
         applied = list(self.applied)[-50:]
         return {**self.counters, "budget_s": self.config.budget_s,
+                "wait_s_total": round(self.wait_s_total, 3),
                 "lockstep": self.config.lockstep,
                 "lateness_max_s": float(late.max()),
                 "applied": [[round(t, 3), v] for t, v in applied]}

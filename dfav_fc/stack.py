@@ -147,7 +147,8 @@ class FlightStack:
         self._last_cmd: tuple[float, np.ndarray] | None = None
         self._est: StateEstimate | None = None
         self.x_valid: np.ndarray | None = None
-        self._compute_ms = np.zeros(COMPUTE_RING)
+        self._compute_ms = np.zeros(COMPUTE_RING)     # each step's compute (no waits)
+        self._wall_ms = np.zeros(COMPUTE_RING)        # and its wall time, waits included
         self._n_compute = 0
         self.load = 0.0
         self._t_last = 0.0
@@ -310,12 +311,18 @@ class FlightStack:
     def step(self, now_s: float, query_us: int) -> StackCommand:
         """One control period at ``now_s`` with the state estimated for ``query_us``."""
         t0 = time.perf_counter()
+        if self.handoff is not None:
+            self.handoff.last_wait_s = 0.0
         est = self.observe(now_s, query_us)
         c = self.commander
         c.tick(now_s)
         g = c.guidance(now_s)
         omega, delta, armed, out = self._command_for(g, now_s, est)
-        dt_ms = (time.perf_counter() - t0) * 1e3
+        wall_ms = (time.perf_counter() - t0) * 1e3
+        # Compute, not the lockstep wait for the learner's progress (a deliberate pause of
+        # vehicle and daemon, a learner's fit at most; ``step_wall_ms_*`` keep it).
+        wait_ms = 0.0 if self.handoff is None else self.handoff.last_wait_s * 1e3
+        dt_ms = max(wall_ms - wait_ms, 0.0)
         if out is not None:
             self.flight_log.append(
                 t_us=int(round(now_s * 1e6)), x_est=est.x.copy(), x_ref=out.x_ref.copy(),
@@ -325,6 +332,7 @@ class FlightStack:
                 model_rollbacks=self.gate.counters["rollbacks"])
         # Fixed-size ring of the newest step times: constant memory however long it runs.
         self._compute_ms[self._n_compute % COMPUTE_RING] = dt_ms
+        self._wall_ms[self._n_compute % COMPUTE_RING] = wall_ms
         self._n_compute += 1
         self.load += 0.05 * (dt_ms * 1e-3 / (self.config.period_us * 1e-6) - self.load)
         self.counters["control_steps"] += 1
@@ -527,9 +535,13 @@ class FlightStack:
 
     def stats(self) -> dict:
         ms = self.compute_ms()
+        n = min(self._n_compute, COMPUTE_RING)
+        wall = self._wall_ms[:n] if n else np.zeros(1)
         return {
             "step_compute_ms_median": round(float(np.median(ms)), 3),
             "step_compute_ms_p99": round(float(np.percentile(ms, 99)), 3),
+            "step_wall_ms_median": round(float(np.median(wall)), 3),
+            "step_wall_ms_p99": round(float(np.percentile(wall, 99)), 3),
             "armed": self.commander.armed, "mode": self.commander.mode.value,
             "guidance_actions": dict(self.actions), "controller_modes": dict(self.modes),
             "fallback_reasons": dict(self.fallback_reasons),

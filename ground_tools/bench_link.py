@@ -85,8 +85,13 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "daemon_step_compute_ms_p99": daemon.get("step_compute_ms_p99"),
         # The same p99 under the name the speed goals use; the learner runs (built-in,
         # in its worker process unless --learner-worker thread) whenever the controller
-        # is a learning kind, as the default is.
+        # is a learning kind, as the default is. Compute: the lockstep wait for the
+        # learner's progress (vehicle and daemon paused for it, up to a fit) is not in
+        # it; the wall time of the step, with that wait, is beside it.
         "daemon_step_p99_ms": daemon.get("step_compute_ms_p99"),
+        "daemon_step_wall_ms_median": daemon.get("step_wall_ms_median"),
+        "daemon_step_wall_ms_p99": daemon.get("step_wall_ms_p99"),
+        "daemon_learner_wait_s_total": (daemon.get("handoff") or {}).get("wait_s_total"),
         "learner_running": controller in LEARNING_KINDS,
         "learner_worker": learner_worker,
         "controller": controller,

@@ -536,6 +536,9 @@ def test_bench_link_json_has_the_documented_keys():
         assert isinstance(res[key], float) and math.isfinite(res[key]) and res[key] > 0
     assert res["latency_p99_ms"] >= res["latency_median_ms"]
     assert res["daemon_step_p99_ms"] == res["daemon_step_compute_ms_p99"] > 0
+    # every step's wall time is its compute plus its lockstep wait for the learner
+    assert res["daemon_step_wall_ms_p99"] >= res["daemon_step_p99_ms"]
+    assert res["daemon_learner_wait_s_total"] >= 0.0
     assert res["learner_running"] is True            # the default controller learns
     assert res["learner_worker"] == "process"          # in its worker, as the daemon's default
     assert res["steps_measured"] > 0 and res["actuator_violations_at_tap"] == 0
