@@ -384,7 +384,7 @@ def test_readme_walkthrough(tmp_path, make_demo):
     rrd = tmp_path / "flight.rrd"
 
     fc = Background(on_free_ports(argv_of(fc_cmd), ports))
-    sim = viewer = probe = None
+    sim = viewer = probe = w = None
     try:
         ready = fc.wait_for(r"dfav-fc run: ready", START_S)
         assert f"vehicle link 127.0.0.1:{ports['fc']}" in ready
@@ -463,7 +463,7 @@ def test_readme_walkthrough(tmp_path, make_demo):
                                      "--timeout", "1"])
         assert nobody.returncode == 3, nobody.stderr
     finally:
-        for p in (viewer, sim):
+        for p in (w, viewer, sim):        # a failed wait must not leave them running
             if p is not None:
                 p.stop()
         if probe is not None:
