@@ -71,9 +71,8 @@ class ModelHandoff:
         self.counters = {"scheduled": 0, "arrived": 0, "handed": 0, "late": 0,
                          "waits": 0, "wait_timeouts": 0, "samples": 0, "samples_dropped": 0,
                          "remote_waits": 0, "remote_wait_timeouts": 0}
-        # Wall time the newest before_step spent waiting for a learner (lockstep): the
-        # vehicle waits meanwhile too; the stack reports it apart from its compute time.
-        self.last_wait_s = 0.0
+        # Wall time spent waiting for a learner (lockstep): the vehicle waits meanwhile too;
+        # the stack reports it apart from its compute time.
         self.wait_s_total = 0.0
         # The external learner (attach_remote): samples sent, its reported progress.
         self.remote = False
@@ -217,8 +216,7 @@ class ModelHandoff:
             self._wait_for_learner(cutoff_us)
         if self.config.lockstep and self.remote:
             self._wait_for_remote(cutoff_us)
-        self.last_wait_s = time.perf_counter() - t0
-        self.wait_s_total += self.last_wait_s
+        self.wait_s_total += time.perf_counter() - t0
         with self._lock:
             due = [d for d in self._scheduled if d[0] <= t_us]
             self._scheduled = [d for d in self._scheduled if d[0] > t_us]

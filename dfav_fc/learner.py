@@ -266,7 +266,6 @@ class LearnerThread(SampleWatermark):
              "recoveries_accepted", "gate_rejections", "published"), 0)
         self._last_error: str | None = None
         self._last_gate: str | None = None
-        self._last_detection_t_us: int | None = None
         # (detection, onset) times of the newest divergences: a poller that sees the counter
         # jump by two between its polls reports two events, each at its own time.
         self._detections: collections.deque[tuple[int, int | None]] = collections.deque(
@@ -354,7 +353,6 @@ class LearnerThread(SampleWatermark):
                 "queue_depth": self._queue.qsize(),
                 "current_version": None if cur is None else cur.version,
                 "diverged": bool(self._detector is not None and self._detector.diverged),
-                "last_detection_t_us": self._last_detection_t_us,
                 "detections": [list(d) for d in self._detections],
             }
 
@@ -435,7 +433,6 @@ class LearnerThread(SampleWatermark):
             # a false alarm's window cannot grow over a later real change.
             with self._lock:
                 self._counters["divergences"] += 1
-                self._last_detection_t_us = st.detection_t_us
                 self._detections.append((int(st.detection_t_us if st.detection_t_us
                                              is not None else ds.t_us),
                                          None if st.onset_t_us is None

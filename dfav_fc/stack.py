@@ -311,8 +311,7 @@ class FlightStack:
     def step(self, now_s: float, query_us: int) -> StackCommand:
         """One control period at ``now_s`` with the state estimated for ``query_us``."""
         t0 = time.perf_counter()
-        if self.handoff is not None:
-            self.handoff.last_wait_s = 0.0
+        waited0 = self._waited_s()
         est = self.observe(now_s, query_us)
         c = self.commander
         c.tick(now_s)
@@ -321,8 +320,7 @@ class FlightStack:
         wall_ms = (time.perf_counter() - t0) * 1e3
         # Compute, not the lockstep wait for the learner's progress (a deliberate pause of
         # vehicle and daemon, a learner's fit at most; ``step_wall_ms_*`` keep it).
-        wait_ms = 0.0 if self.handoff is None else self.handoff.last_wait_s * 1e3
-        dt_ms = max(wall_ms - wait_ms, 0.0)
+        dt_ms = max(wall_ms - (self._waited_s() - waited0) * 1e3, 0.0)
         if out is not None:
             self.flight_log.append(
                 t_us=int(round(now_s * 1e6)), x_est=est.x.copy(), x_ref=out.x_ref.copy(),
@@ -529,14 +527,18 @@ class FlightStack:
     def estimate(self) -> StateEstimate | None:
         return self._est
 
-    def compute_ms(self) -> np.ndarray:
+    def _waited_s(self) -> float:
+        return 0.0 if self.handoff is None else self.handoff.wait_s_total
+
+    def _newest(self, ring: np.ndarray) -> np.ndarray:
         n = min(self._n_compute, COMPUTE_RING)
-        return self._compute_ms[:n] if n else np.zeros(1)
+        return ring[:n] if n else np.zeros(1)
+
+    def compute_ms(self) -> np.ndarray:
+        return self._newest(self._compute_ms)
 
     def stats(self) -> dict:
-        ms = self.compute_ms()
-        n = min(self._n_compute, COMPUTE_RING)
-        wall = self._wall_ms[:n] if n else np.zeros(1)
+        ms, wall = self.compute_ms(), self._newest(self._wall_ms)
         return {
             "step_compute_ms_median": round(float(np.median(ms)), 3),
             "step_compute_ms_p99": round(float(np.percentile(ms, 99)), 3),

@@ -324,25 +324,20 @@ class LearnerPublisher:
         counters = st.get("counters", {})
         events = []
         version = st.get("current_version")
-        for name, kind in (("divergences", "divergence"), ("gate_rejections", "update_rejected")):
-            n = int(counters.get(name, 0))
-            new = n - self._seen.get(name, 0)
-            if new > 0 and kind == "divergence":
-                # One event per divergence, each at its own time: two within one poll
-                # period are two (the learner keeps its newest detections for this).
-                kept = [tuple(d) for d in st.get("detections", [])][-new:]
-                if not kept:                    # a learner that reports only the last one
-                    kept = [(st.get("last_detection_t_us"), st.get("last_onset_t_us"))]
-                kept = [(None, None)] * (new - len(kept)) + kept
-                for det, onset in kept:
-                    latency = (None if det is None or onset is None
-                               else (int(det) - int(onset)) * 1e-6)
-                    events.append(self.event(kind, "prediction error grows faster than the "
-                                             "model's instability", version, latency,
-                                             t_us=det if det is not None else None))
-            elif new > 0:
-                events.append(self.event(kind, str(st.get("last_gate_reason") or ""), version))
-            self._seen[name] = n
+        # One event per divergence, each at its own detection time: two within one poll
+        # period are two (the learner keeps its newest detections for this).
+        n_div = int(counters.get("divergences", 0))
+        new = n_div - self._seen.get("divergences", 0)
+        for det, onset in st.get("detections", [])[-new:] if new > 0 else []:
+            latency = None if onset is None else (int(det) - int(onset)) * 1e-6
+            events.append(self.event("divergence", "prediction error grows faster than the "
+                                     "model's instability", version, latency, t_us=det))
+        n_rej = int(counters.get("gate_rejections", 0))
+        if n_rej > self._seen.get("gate_rejections", 0):
+            events.append(self.event("update_rejected", str(st.get("last_gate_reason") or ""),
+                                     version))
+        self._seen["divergences"] = n_div
+        self._seen["gate_rejections"] = n_rej
         alive = bool(st.get("alive"))
         if self._alive is not None and alive != self._alive:
             if alive:
