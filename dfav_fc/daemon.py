@@ -167,6 +167,7 @@ class Daemon:
         self._vehicle_seen_wall: float | None = None
         self._vehicle_silent = False
         self._refused_reported: tuple[int, float | None] = (0, None)
+        self._gate_events_reported = 0      # the model gate's events told to the ground
         self._held = False                          # the last answer asked for a hold
         self._hold_armed_wall: float | None = None  # armed idle while held, since (wall)
         self._ch_min = [math.inf] * N_CONTROLS
@@ -429,6 +430,16 @@ class Daemon:
         for severity, text in reports:
             self.ground.statustext(severity, text)
 
+    def _report_gate(self) -> None:
+        """STATUSTEXT for each of the model gate's rollbacks: the ground is told that
+        the vehicle stopped flying a learned model, and why."""
+        gate = self.stack.gate
+        if gate is None or gate.n_events == self._gate_events_reported:
+            return
+        for _, text in gate.events_since(self._gate_events_reported):
+            self.ground.statustext("warning", text)
+        self._gate_events_reported = gate.n_events
+
     def stop(self) -> None:
         self._stop = True
 
@@ -463,6 +474,7 @@ class Daemon:
             self.ground_link.save_signing_state(wall)
             if self.bus_link is not None:
                 self._report_learner()
+            self._report_gate()
             try:
                 self.ground.service()
             except Exception as exc:   # never let telemetry kill the loop

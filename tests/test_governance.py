@@ -99,11 +99,28 @@ def test_watchdog_runs_for_as_long_as_the_model_flies(loop):
     assert ctrl.model_version == 0 and not np.any(ctrl.coef)       # physics again
     t_rb = gate.events[-1][0]
     assert t_change < t_rb <= t_change + 1.0, gate.events            # within 1 s
+    # what the daemon tells the ground (one STATUSTEXT per event past those it reported)
+    assert gate.n_events == 1 and gate.events_since(1) == []
+    assert "v1 rolled back to physics" in gate.events_since(0)[0][1], gate.events
     assert not gate.offer(1, NAMES, _offset_model(-0.8))           # rolled back: refused
     assert gate.counters["refused_bad"] == 1
     gate.offer(2, NAMES, _offset_model(0.3))
     assert gate.apply_pending(t + gate.watchdog.cooldown_s) == 2     # a new version flies
     ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
+
+
+def test_the_gate_keeps_its_newest_events_and_counts_them_all(loop):
+    """Bounded however long it flies; a reader that fell behind gets what is kept."""
+    from dfav_fc.core.model_gate import EVENTS_KEPT
+
+    gate = ModelGate(loop.controller, NAMES, governance=GovernanceConfig())
+    for k in range(EVENTS_KEPT + 10):
+        gate._event(0.1 * k, f"event {k}")
+    assert gate.n_events == EVENTS_KEPT + 10 and len(gate.events) == EVENTS_KEPT
+    assert [t for _, t in gate.events_since(EVENTS_KEPT + 7)] == [
+        f"event {k}" for k in range(EVENTS_KEPT + 7, EVENTS_KEPT + 10)]
+    assert gate.events_since(0)[0][1] == "event 10"          # the oldest kept
+    assert gate.events_since(gate.n_events) == []
 
 
 def test_a_model_matching_physics_is_never_rolled_back(loop):

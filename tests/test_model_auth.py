@@ -76,3 +76,42 @@ def test_forged_updates_are_refused_and_do_not_block_the_learner(tmp_path):
     rx = status["receiver"]
     assert rx["unsigned"] == 1 and rx["bad_signature"] == 1 and rx["forwarded"] >= 1, rx
     assert 2**31 - 1 not in diag
+
+
+def test_a_rolled_back_model_is_told_to_the_ground(tmp_path):
+    """The gate's governance rolls back a (signed, authentic) model that predicts worse
+    than physics, and the daemon says so in a STATUSTEXT: the ground learns that the vehicle
+    stopped flying a learned model, and why. The paper's controller (physics + model, no
+    observer) on a case-0 vehicle, whose physics is exact: a 1.5 m/s^2 offset is wrong."""
+    key_file = tmp_path / "model.key"
+    key_file.write_text("cd" * 32 + "\n")
+    zport = free_port()
+    stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
+                               "--controller", "proposed", "--learned-models", "apply",
+                               "--model-key", str(key_file),
+                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
+                  sim_args=("--case", "0")).start()
+    gcs = GroundClient(stack.ground_addr)
+    learner = Bus(BusConfig(connect=(f"tcp/127.0.0.1:{zport}",),
+                            model_key_file=str(key_file)), "dfav1")
+    diag: list[int] = []
+    learner.subscribe("diagnostics", lambda m: diag.append(m.model_version))
+    try:
+        gcs.heartbeat()
+        arm_and_take_off(gcs, 2.5)
+        ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 30, settle_s=0.3)
+        assert ok, (last, stack.logs())
+        assert learner.wait_for_role("controller", "dfav1", 20.0)
+        k = len(gcs.statustexts)
+        assert gcs.wait_text("rolled back", 1.0, since=k) is None     # none before
+        assert learner.publish("model", _model(1, 1.5, "dfav1/external", 1000))
+        assert wait_until(lambda: 1 in diag, 60.0), (diag[-5:], stack.logs())
+        text = gcs.wait_text("rolled back", 60, since=k)
+        assert text is not None, (gcs.statustexts[k:], stack.logs())
+        assert text.startswith("model v1 rolled back to physics: its prediction error"), text
+        assert wait_until(lambda: diag[-1] == 0, 10.0), diag[-5:]      # physics flies again
+    finally:
+        gcs.close()
+        learner.close()
+        stack.stop()
+    assert stack.daemon_returncode == 0, stack.logs()

@@ -200,6 +200,12 @@ def test_learner_killed_mid_flight_daemon_flies_on_and_restart_resumes_registry(
 # watchdog once rolled a refit back to physics: a moving target, not the fault tested here.
 LEARN_ONCE = ("--baseline-samples", "150", "--recovery-samples", "20000",
               "--recovery-max-samples", "20000")
+# The vehicle time at which the external learner joins the flight (held there while it
+# starts): in the hover after the take-off, whatever the machine's load, so the flight is
+# the same on every machine. Its hover model is a marginal one for the governance: joined
+# at 7 or 10 s, the model it fitted was rolled back (1.26-1.28 x physics' prediction
+# error, the limit is 1.25) on every run, busy or quiet; at 8, 9 and 12 s it flies.
+LEARNER_JOINS_US = 12_000_000
 
 
 class _BusWatch:
@@ -277,9 +283,21 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         # started in the hover, so its baseline is fitted on hover data, not the climb.
         # Vehicle time is held while it starts (the tap's leash): how much hover it misses
         # would otherwise depend on the machine's speed, and with it the model it fits.
-        stack.tap.hold_triggers_after_us = stack.tap.newest_trigger_us
+        # Held at a fixed vehicle time (not at whenever the wait above returned, which the
+        # machine's load decides) until the daemon has seen the learner's liveliness token:
+        # it is declared after the learner's subscription, so from then on every sample
+        # reaches it. Held where the wait returned and released at the learner's "ready"
+        # line, a loaded machine gave the learner other hover data, it fitted another
+        # model, and the gate's governance rolled that one back (1.3 x physics' prediction
+        # error) in about one run of four.
+        assert stack.tap.newest_trigger_us < LEARNER_JOINS_US, stack.tap.newest_trigger_us
+        stack.tap.hold_triggers_after_us = LEARNER_JOINS_US
+        assert watch.wait(lambda: stack.tap.newest_trigger_us == LEARNER_JOINS_US, 60), \
+            stack.tap.newest_trigger_us
+        k_up = len(gcs.statustexts)
         learner = _start_learner(zport, registry, tmp_path / "learner1.err", LEARN_ONCE, gcs=gcs)
         procs.append(learner)
+        assert gcs.wait_text("learner up", 60, since=k_up) is not None, gcs.statustexts[-8:]
         stack.tap.hold_triggers_after_us = None
         assert not (registry / "latest.json").exists()    # it starts from nothing
 
@@ -297,7 +315,8 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         t_applied = next(t for t, mv in watch.diag if mv == v)
         assert watch.wait(lambda: watch.diag[-1][0] - t_applied > 4_000_000, 30)
         assert {mv for t, mv in watch.diag if t >= t_applied} == {v}, \
-            (watch.diag[-40:], (tmp_path / "learner1.err").read_text(), stack.logs())
+            (watch.diag[-40:], gcs.statustexts[-8:], (tmp_path / "learner1.err").read_text(),
+             stack.logs())
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 20, settle_s=0.3)
         assert ok, (last, stack.logs())
 

@@ -33,6 +33,7 @@ refits, counted.
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,6 +62,7 @@ class WatchdogConfig:
 Source = tuple[str, int]          # (learner_id, epoch_us); ("", 0) = no source given
 NO_SOURCE: Source = ("", 0)
 MAX_ABS_COEF = 1e4                # the learner's own gate bound (LearnerConfig.max_abs_coef)
+EVENTS_KEPT = 64
 
 
 class ModelGate:
@@ -86,7 +88,10 @@ class ModelGate:
                          "urgent_replacements": 0, "prediction_rollbacks": 0,
                          "refused_effectiveness": 0, "set_aside": 0}
         self.last_refusal = ""
-        self.events: list[tuple[float, str]] = []
+        # (t_s, text) of the newest rollbacks, bounded however long it flies; ``n_events``
+        # counts them all (a reader reports those past the count it last saw).
+        self.events: collections.deque[tuple[float, str]] = collections.deque(maxlen=EVENTS_KEPT)
+        self.n_events = 0
         # Newest (epoch, version) offered per learner id; versions rolled back, per source.
         self._newest: dict[str, tuple[int, int]] = {}
         self._bad_versions: set[tuple[Source, int]] = set()
@@ -322,14 +327,23 @@ class ModelGate:
         self._proven = (0, np.zeros_like(coef), NO_SOURCE)
         self.counters["rollbacks"] += 1
         self.counters["prediction_rollbacks"] += 1
-        self.events.append((t_s, f"model v{version} rolled back to physics: its prediction "
-                                 f"error is {ratio:.2f} x physics' (worst output "
-                                 f"{worst:.2f} x) over the last {y.shape[0]} samples"))
+        self._event(t_s, f"model v{version} rolled back to physics: its prediction error "
+                         f"is {ratio:.2f} x physics' (worst output {worst:.2f} x) over the "
+                         f"last {y.shape[0]} samples")
         self._applied_at = None
         self._pause_until = t_s + (self.watchdog.cooldown_s if self.watchdog else 0.0)
         self._pending = None
         self._flying_since_us = self._sample_us
         return True
+
+    def _event(self, t_s: float, text: str) -> None:
+        self.events.append((t_s, text))
+        self.n_events += 1
+
+    def events_since(self, n: int) -> list[tuple[float, str]]:
+        """The events after the first ``n`` (those still kept), oldest first."""
+        new = min(self.n_events - int(n), len(self.events))
+        return list(self.events)[len(self.events) - new:] if new > 0 else []
 
     def monitor(self, t_s: float, position_error_m: float) -> bool:
         """Feed the tracking error each period; True when it rolled a model back."""
@@ -355,9 +369,8 @@ class ModelGate:
             self.controller.set_coefficients(self._proven[1], self._proven[0])
             self._flying = self._proven[2]
             self.counters["rollbacks"] += 1
-            self.events.append((t_s, f"models {[v for _, v in bad]} rolled back to "
-                                     f"v{self._proven[0]}: "
-                                     f"position error {position_error_m:.2f} m"))
+            self._event(t_s, f"models {[v for _, v in bad]} rolled back to "
+                             f"v{self._proven[0]}: position error {position_error_m:.2f} m")
             self._applied_at = None
             self._pause_until = t_s + wd.cooldown_s
             self._pending = None
