@@ -7,6 +7,7 @@ stale (the issue's finding)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
@@ -36,15 +37,19 @@ def _model(version: int, az_offset: float, learner_id: str, epoch_us: int) -> Mo
                               learner_id=learner_id, epoch_us=epoch_us)
 
 
-def test_forged_updates_are_refused_and_do_not_block_the_learner(tmp_path):
+@contextlib.contextmanager
+def _hovering(tmp_path, daemon_args=(), sim_args=()):
+    """``dfav-fc run --learner external --learned-models apply`` with a model key, its
+    vehicle hovering at 2.5 m; yields (stack, ground client, the learner's side of the bus
+    (the shared key), the daemon's model versions from its diagnostics)."""
     key_file = tmp_path / "model.key"
     key_file.write_text("ab" * 32 + "\n")
     zport = free_port()
     stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
                                "--learned-models", "apply", "--model-key", str(key_file),
-                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}")).start()
+                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}", *daemon_args),
+                  sim_args=tuple(sim_args)).start()
     gcs = GroundClient(stack.ground_addr)
-    # The real learner's side: the shared key file.
     learner = Bus(BusConfig(connect=(f"tcp/127.0.0.1:{zport}",),
                             model_key_file=str(key_file)), "dfav1")
     diag: list[int] = []
@@ -55,6 +60,16 @@ def test_forged_updates_are_refused_and_do_not_block_the_learner(tmp_path):
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 30, settle_s=0.3)
         assert ok, (last, stack.logs())
         assert learner.wait_for_role("controller", "dfav1", 20.0)
+        yield stack, gcs, learner, diag
+    finally:
+        gcs.close()
+        learner.close()
+        stack.stop()
+    assert stack.daemon_returncode == 0, stack.logs()
+
+
+def test_forged_updates_are_refused_and_do_not_block_the_learner(tmp_path):
+    with _hovering(tmp_path) as (stack, gcs, learner, diag):
         forged = _model(2**31 - 1, 3.0, "dfav1/external", 2**40)
         learner.put_raw("model", schema.encode(forged))                       # unsigned
         learner.put_raw("model", schema.encode(forged.signed(b"\x01" * 32)))  # wrong key
@@ -66,11 +81,6 @@ def test_forged_updates_are_refused_and_do_not_block_the_learner(tmp_path):
         assert wait_until(lambda: diag and diag[-1] == 1, 60.0), (diag[-5:], stack.logs())
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 30, settle_s=0.3)
         assert ok, last
-    finally:
-        gcs.close()
-        learner.close()
-        stack.stop()
-    assert stack.daemon_returncode == 0, stack.logs()
     line = next(ln for ln in stack.daemon_out.splitlines() if ln.startswith("dfav-fc bus: "))
     status = json.loads(line[len("dfav-fc bus: "):])
     rx = status["receiver"]
@@ -83,25 +93,8 @@ def test_a_rolled_back_model_is_told_to_the_ground(tmp_path):
     than physics, and the daemon says so in a STATUSTEXT: the ground learns that the vehicle
     stopped flying a learned model, and why. The paper's controller (physics + model, no
     observer) on a case-0 vehicle, whose physics is exact: a 1.5 m/s^2 offset is wrong."""
-    key_file = tmp_path / "model.key"
-    key_file.write_text("cd" * 32 + "\n")
-    zport = free_port()
-    stack = Stack(daemon_args=("--log-level", "warning", "--learner", "external",
-                               "--controller", "proposed", "--learned-models", "apply",
-                               "--model-key", str(key_file),
-                               "--zenoh-listen", f"tcp/127.0.0.1:{zport}"),
-                  sim_args=("--case", "0")).start()
-    gcs = GroundClient(stack.ground_addr)
-    learner = Bus(BusConfig(connect=(f"tcp/127.0.0.1:{zport}",),
-                            model_key_file=str(key_file)), "dfav1")
-    diag: list[int] = []
-    learner.subscribe("diagnostics", lambda m: diag.append(m.model_version))
-    try:
-        gcs.heartbeat()
-        arm_and_take_off(gcs, 2.5)
-        ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 30, settle_s=0.3)
-        assert ok, (last, stack.logs())
-        assert learner.wait_for_role("controller", "dfav1", 20.0)
+    with _hovering(tmp_path, ("--controller", "proposed"), ("--case", "0")) as (
+            stack, gcs, learner, diag):
         k = len(gcs.statustexts)
         assert gcs.wait_text("rolled back", 1.0, since=k) is None     # none before
         assert learner.publish("model", _model(1, 1.5, "dfav1/external", 1000))
@@ -110,8 +103,3 @@ def test_a_rolled_back_model_is_told_to_the_ground(tmp_path):
         assert text is not None, (gcs.statustexts[k:], stack.logs())
         assert text.startswith("model v1 rolled back to physics: its prediction error"), text
         assert wait_until(lambda: diag[-1] == 0, 10.0), diag[-5:]      # physics flies again
-    finally:
-        gcs.close()
-        learner.close()
-        stack.stop()
-    assert stack.daemon_returncode == 0, stack.logs()
