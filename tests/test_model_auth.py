@@ -49,12 +49,13 @@ def _hovering(tmp_path, daemon_args=(), sim_args=()):
                                "--learned-models", "apply", "--model-key", str(key_file),
                                "--zenoh-listen", f"tcp/127.0.0.1:{zport}", *daemon_args),
                   sim_args=tuple(sim_args)).start()
-    gcs = GroundClient(stack.ground_addr)
-    learner = Bus(BusConfig(connect=(f"tcp/127.0.0.1:{zport}",),
-                            model_key_file=str(key_file)), "dfav1")
+    gcs = learner = None
     diag: list[int] = []
-    learner.subscribe("diagnostics", lambda m: diag.append(m.model_version))
     try:
+        gcs = GroundClient(stack.ground_addr)
+        learner = Bus(BusConfig(connect=(f"tcp/127.0.0.1:{zport}",),
+                                model_key_file=str(key_file)), "dfav1")
+        learner.subscribe("diagnostics", lambda m: diag.append(m.model_version))
         gcs.heartbeat()
         arm_and_take_off(gcs, 2.5)
         ok, last = gcs.wait_position((0.0, 0.0, -2.5), 0.3, 30, settle_s=0.3)
@@ -62,8 +63,9 @@ def _hovering(tmp_path, daemon_args=(), sim_args=()):
         assert learner.wait_for_role("controller", "dfav1", 20.0)
         yield stack, gcs, learner, diag
     finally:
-        gcs.close()
-        learner.close()
+        for part in (gcs, learner):
+            if part is not None:
+                part.close()
         stack.stop()
     assert stack.daemon_returncode == 0, stack.logs()
 

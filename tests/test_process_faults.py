@@ -290,8 +290,8 @@ def test_learner_learns_in_flight_killed_daemon_keeps_the_learned_model_restart_
         # line, a loaded machine gave the learner other hover data, it fitted another
         # model, and the gate's governance rolled that one back (1.3 x physics' prediction
         # error) in about one run of four.
-        assert stack.tap.newest_trigger_us < LEARNER_JOINS_US, stack.tap.newest_trigger_us
         stack.tap.hold_triggers_after_us = LEARNER_JOINS_US
+        assert stack.tap.newest_trigger_us <= LEARNER_JOINS_US, stack.tap.newest_trigger_us
         assert watch.wait(lambda: stack.tap.newest_trigger_us == LEARNER_JOINS_US, 60), \
             stack.tap.newest_trigger_us
         k_up = len(gcs.statustexts)

@@ -251,7 +251,8 @@ def run_one(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
             "rollbacks": int(gate.counters["rollbacks"]),
             "sink_counters": dict(gate.counters),
             "handoff": stack.handoff.status(),
-            "events": [list(e) for e in gate.events][:50],
+            "events": [list(e) for e in gate.events][:50],   # the first 50 of those kept
+            "n_events": int(gate.n_events),
             "first_model_t_s": float(t[np.argmax(applied)]) if applied.any() else None,
             "counters": st.get("counters", {}),
             "last_gate_reason": st.get("last_gate_reason"),
