@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from dfav_fc.core.actuator_codec import HIL_FLAG_LOCKSTEP, encode_mode  # noqa: E402
+from dfav_fc.core.trim import TrimError, trim_level  # noqa: E402
 from dfav_fc.stack import FlightStack, StackCommand  # noqa: E402
 from sim_bridge.vehicle import VehicleConfig, VirtualVehicle  # noqa: E402
 
@@ -29,8 +30,10 @@ from sim_bridge.vehicle import VehicleConfig, VirtualVehicle  # noqa: E402
 class InProcessVehicle(VirtualVehicle):
     """A virtual vehicle whose link is a function call (same bytes as on the wire)."""
 
-    def __init__(self, *a, x0: np.ndarray | None = None, **kw) -> None:
+    def __init__(self, *a, x0: np.ndarray | None = None, level_trim_m_s: float | None = None,
+                 **kw) -> None:
         self._x0_override = None if x0 is None else np.asarray(x0, dtype=float).copy()
+        self._level_trim_m_s = level_trim_m_s
         super().__init__(*a, **kw)
         self.deliver: Callable[[mavlink2.MAVLink_message], None] | None = None
         self.controller_mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -41,6 +44,17 @@ class InProcessVehicle(VirtualVehicle):
         x0, omega0, delta0 = super()._initial_state()
         if self._x0_override is not None:
             x0 = self._x0_override.copy()
+        if self._level_trim_m_s is not None:
+            # In steady level flight: the TRUE plant's trim attitude and actuators at that
+            # speed (an equilibrium of what is simulated), at x0's position and velocity.
+            pc = self.plant.config
+            try:
+                tr = trim_level(pc.params, self._level_trim_m_s, pc.limits, psi_rad=float(x0[8]))
+            except TrimError as exc:
+                raise ValueError(f"cannot start in level flight: {exc}") from exc
+            x0[6:8] = tr.x[6:8]
+            x0[9:12] = 0.0
+            omega0, delta0 = float(tr.omega_r_rad_s), np.asarray(tr.delta_rad, dtype=float)
         return x0, omega0, delta0
 
     def _send(self, msg: mavlink2.MAVLink_message) -> None:
@@ -143,11 +157,15 @@ def _advance(vehicle: InProcessVehicle, end: int) -> None:
         vehicle._send_due()
 
 
-def study_vehicle(plant_config, x0: np.ndarray, sensor_config=None) -> InProcessVehicle:
+def study_vehicle(plant_config, x0: np.ndarray, sensor_config=None,
+                  level_trim_m_s: float | None = None) -> InProcessVehicle:
     """The virtual vehicle of one study run: in the air at ``x0`` (the reference's start),
-    actuators at the true plant's hover trim, ``dfav-sim run``'s sensors and rates."""
+    actuators at the true plant's hover trim (with ``level_trim_m_s``: attitude and
+    actuators at its level-flight trim at that speed), ``dfav-sim run``'s sensors and
+    rates."""
     vc = VehicleConfig(bind=("127.0.0.1", 0), peer=None, clock="lockstep", start="hover")
-    return InProcessVehicle(vc, plant_config, sensor_config, x0=x0)
+    return InProcessVehicle(vc, plant_config, sensor_config, x0=x0,
+                            level_trim_m_s=level_trim_m_s)
 
 
 __all__ = ["HarnessResult", "InProcessVehicle", "StopFlight", "fly",

@@ -156,6 +156,21 @@ def initial_state(trajectory: str, form: str, ref) -> np.ndarray | None:
     return None
 
 
+def start_trim_speed_m_s(trajectory: str, form: str, ref) -> float | None:
+    """The feasible level flight starts in steady level flight: the true vehicle's trim
+    attitude and actuators at the reference's start speed (None: hover actuators).
+
+    The paper's SLF starts near its desired angles (theta(0) = 4.8 deg against 5; the
+    printed form keeps that). The feasible form started at zero attitude with the hover
+    actuators, about 18 degrees of pitch and the fan's trim away from its reference at 10
+    m/s: every controller was 20-33 cm off at 0.5 s and back within about a centimetre by
+    2.5 s, and that start transient decided the whole flight's MAE (docs/results.md)."""
+    base = VARIANTS[trajectory][0] if trajectory in VARIANTS else trajectory
+    if base != "straight_level" or form != "feasible":
+        return None
+    return float(np.linalg.norm(np.asarray(ref.state_at(0.0))[3:5]))
+
+
 def parse_seeds(tokens: list[str] | None) -> list[int] | None:
     """``3`` -> 0, 1, 2; ``0,4,7`` or ``0 4 7`` -> those; ``2-5`` -> 2..5."""
     if not tokens:

@@ -418,6 +418,9 @@ def write_docs(path: Path, out: Path, results, rows, timing, grid, meta,
                 f"{meta['load_avg_end'][2]:.1f} (15 min)" if meta.get("load_avg_end") else "")
              + "). Do not edit: rerun the command (or add `--replot` "
              f"to rebuild tables, figures and this page from `{rel}/runs/` without flying).",
+             *[line for r in meta.get("reflown", []) for line in (
+                 "", f"Re-flown on {r['date']}: {r['what']}, by `{r['command']}` "
+                 f"({_mmss(r['flying_wall_s'])}), its runs copied into `{rel}/runs/`.")],
              "", "## Set-up", "",
              f"* Grid: trajectories {', '.join(grid['trajectories'])}; forms "
              f"{', '.join(grid['forms'])}; cases {', '.join(map(str, grid['cases']))}; "

@@ -18,7 +18,14 @@ from typing import Any
 import numpy as np
 
 from ground_tools.metrics import AXES, mae, tracking_errors
-from ground_tools.study.grid import VARIANTS, RunSpec, VehicleLost, initial_state, make_reference
+from ground_tools.study.grid import (
+    VARIANTS,
+    RunSpec,
+    VehicleLost,
+    initial_state,
+    make_reference,
+    start_trim_speed_m_s,
+)
 
 
 def _controller_config(kind: str, horizon: int, solver: str,
@@ -124,7 +131,8 @@ def run_one(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
     x0 = initial_state(spec.trajectory, spec.form, ref)
     if x0 is None:
         x0 = np.asarray(ref.window(0.0, 1, loop.period_s).x_ref[0], dtype=float).copy()
-    vehicle = harness.study_vehicle(pcfg, x0, SensorConfig(seed=spec.seed))
+    vehicle = harness.study_vehicle(pcfg, x0, SensorConfig(seed=spec.seed),
+                                    start_trim_speed_m_s(spec.trajectory, spec.form, ref))
     rec: dict[str, list] = {k: [] for k in ("t", "x", "x_ref", "x_target", "mode",
                                             "compute_ms", "solve_ms", "iterations",
                                             "model_version")}
