@@ -436,8 +436,6 @@ class Daemon:
         gate = self.stack.gate
         if gate is None or gate.n_events == self._gate_events_reported:
             return
-        if gate.n_events < self._gate_events_reported:
-            self._gate_events_reported = 0          # a new gate (the controller rebuilt)
         for _, text in gate.events_since(self._gate_events_reported):
             self.ground.statustext("warning", text)
         self._gate_events_reported = gate.n_events

@@ -41,21 +41,20 @@ class InProcessVehicle(VirtualVehicle):
         self._rx.robust_parsing = True
 
     def _initial_state(self):
-        x0, omega0, delta0 = super()._initial_state()
-        if self._x0_override is not None:
-            x0 = self._x0_override.copy()
-        if self._level_trim_m_s is not None:
-            # In steady level flight: the TRUE plant's trim attitude and actuators at that
-            # speed (an equilibrium of what is simulated), at x0's position and velocity.
-            pc = self.plant.config
-            try:
-                tr = trim_level(pc.params, self._level_trim_m_s, pc.limits, psi_rad=float(x0[8]))
-            except TrimError as exc:
-                raise ValueError(f"cannot start in level flight: {exc}") from exc
-            x0[6:8] = tr.x[6:8]
-            x0[9:12] = 0.0
-            omega0, delta0 = float(tr.omega_r_rad_s), np.asarray(tr.delta_rad, dtype=float)
-        return x0, omega0, delta0
+        if self._level_trim_m_s is None or self._x0_override is None:
+            x0, omega0, delta0 = super()._initial_state()
+            return (x0 if self._x0_override is None else self._x0_override.copy(),
+                    omega0, delta0)
+        # In steady level flight: the TRUE plant's trim attitude and actuators at that
+        # speed (an equilibrium of what is simulated), at x0's position and velocity.
+        x0, pc = self._x0_override.copy(), self.plant.config
+        try:
+            tr = trim_level(pc.params, self._level_trim_m_s, pc.limits, psi_rad=float(x0[8]))
+        except TrimError as exc:
+            raise ValueError(f"cannot start in level flight: {exc}") from exc
+        x0[6:8] = tr.x[6:8]
+        x0[9:12] = 0.0
+        return x0, float(tr.omega_r_rad_s), np.asarray(tr.delta_rad, dtype=float)
 
     def _send(self, msg: mavlink2.MAVLink_message) -> None:
         buf = msg.pack(self._mav)

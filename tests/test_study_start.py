@@ -22,7 +22,10 @@ from sim_bridge.scenario import plant_config
 def test_which_runs_start_trimmed(trajectory, form, speed):
     ref = make_reference(trajectory, form, 10.0, VehicleParams())
     got = start_trim_speed_m_s(trajectory, form, ref)
-    assert got == pytest.approx(speed) if speed is not None else got is None
+    if speed is None:
+        assert got is None
+    else:
+        assert got == pytest.approx(speed)
 
 
 def test_the_trimmed_start_is_an_equilibrium_of_the_true_plant():
