@@ -134,11 +134,18 @@ def test_pymavlink_flight_takeoff_goto_offboard_trajectory_land():
                                leash=tap), (
             str(gcs.last.get("LOCAL_POSITION_NED")), gcs.statustexts, str(heartbeat_mode(gcs)),
             stack.logs())
+        # It stays there: the next 10 positions (1 s of the 10 Hz stream). Counted, not
+        # timed: while a lockstep step waits for a learner's fit (up to ~3 s here) the
+        # daemon's loop sends no telemetry, and a 1 s window once saw none at all.
         inside = []
-        stream_setpoint(gcs, -1.0, 1.0, -3.0, 1.0, lambda m: m.get_type() == "LOCAL_POSITION_NED"
-                        and inside.append(math.dist((m.x, m.y, m.z), (-1.0, 1.0, -3.0))) and False,
-                        leash=tap)
-        assert inside and max(inside) < 0.2, inside      # it stays there
+
+        def ten_positions(m) -> bool:
+            if m.get_type() == "LOCAL_POSITION_NED":
+                inside.append(math.dist((m.x, m.y, m.z), (-1.0, 1.0, -3.0)))
+            return len(inside) >= 10
+
+        assert stream_setpoint(gcs, -1.0, 1.0, -3.0, 30.0, ten_positions, leash=tap), inside
+        assert max(inside) < 0.2, inside
         assert stream_setpoint(gcs, -1.0, 1.0, -3.0, 3.0, lambda m: m.get_type() == "HEARTBEAT"
                                and m.get_srcComponent() == 1, leash=tap)
         assert gcs.last["HEARTBEAT"].custom_mode == px4_custom_mode(PX4_MAIN_OFFBOARD)
