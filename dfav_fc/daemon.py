@@ -190,6 +190,9 @@ class Daemon:
 
     def build_controller(self) -> None:
         self.stack.build_controller()
+        # A lockstep step that waits for the learner's fit (seconds) keeps the ground's
+        # heartbeats and streams going (dfav_fc.handoff); realtime steps never wait.
+        self.stack.handoff.while_waiting = self.ground.send_due
 
     def _param_defs(self) -> list[ParamDef]:
         """The PARAM table, generated from the settings registry (dfav_fc/settings.py)."""

@@ -498,6 +498,13 @@ class GroundServer:
         self._expire_peers(now)
         self._check_link(now)
         self.publish_events()
+        self.send_due(now)
+
+    def send_due(self, now: float | None = None) -> None:
+        """Only the due streams and heartbeats: what the daemon sends while a lockstep
+        step waits for its learner. No peer expiry or link-loss check there: the ground's
+        own datagrams are not read meanwhile, so their silence would be the daemon's."""
+        now = self.wall_now_s() if now is None else now
         tel: Telemetry | None = None
         if now >= self._next_health_s:
             self._next_health_s = now + HEALTH_SAMPLE_S

@@ -23,6 +23,11 @@ control period. Sources and when their models take effect:
 * anything else (a fleet's model, a registry resume): applied at the first step after it
   arrived (``offer``); their timing is not ours.
 
+A lockstep wait blocks the thread that steps the loop, in the daemon its only thread for
+the links: the wait runs in slices of ``WAIT_SLICE_S`` and calls ``while_waiting`` (the
+daemon: send the ground its due telemetry and heartbeats) between them, so a ground
+station does not see the link go quiet for the length of a learner's fit.
+
 The budget (default 0.1 s, two control periods) is what the learner may take for one
 update without the flight noticing: a recovery update takes ~2 ms, a first baseline
 ~0.4 s (then realtime applies it late, and says so). See docs/architecture.md.
@@ -34,12 +39,15 @@ import collections
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from dfav_fc.core.discrepancy import Measurement
 from dfav_fc.core.model_gate import ModelGate
+
+WAIT_SLICE_S = 0.05     # wall time between ``while_waiting`` calls in a lockstep wait
 
 
 @dataclass(frozen=True)
@@ -59,9 +67,13 @@ class HandoffConfig:
 class ModelHandoff:
     """Thread-safe inbox in front of the gate; see the module docstring."""
 
-    def __init__(self, gate: ModelGate, config: HandoffConfig | None = None) -> None:
+    def __init__(self, gate: ModelGate, config: HandoffConfig | None = None,
+                 while_waiting: Callable[[], None] | None = None) -> None:
         self.gate = gate
         self.config = config or HandoffConfig()
+        # Called between slices of a lockstep wait (control thread, no lock held); what
+        # it raises is counted, never propagated: the wait must end as it would have.
+        self.while_waiting = while_waiting
         self.learner = None
         self._lock = threading.Lock()
         # (effective t_us, version, feature names, coef, gate keywords), in arrival order
@@ -70,10 +82,12 @@ class ModelHandoff:
         self._offered: collections.deque[tuple[int, int]] = collections.deque()  # t_us, n
         self.counters = {"scheduled": 0, "arrived": 0, "handed": 0, "late": 0,
                          "waits": 0, "wait_timeouts": 0, "samples": 0, "samples_dropped": 0,
-                         "remote_waits": 0, "remote_wait_timeouts": 0}
+                         "remote_waits": 0, "remote_wait_timeouts": 0,
+                         "wait_services": 0, "wait_service_errors": 0}
         # Wall time spent waiting for a learner (lockstep): the vehicle waits meanwhile too;
         # the stack reports it apart from its compute time.
         self.wait_s_total = 0.0
+        self.wait_s_max = 0.0           # the longest single step's wait
         # The external learner (attach_remote): samples sent, its reported progress.
         self.remote = False
         self._remote_cv = threading.Condition(self._lock)
@@ -149,17 +163,40 @@ class ModelHandoff:
                 return
             self.counters["remote_waits"] += 1
 
-            def ready() -> bool:
-                return not self._remote_alive or self._remote_done_us is None or (
-                    self._remote_done_us >= need
-                    and self._remote_version >= self._remote_reported_version)
+        def ready() -> bool:
+            return not self._remote_alive or self._remote_done_us is None or (
+                self._remote_done_us >= need
+                and self._remote_version >= self._remote_reported_version)
 
-            if not self._remote_cv.wait_for(ready, self.config.max_wait_s):
-                # A hung learner, or progress that lies (it is not signed): stop waiting
-                # for this learner run rather than stall every step; counted.
+        def wait(timeout_s: float) -> bool:
+            with self._remote_cv:
+                return self._remote_cv.wait_for(ready, timeout_s)
+
+        if not self._sliced(wait, lambda: True):
+            # A hung learner, or progress that lies (it is not signed): stop waiting
+            # for this learner run rather than stall every step; counted.
+            with self._remote_cv:
                 self.counters["remote_wait_timeouts"] += 1
                 self._remote_stalled = True
                 self._remote_sent.clear()
+
+    def _sliced(self, wait: Callable[[float], bool], alive: Callable[[], bool]) -> bool:
+        """``wait(timeout_s) -> done`` until done (True), ``max_wait_s`` or not ``alive``
+        (False); without ``while_waiting`` in one piece, else in slices with it between."""
+        if self.while_waiting is None:
+            return wait(self.config.max_wait_s)
+        deadline = time.monotonic() + self.config.max_wait_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if wait(max(0.0, min(WAIT_SLICE_S, remaining))):
+                return True
+            if remaining <= WAIT_SLICE_S or not alive():
+                return False
+            self.counters["wait_services"] += 1
+            try:
+                self.while_waiting()
+            except Exception:       # noqa: BLE001 - a hook must not end the flight
+                self.counters["wait_service_errors"] += 1
 
     def offer(self, version: int, feature_names: tuple[str, ...], coef: np.ndarray, *,
               output_names: tuple[str, ...] | None = None,
@@ -216,7 +253,9 @@ class ModelHandoff:
             self._wait_for_learner(cutoff_us)
         if self.config.lockstep and self.remote:
             self._wait_for_remote(cutoff_us)
-        self.wait_s_total += time.perf_counter() - t0
+        waited_s = time.perf_counter() - t0
+        self.wait_s_total += waited_s
+        self.wait_s_max = max(self.wait_s_max, waited_s)
         with self._lock:
             due = [d for d in self._scheduled if d[0] <= t_us]
             self._scheduled = [d for d in self._scheduled if d[0] > t_us]
@@ -246,7 +285,9 @@ class ModelHandoff:
         if n == 0:
             return
         self.counters["waits"] += 1
-        if not self.learner.wait_processed(n, self.config.max_wait_s):
+        learner = self.learner
+        if not self._sliced(lambda timeout_s: learner.wait_processed(n, timeout_s),
+                            lambda: learner.alive):
             self.counters["wait_timeouts"] += 1
 
     def status(self) -> dict:
@@ -255,6 +296,7 @@ class ModelHandoff:
         applied = list(self.applied)[-50:]
         return {**self.counters, "budget_s": self.config.budget_s,
                 "wait_s_total": round(self.wait_s_total, 3),
+                "wait_s_max": round(self.wait_s_max, 3),
                 "lockstep": self.config.lockstep,
                 "lateness_max_s": float(late.max()),
                 "applied": [[round(t, 3), v] for t, v in applied]}

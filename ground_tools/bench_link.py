@@ -8,7 +8,9 @@ HIGHRES_IMU arriving from the vehicle and the HIL_ACTUATOR_CONTROLS answering it
 * ``latency_*_ms`` = trigger seen at the tap -> its answer seen at the tap: the daemon's
   whole path (parse, estimate, commander, MPC step, encode) plus two loopback hops through
   the tap (a few tens of microseconds each, measured as ``relay_hop_us_median``);
-* ``lockstep_realtime_factor`` = vehicle seconds per wall second while armed.
+* ``lockstep_realtime_factor`` = vehicle seconds per wall second while armed;
+* ``ground_position_gap_max_s`` = the longest wall time the ground client went without a
+  LOCAL_POSITION_NED (10 Hz) while measuring.
 
 A pymavlink ground client arms, takes off to 2.5 m and hovers while it measures.
 
@@ -61,8 +63,13 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         assert stack.tap is not None
         n0 = len(stack.tap.latencies_ms())
         t_end = time.monotonic() + duration_s
+        seen_s = [time.monotonic()]        # wall times LOCAL_POSITION_NED reached us
         while time.monotonic() < t_end:
-            gcs.poll(0.1)
+            msgs = gcs.poll(0.02)
+            if any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
+                seen_s.append(time.monotonic())
+        seen_s.append(time.monotonic())
+        gap_s = max(b - a for a, b in zip(seen_s, seen_s[1:], strict=False))
         lat = stack.tap.latencies_ms()[n0:]
         factor = stack.tap.realtime_factor()
         hop_us = statistics.median(stack.tap.hop_ns) * 1e-3 if stack.tap.hop_ns else math.nan
@@ -92,6 +99,10 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "daemon_step_wall_ms_median": daemon.get("step_wall_ms_median"),
         "daemon_step_wall_ms_p99": daemon.get("step_wall_ms_p99"),
         "daemon_learner_wait_s_total": (daemon.get("handoff") or {}).get("wait_s_total"),
+        "daemon_learner_wait_s_max": (daemon.get("handoff") or {}).get("wait_s_max"),
+        # The longest the ground went without a position (10 Hz stream), while measuring:
+        # a lockstep wait for the learner must not silence the ground link.
+        "ground_position_gap_max_s": round(gap_s, 3),
         "learner_running": controller in LEARNING_KINDS,
         "learner_worker": learner_worker,
         "controller": controller,

@@ -532,6 +532,64 @@ def test_realtime_clock_takeoff_and_hold():
     assert daemon["actuator_messages_armed"] > 0
 
 
+def _learner_worker_pid(daemon_pid: int) -> int:
+    """The daemon's learner worker: its one child started by multiprocessing's spawn."""
+    found = []
+    for task in os.listdir(f"/proc/{daemon_pid}/task"):
+        with open(f"/proc/{daemon_pid}/task/{task}/children") as f:
+            for pid in f.read().split():
+                with open(f"/proc/{pid}/cmdline", "rb") as c:
+                    if b"spawn_main" in c.read():
+                        found.append(int(pid))
+    assert len(found) == 1, found
+    return found[0]
+
+
+def test_a_lockstep_wait_for_the_learner_keeps_the_ground_link_alive():
+    """A lockstep step waits for the learner's progress (seconds, for a baseline fit) on
+    the daemon's only link thread. The learner worker is held (SIGSTOP) for 2 s: the vehicle
+    stops (its time does not pass), and the ground still gets positions and heartbeats.
+    Let go, the flight goes on with no wait timed out."""
+    import signal
+
+    stack = Stack().start()
+    gcs = GroundClient(stack.ground_addr)
+    try:
+        gcs.heartbeat()
+        arm_and_take_off(gcs, 2.0)
+        pid = _learner_worker_pid(stack.daemon.pid)
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            # the vehicle comes to its wait: the same vehicle time twice running
+            seen: list[int] = []
+            while len(seen) < 2 or seen[-1] != seen[-2]:
+                assert len(seen) < 200, seen
+                m = gcs.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 5.0)
+                assert m is not None, seen
+                seen.append(m.time_boot_ms)
+            pos, beats, t_pos = [], 0, []
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end:
+                for m in gcs.poll(0.05):
+                    if m.get_type() == "LOCAL_POSITION_NED":
+                        pos.append(m.time_boot_ms)
+                        t_pos.append(time.monotonic())
+                    beats += m.get_type() == "HEARTBEAT"
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        assert len(pos) >= 5 and beats >= 1, (pos, beats)     # ~20 and ~2 at 10 and 1 Hz
+        assert set(pos) == {seen[-1]}, (seen, pos)            # the vehicle waited all along
+        ok, last = gcs.wait_position((0.0, 0.0, -2.0), 0.3, 30, settle_s=0.5)
+        assert ok, last
+        assert gcs.last["LOCAL_POSITION_NED"].time_boot_ms > pos[-1] + 500   # time passes
+    finally:
+        gcs.close()
+        daemon, _ = stack.stop()
+    h = daemon["handoff"]
+    assert h["wait_services"] >= len(pos) and h["wait_timeouts"] == 0, h
+    assert h["wait_s_max"] >= t_pos[-1] - t_pos[0], h        # one wait, all that time
+
+
 # ---------------------------------------------------------------------- bench
 def test_bench_link_json_has_the_documented_keys():
     out = subprocess.run([sys.executable, "-m", "dfav_fc.cli", "bench", "link", "--json",
@@ -546,6 +604,8 @@ def test_bench_link_json_has_the_documented_keys():
     # every step's wall time is its compute plus its lockstep wait for the learner
     assert res["daemon_step_wall_ms_p99"] >= res["daemon_step_p99_ms"]
     assert res["daemon_learner_wait_s_total"] >= 0.0
+    assert res["daemon_learner_wait_s_max"] <= res["daemon_learner_wait_s_total"]
+    assert 0.0 < res["ground_position_gap_max_s"] < res["measured_wall_s"]
     assert res["learner_running"] is True            # the default controller learns
     assert res["learner_worker"] == "process"          # in its worker, as the daemon's default
     assert res["steps_measured"] > 0 and res["actuator_violations_at_tap"] == 0

@@ -306,3 +306,86 @@ def test_a_stalled_worker_never_blocks_the_control_thread(stream):
     finally:
         os.kill(pid, signal.SIGCONT)
         worker.stop()
+
+
+def test_a_lockstep_wait_keeps_calling_its_hook_until_the_learner_is_done(stream):
+    """The daemon's ground link lives on the thread that steps the loop: a lockstep step
+    that waits for the learner (seconds, a baseline fit) calls ``while_waiting`` (the
+    daemon: send the ground its due telemetry) between slices of the wait. Here the learner
+    is held (SIGSTOP) until the hook has run five times, two of them raising: the wait
+    goes on through errors, ends when the learner is done, and is not a timeout."""
+    import os
+    import signal
+
+    from dfav_fc.core.model_gate import ModelGate
+    from dfav_fc.core.setpoints import HoldReference
+    from dfav_fc.handoff import HandoffConfig, ModelHandoff
+    from dfav_fc.learner_worker import LearnerWorker
+    from sim_bridge.lockstep import make_loop
+
+    ctrl = make_loop("learned-dob", HoldReference((0.0, 0.0, -5.0)), P).controller
+    calls: list[int] = []
+    worker = LearnerWorker(P, LearnerConfig(queue_size=64))
+    handoff = ModelHandoff(ModelGate(ctrl, LIB.names), HandoffConfig(lockstep=True),
+                           while_waiting=lambda: hook())
+    handoff.attach_learner(worker)
+    worker.start()
+    pid = worker.status()["worker_pid"]
+
+    def hook() -> None:
+        calls.append(worker.progress()[0])
+        if len(calls) <= 2:
+            raise RuntimeError("telemetry failed")
+        if len(calls) == 5:
+            os.kill(pid, signal.SIGCONT)
+
+    try:
+        assert handoff.on_sample(stream[0]) and worker.wait_processed(1, 30.0)
+        os.kill(pid, signal.SIGSTOP)                  # a fit that takes as long as we like
+        for m in stream[1:20]:
+            assert handoff.on_sample(m)
+        handoff.before_step(stream[19].t_us * 1e-6 + 0.2)
+        assert len(calls) == 5 and calls == [1] * 5   # the learner did nothing meanwhile
+        assert worker.progress()[0] == 20             # and the step waited until it had
+        c = handoff.counters
+        assert (c["waits"], c["wait_timeouts"]) == (1, 0)
+        assert (c["wait_services"], c["wait_service_errors"]) == (5, 2)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+        worker.stop()
+
+
+def test_a_hung_learner_ends_the_sliced_wait_at_its_bound(stream):
+    """A learner that never answers: the wait ends at ``max_wait_s`` (counted as a
+    timeout), and the hook ran throughout it."""
+    import os
+    import signal
+
+    from dfav_fc.core.model_gate import ModelGate
+    from dfav_fc.core.setpoints import HoldReference
+    from dfav_fc.handoff import WAIT_SLICE_S, HandoffConfig, ModelHandoff
+    from dfav_fc.learner_worker import LearnerWorker
+    from sim_bridge.lockstep import make_loop
+
+    ctrl = make_loop("learned-dob", HoldReference((0.0, 0.0, -5.0)), P).controller
+    calls: list[float] = []
+    worker = LearnerWorker(P, LearnerConfig(queue_size=64))
+    handoff = ModelHandoff(ModelGate(ctrl, LIB.names),
+                           HandoffConfig(lockstep=True, max_wait_s=0.5),
+                           while_waiting=lambda: calls.append(1.0))
+    handoff.attach_learner(worker)
+    worker.start()
+    pid = worker.status()["worker_pid"]
+    try:
+        assert handoff.on_sample(stream[0]) and worker.wait_processed(1, 30.0)
+        os.kill(pid, signal.SIGSTOP)
+        assert handoff.on_sample(stream[1])
+        handoff.before_step(stream[1].t_us * 1e-6 + 0.2)
+        assert handoff.counters["wait_timeouts"] == 1
+        # every slice but the last ends in a call; a slow slice makes fewer, never more
+        assert 1 <= len(calls) <= round(0.5 / WAIT_SLICE_S)
+        assert handoff.counters["wait_services"] == len(calls)
+        assert handoff.status()["wait_s_max"] >= 0.5
+    finally:
+        os.kill(pid, signal.SIGCONT)
+        worker.stop()
