@@ -68,13 +68,27 @@ def _solve_sym(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return z / d if rhs.ndim == 1 else z / d[:, None]
 
 
+def _support_solve(g: np.ndarray, b: np.ndarray, idx: np.ndarray, ridge: float,
+                   memo: dict | None) -> np.ndarray:
+    """The ridge solve on support ``idx``; with ``memo`` (one output's, on one (G, b))
+    each support is solved once: a lambda grid revisits the same supports many times."""
+    if memo is None:
+        return _solve_sym(g[np.ix_(idx, idx)] + ridge * np.eye(idx.size), b[idx])
+    key = (ridge, idx.tobytes())
+    hit = memo.get(key)
+    if hit is None:
+        hit = memo[key] = _solve_sym(g[np.ix_(idx, idx)] + ridge * np.eye(idx.size), b[idx])
+    return hit
+
+
 def _stlsq_vec(g: np.ndarray, b: np.ndarray, threshold: float, ridge: float, max_iter: int,
                candidates: np.ndarray, unbias: bool = True,
-               unbias_ridge: float = 0.0) -> np.ndarray:
+               unbias_ridge: float = 0.0, memo: dict | None = None) -> np.ndarray:
     """pysindy's STLSQ for one output, on (G, b), restricted to ``candidates``.
 
     ``unbias_ridge`` = 0 is pysindy's unregularised final refit; the learner keeps its ridge
     there too, since on near-collinear closed-loop data the unregularised refit explodes.
+    ``memo``: see :func:`_support_solve` (the same results, bit for bit).
     """
     n = b.shape[0]
     ind = candidates.copy()
@@ -84,9 +98,8 @@ def _stlsq_vec(g: np.ndarray, b: np.ndarray, threshold: float, ridge: float, max
         if idx.size == 0:
             coef = np.zeros(n)
             break
-        sub = g[np.ix_(idx, idx)] + ridge * np.eye(idx.size)
         full = np.zeros(n)
-        full[idx] = _solve_sym(sub, b[idx])
+        full[idx] = _support_solve(g, b, idx, ridge, memo)
         big = ind & (np.abs(full) >= threshold)
         full[~big] = 0.0
         coef = full
@@ -98,9 +111,7 @@ def _stlsq_vec(g: np.ndarray, b: np.ndarray, threshold: float, ridge: float, max
         sup = np.abs(coef) > _SUPPORT_EPS
         coef = np.zeros(n)
         if np.any(sup):
-            idx = np.flatnonzero(sup)
-            coef[idx] = _solve_sym(g[np.ix_(idx, idx)] + unbias_ridge * np.eye(idx.size),
-                                   b[idx])
+            coef[sup] = _support_solve(g, b, np.flatnonzero(sup), unbias_ridge, memo)
     return coef
 
 
@@ -327,17 +338,29 @@ def _live_columns(theta: np.ndarray) -> np.ndarray:
 
 
 def _fit_scaled(gs: GramData, thresholds: np.ndarray, cfg: FitConfig,
-                candidates: np.ndarray) -> np.ndarray:
-    """STLSQ per output, then significance pruning with the fit's own noise estimate."""
+                candidates: np.ndarray, memos: list[dict] | None = None) -> np.ndarray:
+    """STLSQ per output, then significance pruning with the fit's own noise estimate.
+
+    ``memos`` (one dict per output, for this ``gs`` and ``candidates`` only): solves and
+    prunes already done on it, reused (a lambda grid on one fold: the same result, ~3x
+    faster, since most lambdas end on supports another one reached)."""
     ridge = cfg.ridge_per_sample * gs.n
     out = np.zeros((gs.G.shape[0], gs.b.shape[1]))
     for i in range(gs.b.shape[1]):
+        memo = None if memos is None else memos[i]
         c = _stlsq_vec(gs.G, gs.b[:, i], thresholds[i], ridge, cfg.max_iter, candidates,
-                       unbias_ridge=ridge if cfg.column_floor is not None else 0.0)
+                       unbias_ridge=ridge if cfg.column_floor is not None else 0.0,
+                       memo=memo)
+        key = ("prune", c.tobytes())
+        if memo is not None and key in memo:
+            out[:, i] = memo[key]
+            continue
         k = np.count_nonzero(c)
         sse = max(float(gs.yy[i] - 2 * c @ gs.b[:, i] + c @ gs.G @ c), 0.0)
         out[:, i] = _prune(gs.G, gs.b[:, i], c, sse / max(gs.n - k, 1), cfg.prune_kappa,
                            ridge)
+        if memo is not None:
+            memo[key] = out[:, i].copy()
     return out
 
 
@@ -386,8 +409,9 @@ def fit_baseline(Theta: np.ndarray, Y: np.ndarray,
     train = blocks[0]
     for k in range(1, n_folds + 1):
         val = blocks[k]
+        memos: list[dict] = [{} for _ in range(N_OUT)]      # this fold's training set
         for li, lam in enumerate(grid):
-            coef_s = _fit_scaled(train, np.full(N_OUT, lam), cfg, live)
+            coef_s = _fit_scaled(train, np.full(N_OUT, lam), cfg, live, memos)
             cv_mse[li] += val.sse(coef_s) / val.n / n_folds
         train = train + val
     lambdas = np.empty(N_OUT)
