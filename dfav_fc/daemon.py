@@ -192,7 +192,15 @@ class Daemon:
         self.stack.build_controller()
         # A lockstep step that waits for the learner's fit (seconds) keeps the ground's
         # heartbeats and streams going (dfav_fc.handoff); realtime steps never wait.
-        self.stack.handoff.while_waiting = self.ground.send_due
+        self.stack.handoff.while_waiting = self._send_due_while_waiting
+
+    def _send_due_while_waiting(self) -> None:
+        try:
+            self.ground.send_due()
+        except Exception as exc:   # never let telemetry end a wait early or kill the loop
+            self.counters["ground_service_errors"] += 1
+            self.rlog("service", f"ground telemetry during a learner wait failed: "
+                                 f"{type(exc).__name__}: {exc}", logging.ERROR)
 
     def _param_defs(self) -> list[ParamDef]:
         """The PARAM table, generated from the settings registry (dfav_fc/settings.py)."""

@@ -176,6 +176,8 @@ class ModelHandoff:
             # A hung learner, or progress that lies (it is not signed): stop waiting
             # for this learner run rather than stall every step; counted.
             with self._remote_cv:
+                if ready():       # a new learner run came up since the last slice
+                    return
                 self.counters["remote_wait_timeouts"] += 1
                 self._remote_stalled = True
                 self._remote_sent.clear()

@@ -534,15 +534,19 @@ def test_realtime_clock_takeoff_and_hold():
 
 def _learner_worker_pid(daemon_pid: int) -> int:
     """The daemon's learner worker: its one child started by multiprocessing's spawn."""
-    found = []
+    found = set()
     for task in os.listdir(f"/proc/{daemon_pid}/task"):
-        with open(f"/proc/{daemon_pid}/task/{task}/children") as f:
-            for pid in f.read().split():
+        try:
+            with open(f"/proc/{daemon_pid}/task/{task}/children") as f:
+                children = f.read().split()
+            for pid in children:
                 with open(f"/proc/{pid}/cmdline", "rb") as c:
                     if b"spawn_main" in c.read():
-                        found.append(int(pid))
+                        found.add(int(pid))
+        except FileNotFoundError:     # a thread (or child) that ended meanwhile
+            continue
     assert len(found) == 1, found
-    return found[0]
+    return found.pop()
 
 
 def test_a_lockstep_wait_for_the_learner_keeps_the_ground_link_alive():
@@ -560,9 +564,10 @@ def test_a_lockstep_wait_for_the_learner_keeps_the_ground_link_alive():
         pid = _learner_worker_pid(stack.daemon.pid)
         os.kill(pid, signal.SIGSTOP)
         try:
-            # the vehicle comes to its wait: the same vehicle time twice running
+            # the vehicle comes to its wait: the same vehicle time five times running
+            # (0.5 s at 10 Hz; a busy machine's pause, or a fit's own wait, is shorter)
             seen: list[int] = []
-            while len(seen) < 2 or seen[-1] != seen[-2]:
+            while len(seen) < 5 or len(set(seen[-5:])) != 1:
                 assert len(seen) < 200, seen
                 m = gcs.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 5.0)
                 assert m is not None, seen

@@ -345,11 +345,12 @@ def test_a_lockstep_wait_keeps_calling_its_hook_until_the_learner_is_done(stream
         for m in stream[1:20]:
             assert handoff.on_sample(m)
         handoff.before_step(stream[19].t_us * 1e-6 + 0.2)
-        assert len(calls) == 5 and calls == [1] * 5   # the learner did nothing meanwhile
+        # held, the learner did nothing; let go (call 5), it may need a slice or more
+        assert len(calls) >= 5 and calls[:5] == [1] * 5, calls
         assert worker.progress()[0] == 20             # and the step waited until it had
         c = handoff.counters
         assert (c["waits"], c["wait_timeouts"]) == (1, 0)
-        assert (c["wait_services"], c["wait_service_errors"]) == (5, 2)
+        assert c["wait_services"] == len(calls) and c["wait_service_errors"] == 2
     finally:
         os.kill(pid, signal.SIGCONT)
         worker.stop()
