@@ -135,8 +135,7 @@ def test_pymavlink_flight_takeoff_goto_offboard_trajectory_land():
             str(gcs.last.get("LOCAL_POSITION_NED")), gcs.statustexts, str(heartbeat_mode(gcs)),
             stack.logs())
         # It stays there: the next 10 positions (1 s of the 10 Hz stream). Counted, not
-        # timed: while a lockstep step waits for a learner's fit (up to ~3 s here) the
-        # daemon's loop sends no telemetry, and a 1 s window once saw none at all.
+        # timed: a lockstep flight's positions are not spaced in vehicle time by the wall.
         inside = []
 
         def ten_positions(m) -> bool:
