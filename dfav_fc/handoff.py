@@ -30,7 +30,7 @@ station does not see the link go quiet for the length of a learner's fit.
 
 The budget (default 0.1 s, two control periods) is what the learner may take for one
 update without the flight noticing: a recovery update takes ~2 ms, a first baseline
-~0.4 s (then realtime applies it late, and says so). See docs/architecture.md.
+~0.25 s (then realtime applies it late, and says so). See docs/architecture.md.
 """
 
 from __future__ import annotations
