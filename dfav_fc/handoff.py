@@ -15,7 +15,8 @@ control period. Sources and when their models take effect:
 * the external learner process (``attach_remote``, ``dfav-fc run --learner external``):
   the same rule, over the bus. Its update carries ``t_fit`` (``ModelUpdate.t_us``); it
   reports how far it got (``LearnerEvent`` kind ``progress``: the newest sample processed
-  and its newest version, published after that version). In **lockstep** the step waits
+  and its newest version fitted in this run, published after that version; a model it
+  resumed from its registry is not named there, dfav_fc.telemetry). In **lockstep** the step waits
   until the learner has reported every sample up to ``t - budget_s`` and the versions it
   reported have arrived, so a thread and a process give the same flight. Not waited for: a
   learner that is not alive, or has not reported yet (it joined late: its data began

@@ -253,11 +253,13 @@ class LearnerPublisher:
         self._alive: bool | None = None
         self.counters = dict.fromkeys(("updates", "events", "publish_failures"), 0)
         self._progress_n = 0
+        self._resumed_version = 0
         if learner is not None:
             cur = getattr(learner, "current", None)
             if cur is not None:
                 self.latest = model_update_from_record(vehicle_id, cur, self.learner_id,
                                                        self.epoch_us)
+                self._resumed_version = int(cur.version)
             learner.add_callback(self.on_update)
         if serve_latest:
             bus.serve_latest("model", lambda: self.latest, self.vehicle_id)
@@ -273,13 +275,20 @@ class LearnerPublisher:
     def progress(self) -> bool:
         """Report the learner's watermark (``LearnerThread.progress``) as a ``progress``
         event: every sample up to its time processed, every version up to its version
-        published. False when nothing new was processed since the last report."""
+        published. False when nothing new was processed since the last report.
+
+        Only versions this run fitted are named: a model resumed from the registry was
+        published at start, perhaps before the daemon listened (or before its liveliness
+        reached it, which resets what it counts as arrived), and a lockstep daemon that
+        waited for it would wait out its 60 s bound (a take-off once did). Its timing is
+        not the flight's anyway (``dfav_fc.handoff``: a registry resume)."""
         n, t_us, version = self.learner.progress()
         if t_us is None or n <= self._progress_n:
             return False
         self._progress_n = n
+        fitted = version if version is not None and version > self._resumed_version else None
         self._send("learner", LearnerEvent(int(t_us), self.vehicle_id, "progress", "",
-                                           version))
+                                           fitted))
         return True
 
     def event(self, kind: str, reason: str = "", version: int | None = None,

@@ -390,3 +390,57 @@ def test_a_hung_learner_ends_the_sliced_wait_at_its_bound(stream):
     finally:
         os.kill(pid, signal.SIGCONT)
         worker.stop()
+
+
+def test_progress_names_the_versions_this_run_fitted_never_a_resumed_one(stream, tmp_path):
+    """An external learner's ``progress`` names the newest version it published, and a
+    lockstep daemon waits until that version has arrived. A model resumed from the registry
+    is published at start, perhaps before the daemon listens: named, it could never arrive,
+    and the daemon waited out its 60 s bound (a take-off in the suite once did). So a
+    resumed run names none until it fits one; a fresh run names what it fitted. Real
+    Zenoh sessions on loopback."""
+    import time
+
+    from helpers import free_port
+
+    from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
+    from dfav_fc.telemetry import LearnerPublisher
+
+    port = free_port()
+    hub, spoke = Bus(BusConfig.hub(port), "t1"), Bus(BusConfig.spoke(port), "t1")
+    got: list = []
+    try:
+        assert hub.wait_for_peers(1, 10.0) and spoke.wait_for_peers(1, 10.0)
+        hub.subscribe("learner", lambda ev: got.append(ev) if ev.kind == "progress" else None)
+        cfg = LearnerConfig(queue_size=N_SAMPLES, baseline_samples=1500, recovery_samples=250,
+                            **OPEN_LOOP)
+
+        def progress_of(learner, samples) -> object:
+            pub = LearnerPublisher(spoke, "t1", learner, serve_latest=False, role="external")
+            learner.start()
+            try:
+                for m in samples:
+                    assert learner.offer(m, block_s=5.0)
+                assert learner.wait_processed(len(samples), 60.0)
+            finally:
+                learner.stop()
+            n = len(got)
+            deadline = time.monotonic() + 10.0
+            while len(got) == n and time.monotonic() < deadline:   # until it has spread
+                pub._progress_n = 0              # report the same watermark again
+                assert pub.progress()
+                time.sleep(0.05)
+            assert len(got) > n
+            return got[-1]
+
+        fresh = LearnerThread(P, cfg, registry=ModelRegistry(tmp_path))
+        fitted = progress_of(fresh, stream)
+        assert fresh.current is not None and fresh.current.version >= 2
+        assert fitted.version == fresh.current.version
+        resumed = LearnerThread(P, cfg, registry=ModelRegistry(tmp_path))
+        assert resumed.current.version == fresh.current.version
+        ev = progress_of(resumed, stream[:50])
+        assert ev.version is None and ev.t_us == stream[49].t_us
+    finally:
+        spoke.close()
+        hub.close()
