@@ -195,12 +195,13 @@ class Daemon:
         self.stack.handoff.while_waiting = self._send_due_while_waiting
 
     def _send_due_while_waiting(self) -> None:
+        """Logged here, counted and contained by the hand-off (``wait_service_errors``)."""
         try:
             self.ground.send_due()
-        except Exception as exc:   # never let telemetry end a wait early or kill the loop
-            self.counters["ground_service_errors"] += 1
+        except Exception as exc:
             self.rlog("service", f"ground telemetry during a learner wait failed: "
                                  f"{type(exc).__name__}: {exc}", logging.ERROR)
+            raise
 
     def _param_defs(self) -> list[ParamDef]:
         """The PARAM table, generated from the settings registry (dfav_fc/settings.py)."""

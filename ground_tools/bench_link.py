@@ -63,13 +63,13 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         assert stack.tap is not None
         n0 = len(stack.tap.latencies_ms())
         t_end = time.monotonic() + duration_s
-        seen_s = [time.monotonic()]        # wall times LOCAL_POSITION_NED reached us
+        last_s, gap_s = time.monotonic(), 0.0     # since the last LOCAL_POSITION_NED
         while time.monotonic() < t_end:
             msgs = gcs.poll(0.02)
+            now = time.monotonic()
+            gap_s = max(gap_s, now - last_s)
             if any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
-                seen_s.append(time.monotonic())
-        seen_s.append(time.monotonic())
-        gap_s = max(b - a for a, b in zip(seen_s, seen_s[1:], strict=False))
+                last_s = now
         lat = stack.tap.latencies_ms()[n0:]
         factor = stack.tap.realtime_factor()
         hop_us = statistics.median(stack.tap.hop_ns) * 1e-3 if stack.tap.hop_ns else math.nan

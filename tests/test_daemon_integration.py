@@ -550,8 +550,10 @@ def _learner_worker_pid(daemon_pid: int) -> int:
 
 def test_a_lockstep_wait_for_the_learner_keeps_the_ground_link_alive():
     """A lockstep step waits for the learner's progress (seconds, for a baseline fit) on
-    the daemon's only link thread. The learner worker is held (SIGSTOP) for 2 s: the vehicle
-    stops (its time does not pass), and the ground still gets positions and heartbeats.
+    the daemon's only link thread. The learner worker is held (SIGSTOP) until the ground
+    has had 20 more positions and 2 heartbeats (2 s of the 10 Hz and 1 Hz streams): the
+    vehicle stands still in time meanwhile, and the ground link goes on. Counted, not
+    timed; without the fix not one arrives (bounded at 30 s, within the wait's 60 s).
     Let go, the flight goes on with no wait timed out."""
     import signal
 
@@ -572,8 +574,8 @@ def test_a_lockstep_wait_for_the_learner_keeps_the_ground_link_alive():
                 assert m is not None, seen
                 seen.append(m.time_boot_ms)
             pos, beats, t_pos = [], 0, []
-            t_end = time.monotonic() + 2.0
-            while time.monotonic() < t_end:
+            t_end = time.monotonic() + 30.0
+            while (len(pos) < 20 or beats < 2) and time.monotonic() < t_end:
                 for m in gcs.poll(0.05):
                     if m.get_type() == "LOCAL_POSITION_NED":
                         pos.append(m.time_boot_ms)
@@ -581,7 +583,7 @@ def test_a_lockstep_wait_for_the_learner_keeps_the_ground_link_alive():
                     beats += m.get_type() == "HEARTBEAT"
         finally:
             os.kill(pid, signal.SIGCONT)
-        assert len(pos) >= 5 and beats >= 1, (pos, beats)     # ~20 and ~2 at 10 and 1 Hz
+        assert len(pos) >= 20 and beats >= 2, (pos, beats)
         assert set(pos) == {seen[-1]}, (seen, pos)            # the vehicle waited all along
         ok, last = gcs.wait_position((0.0, 0.0, -2.0), 0.3, 30, settle_s=0.5)
         assert ok, last

@@ -411,7 +411,7 @@ def test_progress_names_the_versions_this_run_fitted_never_a_resumed_one(stream,
     got: list = []
     try:
         assert hub.wait_for_peers(1, 10.0) and spoke.wait_for_peers(1, 10.0)
-        hub.subscribe("learner", lambda ev: got.append(ev) if ev.kind == "progress" else None)
+        hub.subscribe("learner", got.append)
         cfg = LearnerConfig(queue_size=N_SAMPLES, baseline_samples=1500, recovery_samples=250,
                             **OPEN_LOOP)
 
@@ -424,14 +424,17 @@ def test_progress_names_the_versions_this_run_fitted_never_a_resumed_one(stream,
                 assert learner.wait_processed(len(samples), 60.0)
             finally:
                 learner.stop()
-            n = len(got)
             deadline = time.monotonic() + 10.0
-            while len(got) == n and time.monotonic() < deadline:   # until it has spread
-                pub._progress_n = 0              # report the same watermark again
-                assert pub.progress()
+            while not got and time.monotonic() < deadline:   # until the route has spread
+                pub.event("learner_up")
                 time.sleep(0.05)
-            assert len(got) > n
-            return got[-1]
+            assert got and pub.progress()
+            while not any(e.kind == "progress" for e in got) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            reports = [e for e in got if e.kind == "progress"]
+            got.clear()
+            assert len(reports) == 1, reports
+            return reports[0]
 
         fresh = LearnerThread(P, cfg, registry=ModelRegistry(tmp_path))
         fitted = progress_of(fresh, stream)

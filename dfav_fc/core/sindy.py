@@ -72,13 +72,13 @@ def _support_solve(g: np.ndarray, b: np.ndarray, idx: np.ndarray, ridge: float,
                    memo: dict | None) -> np.ndarray:
     """The ridge solve on support ``idx``; with ``memo`` (one output's, on one (G, b))
     each support is solved once: a lambda grid revisits the same supports many times."""
-    if memo is None:
-        return _solve_sym(g[np.ix_(idx, idx)] + ridge * np.eye(idx.size), b[idx])
-    key = (ridge, idx.tobytes())
-    hit = memo.get(key)
-    if hit is None:
-        hit = memo[key] = _solve_sym(g[np.ix_(idx, idx)] + ridge * np.eye(idx.size), b[idx])
-    return hit
+    key = None if memo is None else (ridge, idx.tobytes())
+    if key is not None and key in memo:
+        return memo[key]
+    x = _solve_sym(g[np.ix_(idx, idx)] + ridge * np.eye(idx.size), b[idx])
+    if key is not None:
+        memo[key] = x
+    return x
 
 
 def _stlsq_vec(g: np.ndarray, b: np.ndarray, threshold: float, ridge: float, max_iter: int,
@@ -351,15 +351,15 @@ def _fit_scaled(gs: GramData, thresholds: np.ndarray, cfg: FitConfig,
         c = _stlsq_vec(gs.G, gs.b[:, i], thresholds[i], ridge, cfg.max_iter, candidates,
                        unbias_ridge=ridge if cfg.column_floor is not None else 0.0,
                        memo=memo)
-        key = ("prune", c.tobytes())
-        if memo is not None and key in memo:
+        key = None if memo is None else ("prune", c.tobytes())
+        if key is not None and key in memo:
             out[:, i] = memo[key]
             continue
         k = np.count_nonzero(c)
         sse = max(float(gs.yy[i] - 2 * c @ gs.b[:, i] + c @ gs.G @ c), 0.0)
         out[:, i] = _prune(gs.G, gs.b[:, i], c, sse / max(gs.n - k, 1), cfg.prune_kappa,
                            ridge)
-        if memo is not None:
+        if key is not None:
             memo[key] = out[:, i].copy()
     return out
 

@@ -23,6 +23,14 @@ VARIANTS: dict[str, tuple[str, dict[str, float], str]] = {
 TRAJECTORIES: tuple[str, ...] = PAPER_TRAJECTORIES + tuple(VARIANTS)
 
 
+def resolve_variant(trajectory: str) -> tuple[str, dict[str, float]]:
+    """A trajectory name -> (the paper's trajectory it is, its overrides)."""
+    if trajectory in VARIANTS:
+        base, overrides, _ = VARIANTS[trajectory]
+        return base, overrides
+    return trajectory, {}
+
+
 FORMS: tuple[str, ...] = ("printed", "feasible")
 
 
@@ -139,16 +147,14 @@ def make_reference(trajectory: str, form: str, duration_s: float, params=None):
     from dfav_fc.core.setpoints import TrajectoryReference
 
     params = params or VehicleParams()
-    base, overrides = trajectory, {}
-    if trajectory in VARIANTS:
-        base, overrides, _ = VARIANTS[trajectory]
+    base, overrides = resolve_variant(trajectory)
     traj = make_trajectory(base, form, duration_s=duration_s, **overrides)
     return TrajectoryReference(traj, params, offset_ned_m=OFFSETS_NED_M.get(base, (0, 0, 0)))
 
 
 def initial_state(trajectory: str, form: str, ref) -> np.ndarray | None:
     """Start state: on the reference (None), except the printed SLF's 1 m low start."""
-    base = VARIANTS[trajectory][0] if trajectory in VARIANTS else trajectory
+    base, _ = resolve_variant(trajectory)
     if base == "straight_level" and form == "printed":
         x0 = np.array(ref.state_at(0.0), dtype=float)
         x0[2] = -PRINTED_SLF_START_ALT_M
@@ -165,7 +171,7 @@ def start_trim_speed_m_s(trajectory: str, form: str, ref) -> float | None:
     actuators, about 18 degrees of pitch and the fan's trim away from its reference at 10
     m/s: every controller was 20-33 cm off at 0.5 s and back within about a centimetre by
     2.5 s, and that start transient decided the whole flight's MAE (docs/results.md)."""
-    base = VARIANTS[trajectory][0] if trajectory in VARIANTS else trajectory
+    base, _ = resolve_variant(trajectory)
     if base != "straight_level" or form != "feasible":
         return None
     return float(np.linalg.norm(np.asarray(ref.state_at(0.0))[3:5]))

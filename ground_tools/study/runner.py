@@ -19,11 +19,11 @@ import numpy as np
 
 from ground_tools.metrics import AXES, mae, tracking_errors
 from ground_tools.study.grid import (
-    VARIANTS,
     RunSpec,
     VehicleLost,
     initial_state,
     make_reference,
+    resolve_variant,
     start_trim_speed_m_s,
 )
 
@@ -154,8 +154,7 @@ def run_one(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
             learner.adopt(initial, calibrate=True)
         stack.attach_learner(learner, initial=initial)
         learner.start()
-    base = VARIANTS[spec.trajectory][0] if spec.trajectory in VARIANTS else spec.trajectory
-    overrides = VARIANTS[spec.trajectory][1] if spec.trajectory in VARIANTS else {}
+    base, overrides = resolve_variant(spec.trajectory)
     traj = make_trajectory(base, spec.form, duration_s=spec.duration_s, **overrides)
 
     def start(st, t_s: float) -> None:
