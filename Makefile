@@ -10,8 +10,12 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
+# The native HPIPM (BLASFEO built for AVX2; dfav_fc/hpipm_native.py): the MPC's QP in
+# under half the time. Optional: without it (no network, another CPU) the MPC runs
+# CasADi's HPIPM.
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/dfav-fc hpipm install --optional
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -15,6 +15,7 @@ from dfav_fc.lazy_cli import add_command, run, wants
 COMMANDS = {
     "run": ("dfav_fc.daemon", "run the controller daemon (vehicle link + ground link)"),
     "learner": ("dfav_fc.learner_process", "run the adaptive-SINDy learner as its own process"),
+    "hpipm": ("dfav_fc.hpipm_native", "fetch or check the native HPIPM (BLASFEO for AVX2)"),
 }
 BENCHES = {
     "mpc": ("ground_tools.bench_mpc", "MPC: default solver vs the IPOPT reference"),

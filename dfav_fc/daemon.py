@@ -617,7 +617,8 @@ def main(args: argparse.Namespace) -> int:
             bar = "!" * 78
             print(f"{bar}\ndfav-fc run: {notice}\n{bar}", file=sys.stderr, flush=True)
         print(f"dfav-fc run: ready in {time.monotonic() - t0:.1f} s; {daemon.summary()}; "
-              f"MPC {'compiled' if problem.compiled else 'UNCOMPILED'}; "
+              f"MPC {'compiled' if problem.compiled else 'UNCOMPILED'}, QP "
+              f"{problem.qp_solver} ({problem.qp_solver_reason}); "
               f"{_learner_summary(daemon, args, learner)}", flush=True)
         code = daemon.run()
         print(f"dfav-fc stats: {json.dumps(daemon.stats(), sort_keys=True, default=str)}",

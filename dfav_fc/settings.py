@@ -88,9 +88,11 @@ SETTINGS: tuple[Setting, ...] = (
       param="DFAV_HORIZON"),
     S("mpc_dt", "float", "MPC step (compiled)", "mpc.dt_s", "s", 0.01, 0.2,
       param="DFAV_MPC_DT"),
-    S("qp_solver", "str", "RTI QP solver: hpipm (sparse, CasADi's interface; the default), "
-      "hpipm-ocp (the same through HPIPM's own C interface), piqp (the same QP) or daqp "
-      "(condensed)", "mpc.qp_solver", choices=("hpipm", "hpipm-ocp", "piqp", "daqp")),
+    S("qp_solver", "str", "RTI QP solver: auto (the default: hpipm-native where it loads, "
+      "else hpipm), hpipm (sparse, CasADi's interface), hpipm-ocp (the same through HPIPM's "
+      "own C interface), hpipm-native (that interface on a BLASFEO built for AVX2; "
+      "`dfav-fc hpipm install`), piqp (the same QP) or daqp (condensed)", "mpc.qp_solver",
+      choices=("auto", "hpipm", "hpipm-ocp", "hpipm-native", "piqp", "daqp")),
     S("q_pos", "float", "MPC position weight (compiled)", "mpc.q_diag", "1/m^2", 0.0, 1e4,
       param="DFAV_Q_POS", indices=(0, 1, 2)),
     S("q_vel", "float", "MPC velocity weight (compiled)", "mpc.q_diag", "s^2/m^2", 0.0, 1e4,

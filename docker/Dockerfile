@@ -14,6 +14,9 @@ COPY dfav_fc ./dfav_fc
 COPY sim_bridge ./sim_bridge
 COPY ground_tools ./ground_tools
 RUN pip install --no-cache-dir . && rm -rf /root/.cache
+# The native HPIPM (BLASFEO for AVX2 and FMA) into /usr/local/share/dfav/hpipm; a CPU
+# without them, or a build without the index, runs CasADi's HPIPM (qp_solver = auto).
+RUN dfav-fc hpipm install --optional && rm -rf /root/.cache
 
 USER dfav
 # DFAV_MARCH=portable: the MPC's C code is compiled for the architecture's default target,

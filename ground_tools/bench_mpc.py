@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from dfav_fc.core.controller import ControllerConfig
+from dfav_fc.core.hpipm_ocp import native_status
 from dfav_fc.core.mpc import QP_SOLVERS, MpcConfig
 from dfav_fc.core.params import VehicleParams
 from dfav_fc.core.reference import make_trajectory
@@ -29,7 +30,8 @@ from sim_bridge.lockstep import make_loop, run_lockstep
 from sim_bridge.scenario import plant_config
 
 QP_LABELS = {"piqp": "sparse, PIQP multistage", "daqp": "condensed, DAQP",
-             "hpipm": "sparse, HPIPM (CasADi)", "hpipm-ocp": "OCP, HPIPM (its C interface)"}
+             "hpipm": "sparse, HPIPM (CasADi)", "hpipm-ocp": "OCP, HPIPM (its C interface)",
+             "hpipm-native": "OCP, HPIPM on BLASFEO for AVX2 (its C interface)"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -69,6 +71,7 @@ def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled",
         lt = prob.last_timing
         parts.append((lt.get("linearise_s", 0.0), lt.get("qp_s", 0.0)))
 
+    qp = prob.qp_solver            # 'auto' resolved
     label = f"sqp+{qp}" if solver == "sqp" else f"ipopt ({derivatives})"
 
     def progress(frac: float) -> None:
@@ -86,6 +89,7 @@ def _fly(solver: str, args: argparse.Namespace, derivatives: str = "compiled",
     out = {
         "solver": f"sqp-rti+{qp}" if solver == "sqp" else "ipopt",
         "qp": QP_LABELS[qp] if solver == "sqp" else None,
+        "qp_solver_reason": prob.qp_solver_reason if solver == "sqp" else None,
         "qp_fallbacks": prob.qp_fallbacks if solver == "sqp" else None,
         "derivatives": "compiled" if prob.compiled else "plain",
         "horizon": args.horizon,
@@ -118,9 +122,14 @@ def run(args: argparse.Namespace) -> dict:
                           f"{args.duration} s, terminal LQR off",
               "default": _fly("sqp", args)}
     if not args.no_alternatives:   # the other QP solvers on the same flight, side by side
+        ran = result["default"]["solver"].removeprefix("sqp-rti+")
         for qp in QP_SOLVERS:
-            if qp != MpcConfig.qp_solver:
-                result[qp] = _fly("sqp", args, qp=qp)
+            if qp in ("auto", ran):
+                continue
+            if qp == "hpipm-native" and not native_status()[0]:
+                result[qp] = {"skipped": native_status()[1]}
+                continue
+            result[qp] = _fly("sqp", args, qp=qp)
     if not args.no_reference:
         result["reference"] = _fly("ipopt", args, "compiled")
         result["speedup_median"] = result["reference"]["median_ms"] / result["default"][
@@ -138,7 +147,7 @@ def _print_table(r: dict) -> None:
     cols = ["solver", "derivatives", "horizon", "median_ms", "p99_ms", "max_ms", "mean_ms",
             "iterations_median", "setup_s", "mae_m"]
     rows = [r["default"]] + [r[k] for k in (*QP_SOLVERS, "reference", "reference_plain")
-                             if k in r]
+                             if k in r and "skipped" not in r[k]]
     print("  ".join(f"{c:>17s}" for c in cols))
     for row in rows:
         print("  ".join(f"{row[c]:>17.4g}" if isinstance(row[c], float) else f"{row[c]!s:>17s}"

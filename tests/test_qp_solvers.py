@@ -7,12 +7,22 @@ import numpy as np
 import pytest
 
 from dfav_fc.core.codegen import BufferedFunction
+from dfav_fc.core.hpipm_ocp import native_status
 from dfav_fc.core.mpc import MpcConfig, ProblemOne
 from dfav_fc.core.params import VehicleParams
 from dfav_fc.core.trim import trim_hover
 
 P = VehicleParams()
 N = 8
+
+
+@pytest.fixture(params=["hpipm-ocp", "hpipm-native"])
+def ocp_solver(request) -> str:
+    """HPIPM's own interface on CasADi's library and on the native one (AVX2 BLASFEO;
+    where this CPU cannot run it, tests/test_hpipm_native.py says so)."""
+    if request.param == "hpipm-native" and not native_status()[0]:
+        pytest.skip(native_status()[1])
+    return request.param
 
 
 def _sparse_solution(prob: ProblemOne, args) -> np.ndarray:
@@ -219,14 +229,14 @@ def test_the_buffered_hpipm_call_is_the_keyword_call_call_after_call():
 
 
 @pytest.mark.parametrize("far", [False, True])
-def test_hpipm_through_its_own_interface_solves_the_sparse_qp(far):
+def test_hpipm_through_its_own_interface_solves_the_sparse_qp(far, ocp_solver):
     """``HpipmOcpQp`` (HPIPM's C interface, x_0 eliminated, one-sided rows masked) solves
     the same sparse QP as the independent IPOPT reference, to HPIPM's tolerance, in the
     iterations CasADi's HPIPM conic takes; its kept workspace gives the same answer on the
     next call, and an initial state off the linearisation point is eliminated exactly.
     Warm-started from its own solution, it converges to it again in fewer iterations."""
-    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp"), P)
-    warm = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp",
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver=ocp_solver), P)
+    warm = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver=ocp_solver,
                                 qp_warm_start=True), P)
     x0, xref, uref, d, w = _qp_case(prob, far)
     for shift in (0.0, 0.2):          # 0.2: w's x_0 is not the state, dx_0 = -0.2 m
@@ -239,7 +249,11 @@ def test_hpipm_through_its_own_interface_solves_the_sparse_qp(far):
         assert got.success and casadi.success, (got.status, casadi.status)
         scale = max(1.0, np.max(np.abs(ref)))
         assert np.max(np.abs(got.dw - ref)) < 2e-3 * scale
-        assert np.max(np.abs(got.dw - ref)) <= 2 * np.max(np.abs(casadi.dw - ref)) + 1e-6
+        if ocp_solver == "hpipm-ocp":   # the same library: as close as CasADi's call
+            assert np.max(np.abs(got.dw - ref)) <= 2 * np.max(np.abs(casadi.dw - ref)) + 1e-6
+        # (the native library is HPIPM's previous generation: its residuals stop it an
+        # iteration earlier here, 1.7e-3 off where CasADi's call is 4.9e-4 off; both within
+        # the bound above)
         assert abs(got.iterations - casadi.iterations) <= 2
         assert got.dw[0] == pytest.approx(-shift)
         again = prob._ocp.solve(*prob._sparse_buf(*args))
@@ -259,11 +273,11 @@ def test_hpipm_through_its_own_interface_solves_the_sparse_qp(far):
                                                                         atol=1e-4))
 
 
-def test_hpipm_ocp_refuses_bad_data_and_flies_the_rti_step():
+def test_hpipm_ocp_refuses_bad_data_and_flies_the_rti_step(ocp_solver):
     """Non-finite data never reaches the library; a failed solve falls back to CasADi's
-    HPIPM like the other solvers; one RTI step plans what the default plans."""
-    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp"), P)
-    ref = ProblemOne(MpcConfig(horizon=N, compile=False), P)
+    HPIPM like the other solvers; one RTI step plans what CasADi's HPIPM plans."""
+    prob = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver=ocp_solver), P)
+    ref = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm"), P)
     tr, x0 = _far_state()
     xref, uref = np.tile(tr.x, (N + 1, 1)), np.tile(tr.u, (N, 1))
     a, b = prob.solve(x0, xref, uref), ref.solve(x0, xref, uref)
@@ -274,7 +288,7 @@ def test_hpipm_ocp_refuses_bad_data_and_flies_the_rti_step():
     w = prob._initial_guess(bad, xref, uref)
     got = prob._ocp.solve(*prob._sparse_buf(w, bad, xref.T, uref.T, np.zeros(6), np.zeros(0)))
     assert not got.success and got.status == "qp_data_not_finite"
-    one = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver="hpipm-ocp",
+    one = ProblemOne(MpcConfig(horizon=N, compile=False, qp_solver=ocp_solver,
                                qp_iter_max=1), P)
     res = one.solve(x0, xref, uref)
     assert not res.success and res.status.startswith("hpipm_max_iter>hpipm:")

@@ -32,7 +32,7 @@ def test_study_keys_are_the_controller_settings_without_the_deadline():
     assert cfg.mpc.q_diag[:3] == (12.0,) * 3 and cfg.mpc.q_diag[6:8] == (3.0, 3.0)
     assert cfg.mpc.q_diag[3:6] == reg._sections()["mpc"].q_diag[3:6]
     assert cfg.terminal_radius == 0.1
-    assert reg.controller_config({}).mpc.qp_solver == "hpipm"
+    assert reg.controller_config({}).mpc.qp_solver == "auto"
     assert reg.controller_config({"qp_solver": "piqp"}).mpc.qp_solver == "piqp"
     with pytest.raises(reg.SettingsError, match="must be one of"):
         reg.controller_config({"qp_solver": "osqp"})

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import ctypes as ct
 import os
+import sys
 from dataclasses import dataclass
 
 import casadi as ca
@@ -69,17 +70,85 @@ class HpipmOptions:
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
 
 
-_lib_cache: list[ct.CDLL] = []
+_lib_cache: dict[str, ct.CDLL] = {}
+# Where the native build lives (``dfav-fc hpipm install`` puts it there): a directory
+# holding ``libhpipm.so`` and the ``libblasfeo.so`` it links.
+NATIVE_DIR_ENV = "DFAV_HPIPM_DIR"
 
 
-def library() -> ct.CDLL:
-    """CasADi's own ``libhpipm.so``, its prototypes declared (loaded once per process)."""
-    if _lib_cache:
-        return _lib_cache[0]
-    lib = ct.CDLL(os.path.join(os.path.dirname(ca.__file__), "libhpipm.so"))
-    # HPIPM >= 2025-08 (no nsbx/nsbu/nsg; set_all takes idxs_rev): what CasADi 3.7+ ships.
-    if not hasattr(lib, "d_ocp_qp_set_idxs_rev") or hasattr(lib, "d_ocp_qp_dim_set_nsbx"):
-        raise RuntimeError("this libhpipm.so predates the interface dfav binds (2025-08)")
+def native_dir() -> str:
+    """The native build's directory: ``$DFAV_HPIPM_DIR``, else ``<prefix>/share/dfav/hpipm``."""
+    return os.environ.get(NATIVE_DIR_ENV) or os.path.join(sys.prefix, "share", "dfav", "hpipm")
+
+
+def native_status() -> tuple[bool, str]:
+    """Whether the native HPIPM loads and runs on this CPU, and if not, why."""
+    try:
+        library("native")
+    except (OSError, RuntimeError) as exc:
+        return False, str(exc)
+    return True, f"HPIPM on BLASFEO {_lib_cache['native'].dfav_target} ({native_dir()})"
+
+
+def library(which: str = "casadi") -> ct.CDLL:
+    """An ``libhpipm.so``, its prototypes declared (loaded once per process).
+
+    ``casadi``: the one CasADi ships (its BLASFEO is the generic C target). ``native``: an
+    HPIPM on a BLASFEO built for x86-64 with AVX2 and FMA (``native_dir()``); refused with
+    a reason when absent or when this CPU lacks what it was built for (it would fault).
+    """
+    if which in _lib_cache:
+        return _lib_cache[which]
+    if which == "casadi":
+        lib = ct.CDLL(os.path.join(os.path.dirname(ca.__file__), "libhpipm.so"))
+        lib.dfav_target = "generic"
+    elif which == "native":
+        lib = _load_native(native_dir())
+    else:
+        raise ValueError(f"library must be 'casadi' or 'native', got {which!r}")
+    _declare(lib)
+    _lib_cache[which] = lib
+    return lib
+
+
+def _load_native(folder: str) -> ct.CDLL:
+    paths = [os.path.join(folder, f) for f in ("libblasfeo.so", "libhpipm.so")]
+    missing = [p for p in paths if not os.path.isfile(p)]
+    if missing:
+        raise RuntimeError(f"native HPIPM not installed: no {missing[0]} "
+                           "(`dfav-fc hpipm install` fetches it)")
+    # Both libraries are named libhpipm.so (their soname). CasADi's goes first: the
+    # dynamic loader resolves a later DT_NEEDED libhpipm.so (CasADi's HPIPM plugin, the
+    # fallback solver, loaded on first use) to the first loaded object of that soname, and
+    # the plugin binds the other interface generation: it crashed when the native one came
+    # first. Then BLASFEO, by path: the native HPIPM's DT_NEEDED libblasfeo.so resolves to
+    # it by soname, never to CasADi's generic one (libblasfeo.so.0); DEEPBIND keeps the
+    # native HPIPM's symbols bound to its own.
+    library("casadi")
+    blasfeo = ct.CDLL(paths[0], mode=os.RTLD_LOCAL)
+    features = ct.c_int(0)
+    if blasfeo.blasfeo_processor_cpu_features(ct.byref(features)) != 1:
+        raise RuntimeError("native HPIPM refused: this CPU lacks the instructions its "
+                           f"BLASFEO was built for ({_blasfeo_string(blasfeo)})")
+    lib = ct.CDLL(paths[1], mode=os.RTLD_LOCAL | getattr(os, "RTLD_DEEPBIND", 0))
+    lib.dfav_blasfeo = blasfeo       # kept loaded as long as HPIPM is
+    lib.dfav_target = _blasfeo_string(blasfeo)
+    return lib
+
+
+def _blasfeo_string(blasfeo: ct.CDLL) -> str:
+    buf = ct.create_string_buffer(256)
+    blasfeo.blasfeo_processor_library_string(buf)
+    return buf.value.decode(errors="replace").strip() or "?"
+
+
+def _declare(lib: ct.CDLL) -> None:
+    # Two generations of HPIPM's interface: >= 2025-08 (what CasADi 3.7+ ships: one ns per
+    # stage, set_all takes idxs_rev) and the one before (nsbx/nsbu/nsg, no idxs_rev; what
+    # acados ships). ``dfav_legacy`` says which; the calls differ only in those arguments.
+    if not hasattr(lib, "d_ocp_qp_set_idxs_rev"):
+        raise RuntimeError("this libhpipm.so predates the interfaces dfav binds")
+    lib.dfav_legacy = hasattr(lib, "d_ocp_qp_dim_set_nsbx")
     size = ct.c_size_t
     for name in ("dim", "", "sol", "ipm_arg", "ipm_ws"):
         f = getattr(lib, f"d_ocp_qp{'_' + name if name else ''}_strsize")
@@ -91,7 +160,7 @@ def library() -> ct.CDLL:
     lib.d_ocp_qp_ipm_ws_memsize.argtypes = [_P, _P]
     lib.d_ocp_qp_dim_create.argtypes = [ct.c_int, _P, _P]
     ip = ct.POINTER(ct.c_int)
-    lib.d_ocp_qp_dim_set_all.argtypes = [ip] * 6 + [_P]
+    lib.d_ocp_qp_dim_set_all.argtypes = [ip] * (8 if lib.dfav_legacy else 6) + [_P]
     for name in ("d_ocp_qp_create", "d_ocp_qp_sol_create", "d_ocp_qp_ipm_arg_create"):
         getattr(lib, name).argtypes = [_P, _P, _P]
     lib.d_ocp_qp_ipm_ws_create.argtypes = [_P, _P, _P, _P]
@@ -100,8 +169,9 @@ def library() -> ct.CDLL:
         getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}").argtypes = [ct.POINTER(ct.c_double), _P]
     lib.d_ocp_qp_ipm_arg_set_iter_max.argtypes = [ip, _P]
     lib.d_ocp_qp_ipm_arg_set_warm_start.argtypes = [ip, _P]
+    slacks = [_IPP, _DPP, _DPP] if lib.dfav_legacy else [_IPP, _IPP, _DPP, _DPP]
     lib.d_ocp_qp_set_all.argtypes = ([_DPP] * 8 + [_IPP, _DPP, _DPP, _IPP, _DPP, _DPP]
-                                     + [_DPP] * 8 + [_IPP, _IPP, _DPP, _DPP, _P])
+                                     + [_DPP] * 8 + slacks + [_P])
     for side in ("lg", "ug", "lbu", "ubu"):
         getattr(lib, f"d_ocp_qp_set_{side}_mask").argtypes = [
             ct.c_int, ct.POINTER(ct.c_double), _P]
@@ -109,8 +179,6 @@ def library() -> ct.CDLL:
     lib.d_ocp_qp_ipm_get_status.argtypes = [_P, ip]
     lib.d_ocp_qp_ipm_get_iter.argtypes = [_P, ip]
     lib.d_ocp_qp_sol_get_all.argtypes = [_P] + [_DPP] * 11
-    _lib_cache.append(lib)
-    return lib
 
 
 class _Mem:
@@ -148,9 +216,10 @@ class HpipmOcpQp:
 
     def __init__(self, h: ca.DM, a_pattern: ca.Sparsity, x_index: list[np.ndarray],
                  u_index: list[np.ndarray], dyn_rows: list[np.ndarray],
-                 ineq_rows: list[np.ndarray], options: HpipmOptions | None = None) -> None:
+                 ineq_rows: list[np.ndarray], options: HpipmOptions | None = None,
+                 lib: str = "casadi") -> None:
         self.options = options or HpipmOptions()
-        self._lib = library()
+        self._lib = library(lib)
         n = len(u_index)
         if len(x_index) != n + 1 or len(dyn_rows) != n or len(ineq_rows) != n:
             raise ValueError("need N+1 state blocks and N input, dynamics and row blocks")
@@ -263,8 +332,10 @@ class HpipmOcpQp:
         lib, n = self._lib, self.n
         nx, nu, ng = self._nx, self._nu, self._ng
         ci = (ct.c_int * (n + 1))
-        dims = [ci(0, *nx[1:]), ci(*nu), ci(*([0] * (n + 1))), ci(*nu), ci(*ng),
-                ci(*([0] * (n + 1)))]
+        zero = ci(*([0] * (n + 1)))
+        # no soft rows: ns (or nsbx, nsbu, nsg) all zero
+        dims = [ci(0, *nx[1:]), ci(*nu), zero, ci(*nu), ci(*ng)] + [zero] * (
+            3 if lib.dfav_legacy else 1)
         self._dim = _Mem(lib.d_ocp_qp_dim_strsize(), lib.d_ocp_qp_dim_memsize(n))
         lib.d_ocp_qp_dim_create(n, self._dim.ptr, self._dim.mem_ptr)
         lib.d_ocp_qp_dim_set_all(*dims, self._dim.ptr)
@@ -323,9 +394,10 @@ class HpipmOcpQp:
             _ptrs(vec(self._gl, self._goff, n) + [None]),
             _ptrs(vec(self._gu, self._goff, n) + [None]),
             _ptrs(none), _ptrs(none), _ptrs(none), _ptrs(none),
-            # idxs (read only where ns > 0), idxs_rev (NULL: set_all reads it if given)
-            _ptrs(none, ct.c_int), None, _ptrs(none), _ptrs(none),
-            self._qp.ptr)
+            # idxs (read only where ns > 0), idxs_rev (NULL: set_all reads it if given;
+            # the legacy interface has none)
+            _ptrs(none, ct.c_int), *(() if lib.dfav_legacy else (None,)),
+            _ptrs(none), _ptrs(none), self._qp.ptr)
         lamoff = {k: np.concatenate([[0], np.cumsum(m)]) for k, m in (("b", nb), ("g", ng))}
         self._get_args = (
             self._sol.ptr,

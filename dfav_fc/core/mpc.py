@@ -46,7 +46,7 @@ import scipy.linalg
 
 from dfav_fc.core.actuators import input_bounds
 from dfav_fc.core.codegen import BufferedFunction, compile_function
-from dfav_fc.core.hpipm_ocp import HpipmOcpQp, HpipmOptions
+from dfav_fc.core.hpipm_ocp import HpipmOcpQp, HpipmOptions, native_status
 from dfav_fc.core.model import NU, NX, model_functions, rk4_step
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
 from dfav_fc.core.sparse_qp import HpipmQp
@@ -57,7 +57,16 @@ NUE = NU + NS               # extended control per stage
 DYN_ROWS = (3, 4, 5, 9, 10, 11)
 _BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
 _MODULE_VERSION = "mpc-v7"
-QP_SOLVERS = ("hpipm", "hpipm-ocp", "piqp", "daqp")
+QP_SOLVERS = ("auto", "hpipm", "hpipm-ocp", "hpipm-native", "piqp", "daqp")
+
+
+def resolve_qp_solver(name: str) -> tuple[str, str]:
+    """``auto``: ``hpipm-native`` where that library loads on this CPU, else ``hpipm``;
+    any other name is itself. With the reason, for the daemon's and the benches' start."""
+    if name != "auto":
+        return name, "asked for"
+    ok, why = native_status()
+    return ("hpipm-native", why) if ok else ("hpipm", f"CasADi's HPIPM: {why}")
 
 
 @contextlib.contextmanager
@@ -113,13 +122,16 @@ class MpcConfig:
     solver: str = "sqp"                # 'sqp' | 'ipopt'
     sqp_iter: int = 1
     sqp_tol: float = 1e-6
-    # 'hpipm' (default): the sparse QP through CasADi's HPIPM interface; 'hpipm-ocp': the
-    # same QP and library through HPIPM's own C interface (hpipm_ocp.py); 'piqp': the same
+    # 'auto' (default): 'hpipm-native' where it loads on this CPU, else 'hpipm'.
+    # 'hpipm': the sparse QP through CasADi's HPIPM interface; 'hpipm-ocp': the
+    # same QP and library through HPIPM's own C interface (hpipm_ocp.py); 'hpipm-native':
+    # that interface on an HPIPM whose BLASFEO is built for AVX2 and FMA (CasADi's is the
+    # generic C target; `dfav-fc hpipm install`); 'piqp': the same
     # QP by PIQP (multistage KKT, workspace kept, updated in place); 'daqp': the QP
     # condensed onto the inputs in the same compiled call that linearises, solved by DAQP
     # (dual active set, warm workspace). The others fall back to hpipm on a step they
     # fail. Faster, exact, and worse in transients: docs/controller.md.
-    qp_solver: str = "hpipm"
+    qp_solver: str = "auto"
     qp_iter_max: int = 40               # HPIPM, PIQP: interior-point iterations
     # hpipm-ocp: start each QP from the previous one's primal-dual solution (cold after a
     # failure or a reset). 3 interior-point iterations instead of 8 on the ideal-state
@@ -199,6 +211,8 @@ class ProblemOne:
                  limits: ActuatorLimits | None = None,
                  discrepancy: Discrepancy | None = None) -> None:
         self.config = config
+        # The QP solver this problem runs ('auto' resolved) and why.
+        self.qp_solver, self.qp_solver_reason = resolve_qp_solver(config.qp_solver)
         self.params = params
         self.limits = limits or ActuatorLimits()
         self.discrepancy = discrepancy or NoDiscrepancy()
@@ -382,7 +396,7 @@ class ProblemOne:
         """QP in deviations dw = w - wbar from the linearisation point (well scaled)."""
         self._h = self._hessian_gradient(ca.SX.sym("xr", NX, self.n + 1),
                                          ca.SX.sym("ur", NU, self.n))[0]
-        if self.config.qp_solver == "daqp":
+        if self.qp_solver == "daqp":
             self._build_condensed()
         n, nc = self.n, self.n_coef
         stage_map = self._stage.map(n)
@@ -441,7 +455,7 @@ class ProblemOne:
         if self.config.compile:
             comp = compile_function(qp_data, self.problem_key())
             self._sparse_data = comp.function
-            if self.config.qp_solver != "daqp":
+            if self.qp_solver != "daqp":
                 self.compiled, self.cache_hit = comp.compiled, comp.cache_hit
                 self.compile_reason = comp.reason
             else:
@@ -450,7 +464,7 @@ class ProblemOne:
         else:
             self._sparse_data = qp_data
         self._h = h
-        if self.config.qp_solver == "piqp":
+        if self.qp_solver == "piqp":
             from dfav_fc.core.sparse_qp import PiqpQp
 
             per_stage = len(lo) // n          # the dynamics' NX rows first, then the rest
@@ -473,7 +487,7 @@ class ProblemOne:
                  "verbose": False})
             self._qp(h=h, a=ca.DM(a_qp.sparsity(), 0.0))  # first call prints too
         self._hpipm = HpipmQp(self._qp, h, a_qp.sparsity())
-        if self.config.qp_solver == "hpipm-ocp":
+        if self.qp_solver in ("hpipm-ocp", "hpipm-native"):
             per_stage = len(lo) // n          # the dynamics' NX rows first, then the rest
             self._ocp = HpipmOcpQp(
                 h, a_qp.sparsity(), [np.arange(self._ix(k).start, self._ix(k).stop)
@@ -481,7 +495,8 @@ class ProblemOne:
                 [np.arange(self._iu(k).start, self._iu(k).stop) for k in range(n)],
                 [np.arange(k * per_stage, k * per_stage + NX) for k in range(n)],
                 [np.arange(k * per_stage + NX, (k + 1) * per_stage) for k in range(n)],
-                dataclasses.replace(hp, warm_start=self.config.qp_warm_start))
+                dataclasses.replace(hp, warm_start=self.config.qp_warm_start),
+                lib="native" if self.qp_solver == "hpipm-native" else "casadi")
 
     def _build_condensed(self) -> None:
         from dfav_fc.core.condensing import VERSION, DaqpQp, build_condensed
@@ -698,7 +713,7 @@ class ProblemOne:
         self.last_timing = {}
         for it in range(1, self.config.sqp_iter + 1):
             args = (w, x0, xr, ur, d, coef)
-            qp = self.config.qp_solver
+            qp = self.qp_solver
             if qp == "hpipm":
                 success, status, dw, cost = self._qp_sparse(args)
             else:
