@@ -22,6 +22,11 @@ PARAM_VALUE, ...), and publishes telemetry. ``docs/interfaces.md`` is the refere
 
 from __future__ import annotations
 
+# The ascii codec: names are decoded and encoded with it in flight (``_name``, PARAM_VALUE).
+# Imported at start, so its first use never imports it on a flying daemon's threads (the
+# demo's test caught that once CasADi's HPIPM, which had imported it at start, no longer
+# ran every step: stack.imported_in_flight).
+import encodings.ascii  # noqa: F401
 import logging
 import math
 import struct

@@ -91,7 +91,8 @@ ROWS: tuple[tuple[str, Any, str], ...] = (
      "dfav-fc bench mpc"),
     ("the same with the other QP solvers, same run",
      lambda b: "; ".join(f"{b['mpc'][k]['qp']}: median {b['mpc'][k]['median_ms']:.2f} ms"
-                         for k in ("hpipm-ocp", "piqp", "daqp") if k in b["mpc"]),
+                         for k in ("hpipm-native", "hpipm", "hpipm-ocp", "piqp", "daqp")
+                         if k in b["mpc"] and "median_ms" in b["mpc"][k]),
      "dfav-fc bench mpc"),
     ("the paper's configuration (IPOPT, exact NLP), same run",
      lambda b: f"median {b['mpc']['reference']['median_ms']:.0f} ms "

@@ -25,7 +25,11 @@ def test_bench_mpc_json_has_the_documented_figures():
         assert key in side
     for key in ("median_ms", "p99_ms", "max_ms", "mae_m"):
         assert math.isfinite(side[key]) and side[key] > 0
-    assert side["horizon"] == 20 and side["solver"] == "sqp-rti+hpipm"
+    from dfav_fc.core.mpc import resolve_qp_solver
+
+    qp, why = resolve_qp_solver("auto")  # the default: the native HPIPM where it loads
+    assert side["horizon"] == 20 and side["solver"] == f"sqp-rti+{qp}"
+    assert side["qp_solver_reason"] == why
     assert side["derivatives"] == ("compiled" if shutil.which("gcc") or shutil.which("cc")
                                    else "plain")
     assert not {"reference", "piqp", "daqp"} & set(r) and r["paper_mean_ms"] == 18.62

@@ -298,16 +298,32 @@ class HpipmOcpQp:
         # Every dynamics row needs its -1 on x_{k+1}: checked on every call's data.
         if len(self._map["I"][0]) != sum(nx[1:]):
             raise ValueError("each dynamics row needs exactly its -1 on the next state")
-        self.buf = {
-            "A": np.zeros(self._a_off[-1]), "B": np.zeros(self._b_off[-1]),
-            "C": np.zeros(self._c_off[-1]), "D": np.zeros(self._d_off[-1]),
-            "A0": np.zeros(nx[1] * nx[0]), "C0": np.zeros(ng[0] * nx[0]),
-        }
+        # The six blocks are views of one buffer, so each call scatters the QP's
+        # nonzeros into them with one fancy-index pair, not six.
+        sizes = {"A": self._a_off[-1], "B": self._b_off[-1], "C": self._c_off[-1],
+                 "D": self._d_off[-1], "A0": nx[1] * nx[0], "C0": ng[0] * nx[0]}
+        self._blk = np.zeros(int(sum(sizes.values())))
+        self.buf, src, dst, at = {}, [], [], 0
+        for name, size in sizes.items():
+            self.buf[name] = self._blk[at:at + size]
+            src.append(self._map[name][0])
+            dst.append(self._map[name][1] + at)
+            at += size
+        self._src_all, self._dst_all = np.concatenate(src), np.concatenate(dst)
 
     def _cost(self, h: ca.DM) -> None:
         """Stage blocks of the constant Hessian, halved as CasADi passes it to HPIPM."""
         hs = sp.csc_matrix(np.asarray(ca.DM(h).full()))
         self._h = hs
+        # The cost for the result: the Hessian is diagonal but for a few coupled variables
+        # (the terminal state's DARE block), so diagonal part + one small dense block; a
+        # sparse mat-vec through scipy cost 50 us of a 0.5 ms solve.
+        full = hs.toarray()
+        off = full - np.diag(np.diag(full))
+        self._h_idx = np.flatnonzero(np.any(off != 0.0, axis=1))
+        self._h_diag = np.diag(full).copy()
+        self._h_diag[self._h_idx] = 0.0
+        self._h_blk = full[np.ix_(self._h_idx, self._h_idx)]
         stage_of = np.full(self.nw, -1)
         for k, idx in enumerate(self._x_index):
             stage_of[idx] = k
@@ -450,24 +466,24 @@ class HpipmOcpQp:
         self._cold = not res.success      # a failed solve's iterate is no start
         return res
 
+    def _failed(self, status: str) -> SparseResult:
+        return SparseResult(False, status, np.zeros(self.nw), 0, np.nan)
+
     def _solve(self, a_nz, lba, uba, g, lbx, ubx) -> SparseResult:
-        fail = SparseResult(False, "qp_data_not_finite", np.zeros(self.nw), 0, np.nan)
         a_nz, g = a_nz.ravel(), g.ravel()
         lba, uba, lbx, ubx = lba.ravel(), uba.ravel(), lbx.ravel(), ubx.ravel()
         if not (np.isfinite(a_nz).all() and np.isfinite(g).all()):
-            return fail
+            return self._failed("qp_data_not_finite")
         if not np.all(a_nz[self._map["I"][0]] == -1.0):
-            return SparseResult(False, "qp_structure", np.zeros(self.nw), 0, np.nan)
-        b, mp = self.buf, self._map
-        for name in ("A", "B", "C", "D", "A0", "C0"):
-            src, dst = mp[name]
-            b[name][dst] = a_nz[src]
+            return self._failed("qp_structure")
+        b = self.buf
+        self._blk[self._dst_all] = a_nz[self._src_all]
         dx0 = lbx[self._x0]
         if not (np.isfinite(dx0).all() and np.array_equal(dx0, ubx[self._x0])):
-            return fail
+            return self._failed("qp_data_not_finite")
         beq = -lba[self._dyn]
         if not np.isfinite(beq).all():
-            return fail
+            return self._failed("qp_data_not_finite")
         lg, ug = lba[self._ineq], uba[self._ineq]
         lu, uu = lbx[self._u_all], ubx[self._u_all]
         r0 = 0.5 * g[self._u_index[0]]
@@ -481,7 +497,7 @@ class HpipmOcpQp:
         self._bvec[:] = beq
         ok = [np.isfinite(lg), np.isfinite(ug), np.isfinite(lu), np.isfinite(uu)]
         if np.any(ok[0] & ok[1] & (lg > ug)) or np.any(ok[2] & ok[3] & (lu > uu)):
-            return SparseResult(False, "qp_bounds_crossed", np.zeros(self.nw), 0, np.nan)
+            return self._failed("qp_bounds_crossed")
         self._set_masks(*ok)
         self._gl[:] = np.where(ok[0], lg, 0.0)
         self._gu[:] = np.where(ok[1], ug, 0.0)
@@ -503,6 +519,10 @@ class HpipmOcpQp:
         dw[self._x_all] = self._x_sol
         status, iters = int(self._status.value), int(self._iter.value)
         good = status == 0 and bool(np.isfinite(dw).all())
-        cost = float(g @ dw + 0.5 * dw @ (self._h @ dw)) if good else np.nan
+        if good:
+            db = dw[self._h_idx]
+            cost = float(g @ dw + 0.5 * (self._h_diag @ (dw * dw) + db @ self._h_blk @ db))
+        else:
+            cost = np.nan
         return SparseResult(good, _STATUS.get(status, f"hpipm_status_{status}")
                             if status or not good else "solved", dw, iters, cost)

@@ -245,6 +245,7 @@ def run_one(spec: RunSpec, baseline: tuple[Any, dict[str, Any]] | None = None
         "timing_mpc": _stats_ms(cms[np.asarray(rec["mode"]) == "mpc"] if n else cms),
         "compute_ms": _rounded(cms, 4),
         "modes": dict(modes),
+        "qp_solver": loop.controller.problem.qp_solver,   # 'auto' as it resolved
         "wall_s": time.perf_counter() - wall0,
         "learner": None,
         "trace": None,
@@ -313,7 +314,8 @@ def warm_up(horizon: int, solver: str, settings: tuple[tuple[str, Any], ...] = (
                      config=_controller_config("cfc", horizon, solver, settings))
     prob = loop.controller.problem
     return {"setup_s": time.perf_counter() - t0, "compiled": bool(prob.compiled),
-            "cache_hit": bool(prob.cache_hit)}
+            "cache_hit": bool(prob.cache_hit), "qp_solver": prob.qp_solver,
+            "qp_solver_reason": prob.qp_solver_reason}
 
 
 class Progress:
