@@ -2,7 +2,9 @@
 
 Why: CasADi's HPIPM conic allocates HPIPM's workspace and re-derives the OCP blocks on
 every call, and boxes every variable (352 boxes at +-1e4 on a QP that has 100 real ones).
-Here the same library (the ``libhpipm.so`` CasADi ships) is called through ``ctypes``:
+Here HPIPM is called through ``ctypes``, either the ``libhpipm.so`` CasADi ships (its
+BLASFEO the generic C target) or a native one whose BLASFEO is built for AVX2 and FMA
+(``library("native")``; ``dfav-fc hpipm install``, ``dfav_fc/hpipm_native.py``):
 
 - dimensions, QP, solution, options and workspace are created once;
 - the fixed initial state is eliminated (``nx[0] = 0``), not boxed with equal bounds;
