@@ -27,6 +27,7 @@ import argparse
 import json
 import math
 import os
+import re
 import statistics
 import sys
 import time
@@ -37,6 +38,7 @@ os.environ["MAVLINK20"] = "1"
 
 from dfav_fc.core.kinds import KINDS  # noqa: E402
 from dfav_fc.core.kinds import NAMES as KIND_NAMES  # noqa: E402
+from dfav_fc.core.mpc import QP_SOLVERS  # noqa: E402
 from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
 from ground_tools.launcher import Stack  # noqa: E402
 
@@ -44,9 +46,9 @@ LEARNING_KINDS = tuple(k.name for k in KINDS.values() if k.learner)
 
 
 def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
-              learner_worker: str = "process") -> dict[str, Any]:
+              learner_worker: str = "process", qp_solver: str = "auto") -> dict[str, Any]:
     stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning",
-                               "--learner-worker", learner_worker))
+                               "--learner-worker", learner_worker, "--qp-solver", qp_solver))
     t0 = time.monotonic()
     stack.start()
     startup_s = time.monotonic() - t0
@@ -106,6 +108,8 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "learner_running": controller in LEARNING_KINDS,
         "learner_worker": learner_worker,
         "controller": controller,
+        # what the daemon's start-up line says its QP solver is ('auto' resolved)
+        "qp_solver": _said_qp_solver(stack.ready_line),
         "mpc_compiled": compiled,
         "controller_modes": daemon.get("controller_modes"),
         "vehicle_lockstep_steps": vehicle.get("lockstep_steps"),
@@ -117,6 +121,11 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
     }
 
 
+def _said_qp_solver(ready_line: str) -> str | None:
+    m = re.search(r", QP ([a-z-]+) \(", ready_line)
+    return m.group(1) if m else None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--duration", type=float, default=10.0,
@@ -125,11 +134,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--learner-worker", default="process", choices=["process", "thread"],
                    help="where the daemon's built-in learner runs (default: its worker "
                         "process, as the daemon's default)")
+    p.add_argument("--qp-solver", default="auto", choices=list(QP_SOLVERS),
+                   help="the daemon's QP solver (default auto, as the daemon's)")
 
 
 def main(args: argparse.Namespace) -> int:
     try:
-        res = run_bench(args.duration, args.controller, args.learner_worker)
+        res = run_bench(args.duration, args.controller, args.learner_worker,
+                        args.qp_solver)
     except (RuntimeError, OSError) as exc:
         print(f"dfav-fc bench link: {exc}", file=sys.stderr)
         return 1
