@@ -614,5 +614,8 @@ def test_bench_link_json_has_the_documented_keys():
     assert 0.0 < res["ground_position_gap_max_s"] < res["measured_wall_s"]
     assert res["learner_running"] is True            # the default controller learns
     assert res["learner_worker"] == "process"          # in its worker, as the daemon's default
+    from dfav_fc.core.mpc import resolve_qp_solver
+
+    assert res["qp_solver"] == resolve_qp_solver("auto")[0]   # as its start-up line says
     assert res["steps_measured"] > 0 and res["actuator_violations_at_tap"] == 0
     assert res["vehicle_actuators_rejected"] == 0
