@@ -109,7 +109,7 @@ class Demo:
         zen = ["--zenoh-port", str(self.zenoh_port)]
         for i in range(a.vehicles):
             vid = f"dfav{i + 1}"
-            sim_port, fc_port, gnd_port = (launcher.free_udp_port() for _ in range(3))
+            sim_port, fc_port, gnd_port = launcher.free_udp_ports(3)
             run = VehicleRun(vid, i + 1, gnd_port, trajectory=self.trajectory_of(i))
             for f in (self.out / f"flight-{vid}.npz", self.out / f"truth-{vid}.npz"):
                 f.unlink(missing_ok=True)     # written anew by the processes at exit

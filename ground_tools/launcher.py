@@ -46,6 +46,19 @@ def free_tcp_port() -> int:
     return free_udp_port(socket.SOCK_STREAM)
 
 
+def free_udp_ports(n: int, kind: int = socket.SOCK_DGRAM) -> list[int]:
+    """``n`` distinct loopback ports: each socket is held until all are bound. Released one
+    at a time, the kernel may hand the same port out twice: a vehicle bind and a ground
+    bind once collided that way ("cannot bind: Address already in use")."""
+    with contextlib.ExitStack() as held:
+        ports = []
+        for _ in range(n):
+            s = held.enter_context(socket.socket(socket.AF_INET, kind))
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+        return ports
+
+
 def _msgid(buf: bytes) -> int | None:
     if len(buf) >= 10 and buf[0] == 0xFD:
         return buf[7] | (buf[8] << 8) | (buf[9] << 16)
@@ -303,9 +316,7 @@ class Stack:
     def __init__(self, daemon_args: tuple[str, ...] = (), sim_args: tuple[str, ...] = (),
                  cwd: Path = REPO, period_us: int = 50_000, ready_timeout_s: float = 180.0,
                  with_tap: bool = True) -> None:
-        self.ground_port = free_udp_port()
-        self.daemon_vehicle_port = free_udp_port()
-        self.sim_port = free_udp_port()
+        self.ground_port, self.daemon_vehicle_port, self.sim_port = free_udp_ports(3)
         self.tap = LockstepTap(("127.0.0.1", self.daemon_vehicle_port), period_us) \
             if with_tap else None
         vehicle_addr = self.tap.daemon_facing if self.tap else ("127.0.0.1", self.sim_port)

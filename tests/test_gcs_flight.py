@@ -1,16 +1,11 @@
 """dfav-gcs against a real daemon and vehicle on loopback: arm, take off, goto, land."""
 
 import json
-import socket
 import subprocess
 import sys
 import time
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from ground_tools.launcher import free_udp_ports
 
 
 def gcs(*args: str) -> dict:
@@ -21,7 +16,7 @@ def gcs(*args: str) -> dict:
 
 
 def test_ground_scripts_fly_the_vehicle(tmp_path):
-    sim_p, fc_p, gnd_p = free_udp_port(), free_udp_port(), free_udp_port()
+    sim_p, fc_p, gnd_p = free_udp_ports(3)   # distinct (held until all are bound)
     py = sys.executable
     procs = [
         subprocess.Popen([py, "-m", "sim_bridge.cli", "run", "--clock", "lockstep", "--start",
@@ -51,3 +46,16 @@ def test_ground_scripts_fly_the_vehicle(tmp_path):
             except subprocess.TimeoutExpired:
                 p.kill()
         time.sleep(0.1)
+
+
+def test_free_ports_are_distinct_ports_a_process_can_bind():
+    """Released one at a time, bind-to-0 ports repeat (a vehicle bind and a ground bind once
+    got the same one); 500 drawn so are distinct (the naive way repeats one with ~99 %
+    probability at this many), and each is free to bind once they are returned."""
+    import socket
+
+    ports = free_udp_ports(500)
+    assert len(set(ports)) == 500
+    for p in ports[:20]:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", p))

@@ -32,7 +32,7 @@ import pytest
 from helpers import free_port
 
 from ground_tools.client import GroundClient
-from ground_tools.launcher import free_udp_port
+from ground_tools.launcher import free_udp_port, free_udp_ports
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
@@ -134,8 +134,8 @@ def on_free_ports(argv: list[str], ports: dict[str, int]) -> list[str]:
 
 
 def new_ports() -> dict[str, int]:
-    return {"sim": free_udp_port(), "fc": free_udp_port(), "ground": free_udp_port(),
-            "zenoh": free_port()}
+    sim, fc, ground = free_udp_ports(3)   # distinct: released one by one they once were not
+    return {"sim": sim, "fc": fc, "ground": ground, "zenoh": free_port()}
 
 
 def executable(argv: list[str]) -> list[str]:
