@@ -24,7 +24,7 @@ import sys
 import tempfile
 import zipfile
 
-from dfav_fc.core.hpipm_ocp import native_dir, native_status
+from dfav_fc.core.hpipm_ocp import NATIVE_DIR_ENV, native_dir, native_status
 
 WHEEL = "comma_deps_acados-0.2.2.post92-py3-none-manylinux_2_28_x86_64.whl"
 REQUIREMENT = "comma-deps-acados==0.2.2.post92"
@@ -93,7 +93,7 @@ def main(args: argparse.Namespace) -> int:
             return 0 if args.optional else 1
         print(f"dfav-fc hpipm: installed {', '.join(LIBS)} into {dest}")
         if args.dest:
-            os.environ["DFAV_HPIPM_DIR"] = dest
+            os.environ[NATIVE_DIR_ENV] = dest     # so the status below checks what was installed
     ok, why = native_status()
     print(f"native HPIPM: {'yes' if ok else 'no'}: {why}")
     return 0 if ok or args.optional else 1

@@ -556,6 +556,8 @@ class FlightStack:
             "observer_restarts": None if self.loop is None
             else self.loop.controller.observer_restarts,
             "imported_in_flight": self.imported_in_flight(),
+            # the MPC's QP solver ('auto' as it resolved on this machine)
+            "qp_solver": None if self.loop is None else self.loop.controller.problem.qp_solver,
         }
 
     def imported_in_flight(self) -> list[str]:

@@ -27,7 +27,6 @@ import argparse
 import json
 import math
 import os
-import re
 import statistics
 import sys
 import time
@@ -108,8 +107,7 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "learner_running": controller in LEARNING_KINDS,
         "learner_worker": learner_worker,
         "controller": controller,
-        # what the daemon's start-up line says its QP solver is ('auto' resolved)
-        "qp_solver": _said_qp_solver(stack.ready_line),
+        "qp_solver": daemon.get("qp_solver"),      # 'auto' as the daemon resolved it
         "mpc_compiled": compiled,
         "controller_modes": daemon.get("controller_modes"),
         "vehicle_lockstep_steps": vehicle.get("lockstep_steps"),
@@ -119,11 +117,6 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "startup_s": round(startup_s, 2),
         "measured_wall_s": duration_s,
     }
-
-
-def _said_qp_solver(ready_line: str) -> str | None:
-    m = re.search(r", QP ([a-z-]+) \(", ready_line)
-    return m.group(1) if m else None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -126,9 +126,11 @@ def run(args: argparse.Namespace) -> dict:
         for qp in QP_SOLVERS:
             if qp in ("auto", ran):
                 continue
-            if qp == "hpipm-native" and not native_status()[0]:
-                result[qp] = {"skipped": native_status()[1]}
-                continue
+            if qp == "hpipm-native":
+                ok, why = native_status()
+                if not ok:
+                    result[qp] = {"skipped": why}
+                    continue
             result[qp] = _fly("sqp", args, qp=qp)
     if not args.no_reference:
         result["reference"] = _fly("ipopt", args, "compiled")

@@ -37,9 +37,7 @@ HOME_ALT_AMSL_M = 488.0
 def free_udp_port(kind: int = socket.SOCK_DGRAM) -> int:
     """A loopback port the kernel just handed out (bind to 0, read it, release it), UDP or
     (``socket.SOCK_STREAM``) TCP: for a child process that binds it itself."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_udp_ports(1, kind)[0]
 
 
 def free_tcp_port() -> int:
