@@ -56,7 +56,7 @@ NS = 1                      # one slack per stage, shared by state bounds and co
 NUE = NU + NS               # extended control per stage
 DYN_ROWS = (3, 4, 5, 9, 10, 11)
 _BOUNDED = (6, 7, 9, 10, 11)  # phi, theta, p, q, r (34e); psi and translation are free
-_MODULE_VERSION = "mpc-v7"
+_MODULE_VERSION = "mpc-v8"
 QP_SOLVERS = ("auto", "hpipm", "hpipm-ocp", "hpipm-native", "piqp", "daqp")
 
 
@@ -250,9 +250,14 @@ class ProblemOne:
     def _stage_function(self) -> ca.Function:
         """x_{k+1} = F(x_k, u_k; d, coef) and its Jacobians over one RK4 interval.
 
-        The Jacobians follow by the chain rule through the four RK4 stages in MX, calling
-        one SX function of the continuous model and its Jacobian: generated code stays
-        small (the model once, not the RK4 composition expanded) and compiles quickly.
+        The Jacobians follow by the chain rule through the four RK4 stages, written in MX
+        over one SX function of the continuous model and its Jacobian, then expanded to
+        one SX function of the interval. Expanded, the interval is flat code: the QP-data
+        call (20 of them mapped, and the assembly) took 0.12-0.14 ms instead of 0.32-0.35
+        (nominal) and 0.33-0.46 instead of 0.64 (learned-dob), the same numbers to 1e-15
+        relative; the map keeps the generated code one interval long, so it compiles in
+        about the same time (33 s against 32.5 nominal, 47 against 40 learned; the whole
+        problem, a cold cache; docs/controller.md).
         """
         x = ca.SX.sym("x", NX)
         u = ca.SX.sym("u", NU)
@@ -289,7 +294,8 @@ class ProblemOne:
             dk4 = j4 @ ca.vertcat(dxc + h * dk3, sel_u)
             xc = xc + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
             dxc = dxc + h / 6 * (dk1 + 2 * dk2 + 2 * dk3 + dk4)
-        return ca.Function("stage", [xm, um, dm, cm], [xc, dxc[:, :NX], dxc[:, NX:]])
+        return ca.Function("stage", [xm, um, dm, cm],
+                           [xc, dxc[:, :NX], dxc[:, NX:]]).expand()
 
     def predict(self, x0: np.ndarray, u_seq: np.ndarray, d: np.ndarray | None = None,
                 coef: np.ndarray | None = None) -> np.ndarray:
