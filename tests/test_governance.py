@@ -355,3 +355,34 @@ def test_a_landing_sets_the_model_aside_and_a_cancelled_one_brings_it_back(loop)
     assert not gate.set_aside(True)
     assert gate.apply_pending(t + 20.0) is None
     assert not gate.set_aside(False) and ctrl.model_version == 0
+
+
+def test_prediction_window_keeps_the_newest_in_order_across_wraparound():
+    """The ring against the plain definition (the newest ``capacity`` accepted samples,
+    in time order): random streams with repeated or decreasing stamps and non-finite rows
+    (refused), queried at random times and lengths, across many wraps."""
+    rng = np.random.default_rng(1)
+    for cap in (1, 3, 10, 200):
+        w, kept, t = PredictionWindow(cap), [], 0
+        for _ in range(2000):
+            t += int(rng.integers(-2, 10))
+            row, y = rng.normal(size=5), rng.normal(size=6)
+            if rng.random() < 0.02:
+                row[0] = np.nan
+            ok = bool(np.all(np.isfinite(row))) and (not kept or t > kept[-1][0])
+            assert w.add(t, row, y) == ok
+            if ok:
+                kept = (kept + [(t, row, y)])[-cap:]
+            assert len(w) == len(kept)
+            q = t - int(rng.integers(0, 40 * cap + 5))
+            n = None if rng.random() < 0.5 else int(rng.integers(1, cap + 3))
+            want = [k for k in kept if k[0] > q]
+            want = want[-n:] if n else want
+            theta, target = w.since(q, n)
+            assert theta.shape[0] == target.shape[0] == len(want)
+            if want:
+                np.testing.assert_array_equal(theta, np.array([k[1] for k in want]))
+                np.testing.assert_array_equal(target, np.array([k[2] for k in want]))
+        if len(kept) >= 2:
+            assert w.period_s() == pytest.approx(
+                (kept[-1][0] - kept[0][0]) * 1e-6 / (len(kept) - 1))

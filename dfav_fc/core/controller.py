@@ -207,18 +207,36 @@ class Controller:
         return out if out.shape == x.shape and np.all(np.isfinite(out)) else x
 
     # ---------------------------------------------------------------- target
-    def _build_target_functions(self) -> ca.Function:
-        x = ca.SX.sym("x", NX)
-        u = ca.SX.sym("u", NU)
+    def _build_target_functions(self) -> BufferedFunction:
+        """The offset-free target's Newton iteration, unrolled in one compiled call.
+
+        Unknowns: (phi, theta) and the four inputs; equations: the six accelerations of the
+        prediction model at the reference's first state equal the reference's. Each of the
+        ``target_newton_iter`` steps solves the 6 x 6 Newton system; once the residual is
+        below 1e-4 (m/s^2, rad/s^2: far below what the MPC feels) the steps are zero, as
+        the loop in Python that this replaces stopped there. One call instead of one to
+        two calls and a numpy solve per action: 0.03 ms instead of 0.17-0.26 (bench mpc's
+        flight, docs/controller.md). A singular Newton matrix gives a non-finite result,
+        and the target falls back to the reference (the loop took a least-squares step)."""
+        x0 = ca.SX.sym("x", NX)
+        u0 = ca.SX.sym("u", NU)
         d = ca.SX.sym("d", 6)
         coef = ca.SX.sym("coef", self.n_coef)
-        r = self.problem.fpred(x, u, d, coef)[list(DYN_ROWS)]
-        jac = ca.jacobian(r, ca.vertcat(x, u))
-        cols = [6, 7, NX, NX + 1, NX + 2, NX + 3]  # phi, theta and the four inputs
-        fn = ca.Function("dfav_target", [x, u, d, coef], [ca.densify(r),
-                                                           ca.densify(jac[:, cols])])
+        acc_ref = ca.SX.sym("acc_ref", 6)
+        z = ca.SX.sym("z", 6)                       # phi, theta, u
+        xz = ca.vertcat(x0[:6], z[:2], x0[8:])
+        r = self.problem.fpred(xz, z[2:], d, coef)[list(DYN_ROWS)] - acc_ref
+        newton = ca.Function("dfav_target_newton", [z, x0, d, coef, acc_ref],
+                             [ca.densify(r), ca.densify(ca.jacobian(r, z))])
+        zk = ca.vertcat(x0[6:8], u0)
+        for _ in range(self.config.target_newton_iter):
+            rk, jk = newton(zk, x0, d, coef, acc_ref)
+            step = -ca.solve(jk, rk)
+            zk = zk + ca.if_else(ca.mmax(ca.fabs(rk)) < 1e-4, ca.DM.zeros(6), step)
+        fn = ca.Function("dfav_target", [x0, u0, d, coef, acc_ref], [ca.densify(zk)])
         if self.config.mpc.compile:
-            fn = compile_function(fn, "target-v2|" + self.problem.problem_key()).function
+            key = f"target-v3|{self.config.target_newton_iter}|" + self.problem.problem_key()
+            fn = compile_function(fn, key).function
         return BufferedFunction(fn)
 
     def _target(self, ref: ReferenceWindow, d: np.ndarray, coef: np.ndarray
@@ -233,19 +251,10 @@ class Controller:
         # Start from the last offsets: they change slowly, so one Newton step usually does.
         x_t[6:8] += self._target_dx
         u_t += self._target_du
-        for _ in range(self.config.target_newton_iter):
-            r, j = self._target_fns(x_t, u_t, d, coef)
-            res = r.ravel() - acc_ref
-            if np.max(np.abs(res)) < 1e-4:  # m/s^2, rad/s^2: far below what the MPC feels
-                break
-            try:
-                step = np.linalg.solve(j, -res)         # square: 6 rows, 6 unknowns
-            except np.linalg.LinAlgError:
-                step = np.linalg.lstsq(j, -res, rcond=None)[0]
-            if not np.all(np.isfinite(step)):
-                return xr, ur
-            x_t[6:8] += step[:2]
-            u_t += step[2:]
+        z = self._target_fns(x_t, u_t, d, coef, acc_ref)[0].ravel()
+        if not np.all(np.isfinite(z)):
+            return xr, ur
+        x_t[6:8], u_t = z[:2], z[2:].copy()
         dx = x_t[6:8] - xr[0, 6:8]
         du = u_t - ur[0]
         if (not np.all(np.isfinite(dx))

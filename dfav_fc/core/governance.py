@@ -40,7 +40,6 @@ Pure: no threads, no clock; the gate (``dfav_fc.core.model_gate``) owns one.
 
 from __future__ import annotations
 
-import collections
 import math
 from dataclasses import dataclass
 
@@ -93,42 +92,67 @@ class GovernanceConfig:
 
 
 class PredictionWindow:
-    """The newest discrepancy samples (t_us, library row, target), for model comparisons."""
+    """The newest discrepancy samples (t_us, library row, target), for model comparisons.
+
+    Held in a ring written twice (at ``k`` and ``k + capacity``), so the newest samples are
+    always one contiguous slice: ``since`` is a binary search and a copy, not a list built
+    over the window at every control step (0.3-0.5 ms of the gate's per-step watchdog with
+    the window as a deque of rows)."""
 
     def __init__(self, capacity: int) -> None:
-        self._rows: collections.deque[tuple[int, np.ndarray, np.ndarray]] = \
-            collections.deque(maxlen=int(capacity))
+        self.capacity = int(capacity)
+        self._t = np.zeros(2 * self.capacity, dtype=np.int64)
+        self._rows: np.ndarray | None = None      # (2 capacity, n_features), at the first add
+        self._y = np.zeros((2 * self.capacity, N_OUT))
+        self._next = 0                              # ring index of the next sample
+        self._n = 0                                 # samples held (<= capacity)
 
     def __len__(self) -> int:
-        return len(self._rows)
+        return self._n
+
+    def _newest(self) -> slice:
+        """Where the samples held are, oldest first (one contiguous slice)."""
+        end = self._next + self.capacity          # the newest is at next - 1 (+ capacity)
+        return slice(end - self._n, end)
 
     def add(self, t_us: int, row: np.ndarray, target: np.ndarray) -> bool:
-        row = np.asarray(row, dtype=float)
-        target = np.asarray(target, dtype=float)
+        row = np.asarray(row, dtype=float).ravel()
+        target = np.asarray(target, dtype=float).ravel()
         if not (np.all(np.isfinite(row)) and np.all(np.isfinite(target))):
             return False
-        if self._rows and int(t_us) <= self._rows[-1][0]:
+        if self._n and int(t_us) <= int(self._t[self._newest()][-1]):
             return False
-        self._rows.append((int(t_us), row, target))
+        if self._rows is None or self._rows.shape[1] != row.size:
+            self._rows = np.zeros((2 * self.capacity, row.size))
+            self._n = self._next = 0
+        k = self._next
+        for i in (k, k + self.capacity):
+            self._t[i], self._rows[i], self._y[i] = int(t_us), row, target
+        self._next = (k + 1) % self.capacity
+        self._n = min(self._n + 1, self.capacity)
         return True
 
     def since(self, t_us: int, n_max: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(rows, targets) of the samples newer than ``t_us`` (the newest ``n_max``)."""
-        sel = [r for r in self._rows if r[0] > t_us]
-        if n_max is not None:
-            sel = sel[-n_max:]
-        if not sel:
+        if not self._n:
             return np.zeros((0, 0)), np.zeros((0, N_OUT))
-        return np.array([r[1] for r in sel]), np.array([r[2] for r in sel])
+        sl = self._newest()
+        start = sl.start + int(np.searchsorted(self._t[sl], int(t_us), side="right"))
+        if n_max is not None:
+            start = max(start, sl.stop - int(n_max))
+        if start >= sl.stop:
+            return np.zeros((0, 0)), np.zeros((0, N_OUT))
+        return self._rows[start:sl.stop].copy(), self._y[start:sl.stop].copy()
 
     def period_s(self) -> float:
         """Mean spacing of the samples held (s); nan with fewer than two."""
-        if len(self._rows) < 2:
+        if self._n < 2:
             return math.nan
-        return (self._rows[-1][0] - self._rows[0][0]) * 1e-6 / (len(self._rows) - 1)
+        t = self._t[self._newest()]
+        return (int(t[-1]) - int(t[0])) * 1e-6 / (self._n - 1)
 
     def clear(self) -> None:
-        self._rows.clear()
+        self._n = self._next = 0
 
 
 def mse_per_output(theta: np.ndarray, y: np.ndarray, coef_flat: np.ndarray | None,

@@ -30,7 +30,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from dfav_fc.core.frames import euler_zyx_from_rotation
+from dfav_fc.core.frames import GIMBAL_LOCK_COS_EPS
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -502,26 +502,34 @@ def _flat_attitude(
       p = +h . y_b,  q = -h . x_b   (opposite signs to the thrust-along-+z_b ENU form).
       r from the ZYX yaw-rate row of W: psi_dot = (s_phi q + c_phi r) / c_th.
     """
-    f = acc_ned_m_s2 - g_m_s2 * E3_NED
-    f_norm = np.linalg.norm(f, axis=-1)
+    # Component by component on (n,) arrays: the same arithmetic as the vector form
+    # (np.cross, np.stack and a rotation matrix per row took 0.55 ms a window, two windows
+    # per control step; this 0.1). The rotation's ZYX angles need only its last row.
+    ax, ay, az = (np.asarray(acc_ned_m_s2[:, k], dtype=float) for k in range(3))
+    fz = az - g_m_s2
+    f_norm = np.sqrt(ax * ax + ay * ay + fz * fz)
     with np.errstate(divide="ignore", invalid="ignore"):
-        z_b = -f / f_norm[:, None]
-        y_c = np.stack([-np.sin(yaw_rad), np.cos(yaw_rad), np.zeros_like(yaw_rad)], axis=-1)
-        x_b = np.cross(y_c, z_b)
-        x_b = x_b / np.linalg.norm(x_b, axis=-1, keepdims=True)
-        y_b = np.cross(z_b, x_b)
-        valid = (f_norm > _MIN_SPECIFIC_FORCE_M_S2) & (z_b[:, 2] > _MIN_Z_BODY_DOWN)
-        r_nb = np.stack([x_b, y_b, z_b], axis=-1)  # columns are the body axes in NED
-        euler = euler_zyx_from_rotation(np.where(valid[:, None, None], r_nb, np.nan))
-        # Keep the commanded (unwrapped) yaw so horizon previews never jump at +-pi.
-        euler[:, 2] = np.where(valid, yaw_rad, np.nan)
-        j_perp = jerk_ned_m_s3 - np.sum(z_b * jerk_ned_m_s3, axis=-1, keepdims=True) * z_b
-        h = j_perp / f_norm[:, None]
-        p = np.sum(h * y_b, axis=-1)
-        q = -np.sum(h * x_b, axis=-1)
-        phi, theta = euler[:, 0], euler[:, 1]
+        zx, zy, zz = -ax / f_norm, -ay / f_norm, -fz / f_norm
+        ycx, ycy = -np.sin(yaw_rad), np.cos(yaw_rad)          # y_c = (ycx, ycy, 0)
+        xx, xy, xz = ycy * zz, -ycx * zz, ycx * zy - ycy * zx   # y_c x z_b
+        x_norm = np.sqrt(xx * xx + xy * xy + xz * xz)
+        xx, xy, xz = xx / x_norm, xy / x_norm, xz / x_norm
+        yz = zx * xy - zy * xx                                  # (z_b x x_b)_z
+        yx, yy = zy * xz - zz * xy, zz * xx - zx * xz
+        valid = (f_norm > _MIN_SPECIFIC_FORCE_M_S2) & (zz > _MIN_Z_BODY_DOWN)
+        theta = np.where(valid, np.arcsin(np.clip(-xz, -1.0, 1.0)), np.nan)
+        locked = np.sqrt(xx * xx + xy * xy) < GIMBAL_LOCK_COS_EPS
+        phi = np.where(valid, np.where(locked, 0.0, np.arctan2(yz, zz)), np.nan)
+        jx, jy, jz = (np.asarray(jerk_ned_m_s3[:, k], dtype=float) for k in range(3))
+        zj = zx * jx + zy * jy + zz * jz
+        hx, hy, hz = ((jx - zj * zx) / f_norm, (jy - zj * zy) / f_norm,
+                      (jz - zj * zz) / f_norm)
+        p = hx * yx + hy * yy + hz * yz
+        q = -(hx * xx + hy * xy + hz * xz)
         r = (yaw_rate_rad_s * np.cos(theta) - q * np.sin(phi)) / np.cos(phi)
-    rates = np.where(valid[:, None], np.stack([p, q, r], axis=-1), np.nan)
+    # Keep the commanded (unwrapped) yaw so horizon previews never jump at +-pi.
+    euler = np.column_stack([phi, theta, np.where(valid, yaw_rad, np.nan)])
+    rates = np.where(valid[:, None], np.column_stack([p, q, r]), np.nan)
     return _FlatAttitude(np.where(valid, f_norm, np.nan), euler, rates, valid)
 
 
