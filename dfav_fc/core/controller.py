@@ -215,9 +215,10 @@ class Controller:
         ``target_newton_iter`` steps solves the 6 x 6 Newton system; once the residual is
         below 1e-4 (m/s^2, rad/s^2: far below what the MPC feels) the steps are zero, as
         the loop in Python that this replaces stopped there. One call instead of one to
-        two calls and a numpy solve per action: 0.03 ms instead of 0.17-0.26 (bench mpc's
-        flight, docs/controller.md). A singular Newton matrix gives a non-finite result,
-        and the target falls back to the reference (the loop took a least-squares step)."""
+        two calls and a numpy solve per action: ``_target`` took 0.14-0.17 ms instead of
+        0.19-0.27 over bench mpc's flight (a loaded machine; docs/controller.md). A
+        singular Newton matrix gives a non-finite result, and the target falls back to the
+        reference (the loop took a least-squares step)."""
         x0 = ca.SX.sym("x", NX)
         u0 = ca.SX.sym("u", NU)
         d = ca.SX.sym("d", 6)
