@@ -1,15 +1,14 @@
 """Small helpers several test modules share (import as ``from helpers import ...``)."""
 
-import socket
 import time
 from pathlib import Path
+
+from ground_tools.launcher import free_tcp_port
 
 
 def free_port() -> int:
     """A TCP port on loopback that is free now (Zenoh endpoints, HTTP servers)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_tcp_port()
 
 
 def wait_until(pred, timeout_s: float = 10.0) -> bool:

@@ -255,11 +255,9 @@ class Controller:
         z = self._target_fns(x_t, u_t, d, coef, acc_ref)[0].ravel()
         if not np.all(np.isfinite(z)):
             return xr, ur
-        x_t[6:8], u_t = z[:2], z[2:].copy()
-        dx = x_t[6:8] - xr[0, 6:8]
-        du = u_t - ur[0]
-        if (not np.all(np.isfinite(dx))
-                or np.max(np.abs(dx)) > self.config.max_target_tilt_change_rad):
+        dx = z[:2] - xr[0, 6:8]           # finite: z is, and step() checked the reference
+        du = z[2:] - ur[0]
+        if np.max(np.abs(dx)) > self.config.max_target_tilt_change_rad:
             return xr, ur
         self._target_dx, self._target_du = dx, du
         xr2 = xr.copy()

@@ -120,11 +120,13 @@ class PredictionWindow:
         target = np.asarray(target, dtype=float).ravel()
         if not (np.all(np.isfinite(row)) and np.all(np.isfinite(target))):
             return False
-        if self._n and int(t_us) <= int(self._t[self._newest()][-1]):
-            return False
-        if self._rows is None or self._rows.shape[1] != row.size:
+        if self._n and int(t_us) <= int(self._t[self._next - 1 + self.capacity]):
+            return False                            # not newer than the newest held
+        if self._rows is None:
             self._rows = np.zeros((2 * self.capacity, row.size))
-            self._n = self._next = 0
+        elif self._rows.shape[1] != row.size:
+            raise ValueError(f"library row of {row.size} features, the window holds "
+                             f"{self._rows.shape[1]}")
         k = self._next
         for i in (k, k + self.capacity):
             self._t[i], self._rows[i], self._y[i] = int(t_us), row, target

@@ -502,9 +502,10 @@ def _flat_attitude(
       p = +h . y_b,  q = -h . x_b   (opposite signs to the thrust-along-+z_b ENU form).
       r from the ZYX yaw-rate row of W: psi_dot = (s_phi q + c_phi r) / c_th.
     """
-    # Component by component on (n,) arrays: the same arithmetic as the vector form
-    # (np.cross, np.stack and a rotation matrix per row took 0.55 ms a window, two windows
-    # per control step; this 0.1). The rotation's ZYX angles need only its last row.
+    # Component by component on (n,) arrays, bit-identical to the vector form (np.cross,
+    # np.stack and a rotation matrix per row): a 21-point reference window took 0.49 ms
+    # instead of 0.58, a one-point one 0.21 instead of 0.54, and the loop asks for both
+    # every step. The rotation's ZYX angles need only its last row.
     ax, ay, az = (np.asarray(acc_ned_m_s2[:, k], dtype=float) for k in range(3))
     fz = az - g_m_s2
     f_norm = np.sqrt(ax * ax + ay * ay + fz * fz)
