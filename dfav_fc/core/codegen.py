@@ -15,6 +15,8 @@ the function runs on CasADi's virtual machine, several times slower (``Compiled.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import os
 import shutil
@@ -103,7 +105,28 @@ def compile_function(fn: ca.Function, key: str, cache_dir: Path | None = None,
         return Compiled(fn, False, False, None,
                         f"no C compiler found (CC={os.environ.get('CC', '')!r}, gcc, cc)")
     cache_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
+    with _compile_lock(so):
+        if so.exists():      # another process compiled it while this one waited
+            return Compiled(ca.external(name, str(so)), True, True, so)
+        return _compile_to(fn, name, so, cc, flags)
+
+
+@contextlib.contextmanager
+def _compile_lock(so: Path):
+    """One compile per object across processes: a fleet's daemons, or a test run's workers,
+    starting on a cold cache all wait for the first one instead of each compiling the same
+    object on the same cores. An advisory lock: it dies with its holder."""
+    with open(so.with_name(so.name + ".lock"), "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _compile_to(fn: ca.Function, name: str, so: Path, cc: str,
+                flags: tuple[str, ...]) -> Compiled:
+    with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
         src = Path(tmp) / f"{name}.c"
         gen = ca.CodeGenerator(src.name, {"with_header": False})
         gen.add(fn)
@@ -136,11 +159,19 @@ def compile_dependencies(solver: ca.Function, key: str, cache_dir: Path | None =
     so = cache_dir / f"{name}_{problem_hash(key)}.so"
     if so.exists():
         return Compiled(solver, True, True, so)
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    cc = find_compiler()
     if cc is None:
         return None
     cache_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
+    with _compile_lock(so):
+        if so.exists():
+            return Compiled(solver, True, True, so)
+        return _compile_dependencies_to(solver, name, so, cc, flags)
+
+
+def _compile_dependencies_to(solver: ca.Function, name: str, so: Path, cc: str,
+                             flags: tuple[str, ...]) -> Compiled | None:
+    with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
         cwd = os.getcwd()
         try:
             os.chdir(tmp)
