@@ -29,6 +29,7 @@ from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
 from dfav_fc.core.kinds import NAMES as KIND_NAMES
 from ground_tools import launcher
 
+CONNECT_TIMEOUT_S = 300.0   # the daemon's first heartbeat, a cold MPC compile included
 DEFAULT_TIMEOUT_S = 600.0   # a 20 s helix takes 1-3 min here; several vehicles take longer
 STOP_GRACE_S = 3.0          # SIGINT to the children, then SIGKILL: all gone within ~5 s
 EXIT_FAILED, EXIT_TIMEOUT, EXIT_INTERRUPTED = 1, 5, 130
@@ -233,7 +234,16 @@ class Demo:
                 if not (self.bus and self.bus.wait_for_role("learner", run.vid, 120.0)):
                     raise g.GcsError(g.EXIT_TIMEOUT, "no learner process on the bus")
             link = g.Link(ns)
-            link.connect()
+            # A daemon's first start on a machine compiles its MPC before it answers: 30-60 s
+            # on a quiet machine, more on a busy one. The demo waits for it, within its own
+            # deadline, instead of the 20 s a command gives a running vehicle.
+            try:
+                link.connect(3.0)
+            except g.GcsError:
+                print(f"demo: {run.vid}: waiting for the daemon (a first start compiles the "
+                      f"MPC)", file=sys.stderr, flush=True)
+                link.connect(max(ns.timeout, min(CONNECT_TIMEOUT_S,
+                                                 self.deadline - time.monotonic())))
             # In lockstep the vehicle's time holds while it is on the ground: arming and the
             # one fly command (take-off included) meet it at one vehicle time, so the whole
             # flight, wind and fault included, is the same on every run.

@@ -103,14 +103,16 @@ class Link:
                 return m
         return None
 
-    def connect(self) -> None:
-        hb = self.wait_for("HEARTBEAT", self.args.timeout,
+    def connect(self, timeout_s: float | None = None) -> None:
+        """Wait for the vehicle's first HEARTBEAT (``--timeout`` unless ``timeout_s``)."""
+        timeout_s = self.args.timeout if timeout_s is None else timeout_s
+        hb = self.wait_for("HEARTBEAT", timeout_s,
                            lambda m: m.get_srcSystem() == self.args.target_system
                            and m.type != mav.MAV_TYPE_GCS)
         if hb is None:
             raise GcsError(EXIT_UNREACHABLE, f"no vehicle at {self.args.connect} (no HEARTBEAT "
                                              f"from system {self.args.target_system} within "
-                                             f"{self.args.timeout:g} s)")
+                                             f"{timeout_s:g} s)")
 
     def command(self, cmd: int, *params: float, frame: int | None = None) -> None:
         """COMMAND_LONG (or COMMAND_INT with a frame), then wait for its COMMAND_ACK."""
