@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 MSG_ID_HIGHRES_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
 MSG_ID_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+MSG_ID_LOCAL_POSITION_NED = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 HOME_ALT_AMSL_M = 488.0
 
 
@@ -102,6 +103,10 @@ class LockstepTap:
         self.channel_min = [math.inf] * 16
         self.channel_max = [-math.inf] * 16
         self.dropped = 0
+        # Set once a vehicle position reached the daemon; an answer after it (``actuators``
+        # beyond ``answers_before_position``) says the daemon has the vehicle's state.
+        self.position_forwarded = threading.Event()
+        self.answers_before_position = 0
         self.hold_triggers_after_us: int | None = None
         self.newest_trigger_us: int | None = None
         self.held_triggers = 0
@@ -180,6 +185,9 @@ class LockstepTap:
         with contextlib.suppress(OSError):
             self.daemon_side.sendto(data, self.daemon_addr)
         t_out = time.perf_counter_ns()
+        if not self.position_forwarded.is_set() and _msgid(data) == MSG_ID_LOCAL_POSITION_NED:
+            self.answers_before_position = self.actuators
+            self.position_forwarded.set()
         if len(self.hop_ns) < 100_000:
             self.hop_ns.append(t_out - t_in)
         if trigger is not None:
@@ -367,7 +375,24 @@ class Stack:
             self.tap.start()
         self.sim = subprocess.Popen(self.sim_cmd, cwd=self.cwd, stdout=subprocess.PIPE,
                                     stderr=self._sim_err, text=True)
+        if self.tap is not None:
+            self._wait_for_the_vehicle(t_end)
         return self
+
+    def _wait_for_the_vehicle(self, t_end: float) -> None:
+        """Return once the daemon has the vehicle's state (a position forwarded, a trigger
+        answered), so a client never meets a daemon that is up but has no vehicle yet: on a
+        busy machine the simulator's start (imports, trim) can take seconds."""
+        assert self.tap is not None and self.sim is not None
+        tap = self.tap
+        while time.monotonic() < t_end:
+            if tap.position_forwarded.is_set() and tap.actuators > tap.answers_before_position:
+                return
+            if self.sim.poll() is not None or (self.daemon and self.daemon.poll() is not None):
+                break
+            time.sleep(0.02)
+        self.stop()
+        raise RuntimeError(f"dfav-sim and dfav-fc did not connect: {self.logs()[-2000:]}")
 
     def __enter__(self) -> Stack:
         return self.start()
