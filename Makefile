@@ -25,10 +25,13 @@ lint: $(STAMP)
 
 # CI's suite (under 15 minutes on 2 cores); the long end-to-end tests (marked slow: Ray
 # cluster, fleet, the identification and learning studies, long fault runs) are
-# `make test-slow`, `make test-all` runs both.
+# `make test-slow`, `make test-all` runs both. Two pytest workers, a test file per worker
+# at a time (its module fixtures stay in one process): most tests wait on subprocesses
+# and sockets, so one worker leaves a core idle (13:34 serial, 9:09 in two, this machine).
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
