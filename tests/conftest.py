@@ -6,3 +6,14 @@ from pathlib import Path
 # The MPC compiles its stage-mapped QP data once per problem (~20 s) and caches the shared
 # object; every test (and every subprocess they start) uses the same cache directory.
 os.environ.setdefault("DFAV_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".dfav_cache"))
+
+# The longest test files (one to two minutes each under two workers), started first: with
+# a file per worker at a time (make test), one of them left for the end keeps a worker
+# busy alone while the other has finished.
+LONG_FILES = ("test_readme.py", "test_stack_determinism.py", "test_registry.py",
+              "test_bench_mpc.py", "test_daemon_integration.py", "test_process_faults.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).name, len(rank)))
