@@ -150,6 +150,10 @@ class FlightStack:
         self._compute_ms = np.zeros(COMPUTE_RING)     # each step's compute (no waits)
         self._wall_ms = np.zeros(COMPUTE_RING)        # and its wall time, waits included
         self._n_compute = 0
+        self._after_ms = np.zeros(COMPUTE_RING)       # after_command's, per control step
+        self._n_after = 0
+        self._after = None       # (t_s, position error, x, LoopOutput) for after_command
+        self._row: dict | None = None                 # the step's flight-log row, pending
         self.load = 0.0
         self._t_last = 0.0
         # Vehicle time (samples, estimates, fit times) minus the loop's clock, at the newest
@@ -309,7 +313,13 @@ class FlightStack:
         return est
 
     def step(self, now_s: float, query_us: int) -> StackCommand:
-        """One control period at ``now_s`` with the state estimated for ``query_us``."""
+        """One control period at ``now_s`` with the state estimated for ``query_us``.
+
+        The command's path only: what the step leaves for after it (the model gate's
+        verdict, the observers, the flight-log row) runs in :meth:`after_command`, which
+        the caller calls once the command is out (here first, if it did not)."""
+        if self._after is not None or self._row is not None:
+            self.after_command()
         t0 = time.perf_counter()
         waited0 = self._waited_s()
         est = self.observe(now_s, query_us)
@@ -322,12 +332,11 @@ class FlightStack:
         # vehicle and daemon, a learner's fit at most; ``step_wall_ms_*`` keep it).
         dt_ms = max(wall_ms - (self._waited_s() - waited0) * 1e3, 0.0)
         if out is not None:
-            self.flight_log.append(
+            self._row = dict(
                 t_us=int(round(now_s * 1e6)), x_est=est.x.copy(), x_ref=out.x_ref.copy(),
                 u=out.u_achieved.copy(), mode=out.action.mode, reason=out.action.reason,
                 commander_mode=c.mode.value, model_version=self.loop.controller.model_version,
-                compute_ms=dt_ms, gust_refits=self.gate.gust_refits,
-                model_rollbacks=self.gate.counters["rollbacks"])
+                compute_ms=dt_ms)
         # Fixed-size ring of the newest step times: constant memory however long it runs.
         self._compute_ms[self._n_compute % COMPUTE_RING] = dt_ms
         self._wall_ms[self._n_compute % COMPUTE_RING] = wall_ms
@@ -337,10 +346,32 @@ class FlightStack:
         return StackCommand(omega, delta, armed, self.holding(), out, est)
 
     def after_command(self) -> None:
-        """Once the step's command is out: hand the learner its samples (a worker
-        process takes them in batches; its wake-up is then off the command's path)."""
+        """Once the step's command is out: the model gate's verdict on the step (a rollback
+        sets the coefficients the next step flies), the observers, the step's flight-log
+        row; then hand the learner its samples (a worker process takes them in batches;
+        its wake-up is then off the command's path). Nothing here changes the command
+        just sent, so it is not in the step's compute time (``after_command_ms_*``)."""
+        t0 = time.perf_counter()
+        after, self._after = self._after, None
+        if after is not None:
+            now, err, x, out = after
+            try:
+                self.gate.monitor(now, err)
+                for obs in self.observers:
+                    obs(now, x, out)
+            except Exception as exc:   # as in the step: never stops the stack
+                self.counters["after_command_errors"] += 1
+                log.error("model gate or observer failed after the step: %s: %s",
+                          type(exc).__name__, exc)
+        row, self._row = self._row, None
+        if row is not None:
+            self.flight_log.append(**row, gust_refits=self.gate.gust_refits,
+                                   model_rollbacks=self.gate.counters["rollbacks"])
         if self.handoff is not None:
             self.handoff.flush_samples(force=False)
+        if after is not None:
+            self._after_ms[self._n_after % COMPUTE_RING] = (time.perf_counter() - t0) * 1e3
+            self._n_after += 1
 
     def command_latency(self, latency_s: float) -> None:
         """The newest command left this long after its step's instant (the adapter
@@ -422,10 +453,10 @@ class FlightStack:
                                      state_age_s=age_s)
                 if self.config.controller_fault:
                     out = self._inject_fault(now, out)
+                # The model gate's verdict on this step (it sets the coefficients the next
+                # step flies) and the observers run after the command is out.
                 err = float(np.linalg.norm(np.asarray(est.x)[0:3] - out.x_ref[0:3]))
-                self.gate.monitor(now, err)
-                for obs in self.observers:
-                    obs(now, est.x, out)
+                self._after = (now, err, est.x, out)
                 self.modes[out.action.mode] += 1
                 if self._modules_in_flight is None and sum(self.modes.values()) >= \
                         IMPORTS_SETTLED_STEPS:
@@ -539,11 +570,16 @@ class FlightStack:
 
     def stats(self) -> dict:
         ms, wall = self.compute_ms(), self._newest(self._wall_ms)
+        n_after = min(self._n_after, COMPUTE_RING)
+        after = self._after_ms[:n_after] if n_after else np.zeros(1)
         return {
             "step_compute_ms_median": round(float(np.median(ms)), 3),
             "step_compute_ms_p99": round(float(np.percentile(ms, 99)), 3),
             "step_wall_ms_median": round(float(np.median(wall)), 3),
             "step_wall_ms_p99": round(float(np.percentile(wall, 99)), 3),
+            # the work left for after the command (model gate, flight log, hand-off)
+            "after_command_ms_median": round(float(np.median(after)), 3),
+            "after_command_ms_p99": round(float(np.percentile(after, 99)), 3),
             "armed": self.commander.armed, "mode": self.commander.mode.value,
             "guidance_actions": dict(self.actions), "controller_modes": dict(self.modes),
             "fallback_reasons": dict(self.fallback_reasons),

@@ -97,6 +97,11 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         # learner's progress (vehicle and daemon paused for it, up to a fit) is not in
         # it; the wall time of the step, with that wait, is beside it.
         "daemon_step_p99_ms": daemon.get("step_compute_ms_p99"),
+        # What the step leaves for after its command is out (the model gate's verdict,
+        # the flight-log row, the hand-off to the learner): not in the latency above, but
+        # in the lockstep period.
+        "daemon_after_command_ms_median": daemon.get("after_command_ms_median"),
+        "daemon_after_command_ms_p99": daemon.get("after_command_ms_p99"),
         "daemon_step_wall_ms_median": daemon.get("step_wall_ms_median"),
         "daemon_step_wall_ms_p99": daemon.get("step_wall_ms_p99"),
         "daemon_learner_wait_s_total": (daemon.get("handoff") or {}).get("wait_s_total"),

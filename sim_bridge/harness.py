@@ -129,6 +129,7 @@ def fly(stack: FlightStack, vehicle: InProcessVehicle, duration_s: float,
             x_true = vehicle.plant.x.copy()
             cmd = stack.step(t_loop_s, t_us)
             controls, armed = stack.actuator_controls(cmd)
+            stack.after_command()     # as the daemon, once the command is out
             end = vehicle._tick + vehicle._period_ticks
             if lag_ticks:
                 _advance(vehicle, vehicle._tick + lag_ticks)    # the previous command
