@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dfav_fc.core.frames import (
+    cross3,
     euler_rate_matrix,
     euler_zyx_from_quat,
     euler_zyx_from_rotation,
@@ -142,3 +143,16 @@ def test_one_quaternion_or_rotation_converts_as_the_broadcast_path_to_the_bit() 
         rotation_from_quat(np.zeros(4))
     with pytest.raises(ValueError):
         rotation_from_quat(np.array([np.nan, 0.0, 0.0, 1.0]))
+
+
+def test_cross3_is_np_cross_bit_for_bit():
+    """The estimator's cross product: the same bits as ``np.cross``, over magnitudes from
+    1e-8 to 1e8 and with zeros, infinities and NaN passed through the same way."""
+    rng = np.random.default_rng(3)
+    for _ in range(20000):
+        a = rng.standard_normal(3) * 10.0 ** rng.uniform(-8, 8)
+        b = rng.standard_normal(3) * 10.0 ** rng.uniform(-8, 8)
+        np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))
+    for a, b in (((0.0, 0.0, 0.0), (1.0, 2.0, 3.0)), ((math.inf, 0.0, 1.0), (1.0, 1.0, 1.0)),
+                 ((math.nan, 1.0, 0.0), (0.0, 1.0, 2.0))):
+        np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))

@@ -51,7 +51,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dfav_fc.core.frames import euler_zyx_from_quat, quat_from_euler_zyx, rotation_from_quat
+from dfav_fc.core.frames import (
+    cross3,
+    euler_zyx_from_quat,
+    quat_from_euler_zyx,
+    rotation_from_quat,
+)
 
 G_M_S2 = 9.80665
 NX = 12
@@ -343,7 +348,7 @@ class Estimator:
         if abs(g_norm - G_M_S2) < cfg.accel_gate_m_s2:
             d_meas = g_body / g_norm
             d_hat = r_nb.T @ np.array([0.0, 0.0, 1.0])
-            omega += np.cross(d_meas, d_hat) / cfg.tilt_time_constant_s
+            omega += cross3(d_meas, d_hat) / cfg.tilt_time_constant_s
         if mag is not None:
             m_ned = r_nb @ mag
             heading_err = (math.atan2(m_ned[1], m_ned[0]) - self._mag_declination_rad)
