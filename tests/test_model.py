@@ -209,3 +209,24 @@ def test_docs_parameter_table_matches_code():
     doc = (Path(__file__).parents[1] / "docs" / "model.md").read_text()
     block = doc.split("<!-- BEGIN PARAMS -->")[1].split("<!-- END PARAMS -->")[0].strip()
     assert block == parameter_table_markdown()
+
+
+def test_inputs_from_actuators_refuses_non_finite_and_does_not_share_its_matrix():
+    import math
+
+    from dfav_fc.core.actuators import vane_matrix
+
+    p = VehicleParams()
+    for w, d in ((math.nan, np.zeros(4)), (700.0, np.array([0.0, math.inf, 0.0, 0.0])),
+                 (700.0, np.zeros(3))):
+        with pytest.raises(ValueError):
+            inputs_from_actuators(w, d, p)
+    d = np.array([0.01, -0.02, 0.03, 0.005])
+    u = inputs_from_actuators(700.0, d, p)
+    np.testing.assert_array_equal(u[1:], vane_matrix(p) @ d)
+    assert u[0] == p.a_wt_n_s2 * 700.0 ** 2
+    u[:] = 0.0                        # the caller's array: the next call is unaffected
+    np.testing.assert_array_equal(inputs_from_actuators(700.0, d, p)[1:], vane_matrix(p) @ d)
+    other = p.replace(l1_m=0.2)
+    np.testing.assert_array_equal(inputs_from_actuators(0.0, d, other)[1:],
+                                  vane_matrix(other) @ d)
