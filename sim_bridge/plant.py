@@ -66,7 +66,7 @@ def _finite_vector(name: str, v: np.ndarray, n: int) -> np.ndarray:
     a = np.asarray(v, dtype=float)
     if a.shape != (n,):
         raise PlantInputError(f"{name} must have shape ({n},), got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise PlantInputError(f"{name} contains NaN or Inf: {a}")
     return a
 
@@ -118,7 +118,7 @@ class Plant:
         if not 0.0 <= w <= lim.omega_r_max_rad_s:
             raise PlantInputError(
                 f"fan speed {w:.3f} rad/s outside [0, {lim.omega_r_max_rad_s}] rad/s")
-        if np.any(np.abs(d) > lim.delta_max_rad + 1e-12):
+        if (np.abs(d) > lim.delta_max_rad + 1e-12).any():
             raise PlantInputError(
                 f"vane deflection {d} outside +-{lim.delta_max_rad} rad")
         return w, d
@@ -146,7 +146,7 @@ class Plant:
             self._wind_now = self.wind.at(self.t_s)
             x_next = self._rk4(self.x, u, self._wind_now, self.params_vector,
                                dt)[0].ravel().copy()
-            if not np.all(np.isfinite(x_next)):
+            if not np.isfinite(x_next).all():
                 raise FloatingPointError(f"plant state became non-finite at t={self.t_s:.3f} s")
             self.x = self._ground_contact(x_next)
             self._steps += 1

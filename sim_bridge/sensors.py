@@ -60,7 +60,7 @@ def isa_temperature_c(altitude_amsl_m: float) -> float:
 
 def _vec3(name: str, v: tuple[float, float, float]) -> tuple[float, float, float]:
     a = np.asarray(v, dtype=float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
+    if a.shape != (3,) or not np.isfinite(a).all():
         raise ValueError(f"SensorConfig.{name} must be 3 finite numbers, got {v!r}")
     return (float(a[0]), float(a[1]), float(a[2]))
 

@@ -156,3 +156,18 @@ def test_cross3_is_np_cross_bit_for_bit():
     for a, b in (((0.0, 0.0, 0.0), (1.0, 2.0, 3.0)), ((math.inf, 0.0, 1.0), (1.0, 1.0, 1.0)),
                  ((math.nan, 1.0, 0.0), (0.0, 1.0, 2.0))):
         np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))
+
+
+def test_one_attitude_gives_the_bits_of_the_batch():
+    """rotation_from_euler_zyx and quat_from_euler_zyx take a float path for one attitude
+    (the simulator's sensors): bit for bit what the broadcast path gives that row."""
+    rng = np.random.default_rng(11)
+    ang = rng.uniform(-4.0, 4.0, (5000, 3))
+    ang[:10] = [[0.0, math.pi / 2, 0.0], [math.pi, -math.pi / 2, -math.pi]] * 5
+    rot = rotation_from_euler_zyx(ang[:, 0], ang[:, 1], ang[:, 2])
+    quat = quat_from_euler_zyx(ang[:, 0], ang[:, 1], ang[:, 2])
+    for i, (phi, theta, psi) in enumerate(ang):
+        np.testing.assert_array_equal(rotation_from_euler_zyx(phi, theta, psi), rot[i])
+        np.testing.assert_array_equal(quat_from_euler_zyx(phi, theta, psi), quat[i])
+        np.testing.assert_array_equal(rotation_from_euler_zyx(float(phi), float(theta),
+                                                              float(psi)), rot[i])

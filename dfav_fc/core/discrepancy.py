@@ -131,7 +131,7 @@ class AngularAccelEstimator:
         known = np.zeros(3) if known_rad_s2 is None else np.asarray(known_rad_s2, float)
         if w.shape != (3,) or known.shape != (3,):
             raise ValueError(f"gyro and known value must be (3,), got {w.shape}, {known.shape}")
-        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(known))):
+        if not (np.isfinite(w).all() and np.isfinite(known).all()):
             self.reset()
             return None
         if self._t and (t_us <= self._t[-1] or t_us - self._t[-1] > self.config.max_gap_us):
@@ -177,7 +177,7 @@ class DiscrepancyEstimator:
         sf = np.asarray(m.specific_force_frd_m_s2, dtype=float)
         if x.shape != (NX,) or u.shape != (NU,) or sf.shape != (3,):
             raise ValueError(f"measurement shapes x {x.shape}, u {u.shape}, accel {sf.shape}")
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(sf))):
+        if not (np.isfinite(x).all() and np.isfinite(u).all() and np.isfinite(sf).all()):
             self.reset()
             return None
         sf_model, wd_model = self._model(x, u)
@@ -258,7 +258,7 @@ class DiscrepancyBuffer:
         y = np.asarray(target, dtype=float)
         if f.shape != (self.n_features,) or y.shape != (self._y.shape[1],):
             raise ValueError(f"row shapes {f.shape}, {y.shape} do not match the buffer")
-        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(y))):
+        if not (np.isfinite(f).all() and np.isfinite(y).all()):
             self._counters["dropped_nonfinite"] += 1
             return False
         t = int(t_us)

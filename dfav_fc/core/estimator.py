@@ -97,7 +97,7 @@ class EstimatorConfig:
                 raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {v!r}")
         if self.timeline_reset_count < 2:
             raise ValueError("timeline_reset_count must be >= 2")
-        if not np.all(np.isfinite(self.mag_earth_ned_gauss)):
+        if not np.isfinite(self.mag_earth_ned_gauss).all():
             raise ValueError("mag_earth_ned_gauss must be finite")
 
 
@@ -401,7 +401,7 @@ class Estimator:
             x[9:12] = self._gyro
         else:
             reasons.append("no attitude")
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             reasons.append("non-finite estimate")
             x = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
         return StateEstimate(t_us, x, not reasons, "; ".join(reasons), source, pos_age, imu_age)

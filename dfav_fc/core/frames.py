@@ -46,6 +46,13 @@ def rotation_from_euler_zyx(
     c_phi, s_phi = np.cos(phi), np.sin(phi)
     c_th, s_th = np.cos(theta), np.sin(theta)
     c_psi, s_psi = np.cos(psi), np.sin(psi)
+    if phi.ndim == 0:
+        # One attitude (the simulator's sensors, at every sample): the same sines and the
+        # same products in the same order on floats, so the same bits without the stacks.
+        cf, sf, ct, st, cs, ss = (float(v) for v in (c_phi, s_phi, c_th, s_th, c_psi, s_psi))
+        return np.array([[cs * ct, cs * st * sf - ss * cf, cs * st * cf + ss * sf],
+                         [ss * ct, ss * st * sf + cs * cf, ss * st * cf - cs * sf],
+                         [-st, ct * sf, ct * cf]])
     rows = [
         [c_psi * c_th, c_psi * s_th * s_phi - s_psi * c_phi, c_psi * s_th * c_phi + s_psi * s_phi],
         [s_psi * c_th, s_psi * s_th * s_phi + c_psi * c_phi, s_psi * s_th * c_phi - c_psi * s_phi],
@@ -98,6 +105,10 @@ def quat_from_euler_zyx(
     c_phi, s_phi = np.cos(phi), np.sin(phi)
     c_th, s_th = np.cos(theta), np.sin(theta)
     c_psi, s_psi = np.cos(psi), np.sin(psi)
+    if phi.ndim == 0:      # one attitude: as in rotation_from_euler_zyx, floats, same bits
+        cf, sf, ct, st, cs, ss = (float(v) for v in (c_phi, s_phi, c_th, s_th, c_psi, s_psi))
+        return np.array([cf * ct * cs + sf * st * ss, sf * ct * cs - cf * st * ss,
+                         cf * st * cs + sf * ct * ss, cf * ct * ss - sf * st * cs])
     w = c_phi * c_th * c_psi + s_phi * s_th * s_psi
     x = s_phi * c_th * c_psi - c_phi * s_th * s_psi
     y = c_phi * s_th * c_psi + s_phi * c_th * s_psi
