@@ -22,6 +22,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,49 +105,17 @@ def compile_function(fn: ca.Function, key: str, cache_dir: Path | None = None,
     if cc is None:
         return Compiled(fn, False, False, None,
                         f"no C compiler found (CC={os.environ.get('CC', '')!r}, gcc, cc)")
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    with _compile_lock(so):
-        if so.exists():      # another process compiled it while this one waited
-            return Compiled(ca.external(name, str(so)), True, True, so)
-        return _compile_to(fn, name, so, cc, flags)
 
-
-@contextlib.contextmanager
-def _compile_lock(so: Path):
-    """One compile per object across processes: a fleet's daemons, or a test run's workers,
-    starting on a cold cache all wait for the first one instead of each compiling the same
-    object on the same cores. An advisory lock: it dies with its holder."""
-    with open(so.with_name(so.name + ".lock"), "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def _compile_to(fn: ca.Function, name: str, so: Path, cc: str,
-                flags: tuple[str, ...]) -> Compiled:
-    with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
-        src = Path(tmp) / f"{name}.c"
-        gen = ca.CodeGenerator(src.name, {"with_header": False})
+    def source() -> str:
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         gen.add(fn)
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            gen.generate()
-        finally:
-            os.chdir(cwd)
-        out = Path(tmp) / "out.so"
-        res = subprocess.run([cc, *flags, "-fPIC", "-shared", str(src), "-o", str(out), "-lm"],
-                             capture_output=True, text=True)
-        if res.returncode != 0:
-            res = subprocess.run([cc, "-O2", "-fPIC", "-shared", str(src), "-o", str(out),
-                                  "-lm"], capture_output=True, text=True)
-        if res.returncode != 0:
-            return Compiled(fn, False, False, None,
-                            f"{cc} failed: {res.stderr.strip().splitlines()[-1:]}")
-        os.replace(out, so)
-    return Compiled(ca.external(name, str(so)), True, False, so)
+        gen.generate()
+        return f"{name}.c"
+
+    hit, err = _build_once(so, cc, flags, source)
+    if err:
+        return Compiled(fn, False, False, None, err)
+    return Compiled(ca.external(name, str(so)), True, hit, so)
 
 
 def compile_dependencies(solver: ca.Function, key: str, cache_dir: Path | None = None,
@@ -162,29 +131,57 @@ def compile_dependencies(solver: ca.Function, key: str, cache_dir: Path | None =
     cc = find_compiler()
     if cc is None:
         return None
-    cache_dir.mkdir(parents=True, exist_ok=True)
+
+    def source() -> str:
+        solver.generate_dependencies(f"{name}.c")
+        return f"{name}.c"
+
+    hit, err = _build_once(so, cc, flags, source)
+    return None if err else Compiled(solver, True, hit, so)
+
+
+@contextlib.contextmanager
+def _compile_lock(so: Path):
+    """One compile per object across processes: a fleet's daemons, or a test run's workers,
+    starting on a cold cache all wait for the first one instead of each compiling the same
+    object on the same cores. An advisory lock: it dies with its holder."""
+    with open(so.with_name(so.name + ".lock"), "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _build_once(so: Path, cc: str, flags: tuple[str, ...],
+                write_source: Callable[[], str]) -> tuple[bool, str]:
+    """Build ``so`` unless another process did while this one waited for the lock;
+    (cache hit, error: "" when the object is there).
+
+    ``write_source`` writes the C file into the current directory (a temporary one beside
+    the cache) and returns its name. The object is compiled there and renamed into place
+    atomically, so no process ever loads a half-written one; a failure with ``flags`` is
+    retried once with plain ``-O2``."""
+    so.parent.mkdir(parents=True, exist_ok=True)
     with _compile_lock(so):
         if so.exists():
-            return Compiled(solver, True, True, so)
-        return _compile_dependencies_to(solver, name, so, cc, flags)
-
-
-def _compile_dependencies_to(solver: ca.Function, name: str, so: Path, cc: str,
-                             flags: tuple[str, ...]) -> Compiled | None:
-    with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            solver.generate_dependencies(f"{name}.c")
-        finally:
-            os.chdir(cwd)
-        out = Path(tmp) / "out.so"
-        res = subprocess.run([cc, *flags, "-fPIC", "-shared", str(Path(tmp) / f"{name}.c"),
-                              "-o", str(out), "-lm"], capture_output=True, text=True)
-        if res.returncode != 0:
-            return None
-        os.replace(out, so)
-    return Compiled(solver, True, False, so)
+            return True, ""
+        with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
+            cwd = os.getcwd()
+            try:
+                os.chdir(tmp)
+                src = Path(tmp) / write_source()
+            finally:
+                os.chdir(cwd)
+            out = Path(tmp) / "out.so"
+            res = None
+            for fl in dict.fromkeys((tuple(flags), ("-O2",))):
+                res = subprocess.run([cc, *fl, "-fPIC", "-shared", str(src), "-o", str(out),
+                                      "-lm"], capture_output=True, text=True)
+                if res.returncode == 0:
+                    os.replace(out, so)
+                    return False, ""
+            return False, f"{cc} failed: {res.stderr.strip().splitlines()[-1:]}"
 
 
 class BufferedFunction:
