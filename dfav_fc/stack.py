@@ -561,8 +561,10 @@ class FlightStack:
     def _waited_s(self) -> float:
         return 0.0 if self.handoff is None else self.handoff.wait_s_total
 
-    def _newest(self, ring: np.ndarray) -> np.ndarray:
-        n = min(self._n_compute, COMPUTE_RING)
+    def _newest(self, ring: np.ndarray, written: int | None = None) -> np.ndarray:
+        """The filled part of a ring (``written`` entries so far; the step rings' count
+        unless given)."""
+        n = min(self._n_compute if written is None else written, COMPUTE_RING)
         return ring[:n] if n else np.zeros(1)
 
     def compute_ms(self) -> np.ndarray:
@@ -570,8 +572,7 @@ class FlightStack:
 
     def stats(self) -> dict:
         ms, wall = self.compute_ms(), self._newest(self._wall_ms)
-        n_after = min(self._n_after, COMPUTE_RING)
-        after = self._after_ms[:n_after] if n_after else np.zeros(1)
+        after = self._newest(self._after_ms, self._n_after)
         return {
             "step_compute_ms_median": round(float(np.median(ms)), 3),
             "step_compute_ms_p99": round(float(np.percentile(ms, 99)), 3),
