@@ -75,6 +75,18 @@ class MavproxySession:
                 return None
             self._drain(0.1)
 
+    def wait_for_vehicle_state(self, timeout_s: float) -> bool:
+        """True once MAVProxy has a LOCAL_POSITION_NED from the daemon, which sends it only
+        with the vehicle's state: what ``ground_tools.client.arm_and_take_off`` waits for
+        before arming (a simulator still starting on a busy machine means no state yet,
+        and arming is refused)."""
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            self.say("status LOCAL_POSITION_NED")
+            if self.wait("LOCAL_POSITION_NED {", min(2.0, max(0.1, t_end - time.monotonic()))):
+                return True
+        return False
+
     def tail(self, n: int = 40) -> str:
         """The last lines, without the echo of repeated commands (MAVProxy's `position`)."""
         return "\n".join([ln for ln in self.lines if not ln.startswith("x:")][-n:])

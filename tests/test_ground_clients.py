@@ -131,6 +131,7 @@ def test_mavproxy_headless_sees_heartbeat_params_and_arms_disarms(tmp_path):
                 break
             mp.collect(0.5)
         assert value == 60.0, mp.tail()
+        assert mp.wait_for_vehicle_state(60), mp.tail()
         mp.say("arm throttle")
         assert mp.wait("COMPONENT_ARM_DISARM: ACCEPTED", 20), mp.tail()
         assert mp.wait(r"(^|\s)ARMED$", 20, regex=True), mp.tail()

@@ -64,6 +64,7 @@ def test_mavproxy_session_modes_params_takeoff_position_land(tmp_path):
                 break
             mp.collect(0.5)
         assert value == 3.0, mp.tail()
+        assert mp.wait_for_vehicle_state(60), mp.tail()
         mp.say("arm throttle")
         assert mp.wait(r"(^|\s)ARMED$", 20, regex=True), mp.tail()
         mp.say("takeoff 3")
