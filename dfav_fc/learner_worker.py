@@ -285,10 +285,17 @@ class LearnerWorker(SampleWatermark):
             counters["dropped_queue_full"] = self._dropped
             st["counters"] = counters
         st["alive"] = self.alive
+        if not st["alive"] and not st.get("stopped_reason") and not self._stopped \
+                and self._proc.exitcode is not None:
+            # reaped before the receiver thread recorded it: the same reason, now
+            st["stopped_reason"] = self._exit_reason()
         st["worker"] = "process"
         st["worker_pid"] = self._proc.pid
         st["queue_depth"] = self._n_queued - self._n_done
         return st
+
+    def _exit_reason(self) -> str:
+        return f"worker process exited ({self._proc.exitcode})"
 
     # ------------------------------------------------------------------ threads
     def _receive_loop(self) -> None:
@@ -299,8 +306,7 @@ class LearnerWorker(SampleWatermark):
                 self._proc.join(2.0)         # reaped: its exit code is the report
                 if not self._stopped:
                     with self._lock:
-                        self._status["stopped_reason"] = (
-                            f"worker process exited ({self._proc.exitcode})")
+                        self._status["stopped_reason"] = self._exit_reason()
                 with self._done:
                     self._done.notify_all()  # a waiting hand-off sees alive == False
                 return
