@@ -37,6 +37,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
+from dfav_fc.adapters import sched
 from dfav_fc.adapters.clock import VehicleClock, VehicleTimeMap, WallClock
 from dfav_fc.adapters.mavlink_link import (
     LinkConfig,
@@ -86,6 +87,9 @@ class DaemonConfig:
     signing_link_id: int = 0
     signing_state_file: str | None = None   # persisted signing timestamps (MAVLink 2 spec)
     vehicle_timeout_s: float = 1.0      # wall time without vehicle data -> "link silent"
+    # SCHED_FIFO priority of the control thread (1..99; 0: ordinary scheduling). Refused
+    # without CAP_SYS_NICE: the daemon says so and runs on (dfav_fc/adapters/sched.py).
+    rt_priority: int = 0
     idle_fan_fraction: float = 0.4      # ground idle: this fraction of the hover fan speed
     commander: CommanderConfig = field(default_factory=CommanderConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -117,6 +121,9 @@ class DaemonConfig:
             raise DaemonConfigError("idle_fan_fraction must be in (0, 1)")
         if not (math.isfinite(self.vehicle_timeout_s) and self.vehicle_timeout_s > 0):
             raise DaemonConfigError("vehicle_timeout must be > 0 s")
+        if not 0 <= self.rt_priority <= sched.MAX_PRIORITY:
+            raise DaemonConfigError(f"rt_priority must be 0..{sched.MAX_PRIORITY}, got "
+                                    f"{self.rt_priority}")
 
     @property
     def period_us(self) -> int:
@@ -169,6 +176,7 @@ class Daemon:
         self._refused_reported: tuple[int, float | None] = (0, None)
         self._gate_events_reported = 0      # the model gate's events told to the ground
         self._held = False                          # the last answer asked for a hold
+        self.scheduling: sched.Scheduling | None = None     # set by run() (enter_realtime)
         self._hold_armed_wall: float | None = None  # armed idle while held, since (wall)
         self._ch_min = [math.inf] * N_CONTROLS
         self._ch_max = [-math.inf] * N_CONTROLS
@@ -458,6 +466,7 @@ class Daemon:
     def run(self, max_wall_s: float | None = None) -> int:
         if self.loop is None:
             self.build_controller()
+        self.enter_realtime()
         period = self.config.period_us * 1e-6
         self._next_tick_wall = time.monotonic() + period
         t_end = None if max_wall_s is None else time.monotonic() + max_wall_s
@@ -495,10 +504,22 @@ class Daemon:
                           logging.ERROR)
         return 0
 
+    def enter_realtime(self) -> sched.Scheduling:
+        """The calling thread (the one that runs the loop) at ``rt_priority``, if asked
+        for; threads and processes started before keep their scheduling, later ones
+        reset theirs (dfav_fc/adapters/sched.py). Once per daemon."""
+        if self.scheduling is None:
+            self.scheduling = s = sched.request_fifo(self.config.rt_priority)
+            if s.requested and s.policy != "fifo":
+                log.warning("control thread: %s", s.describe())
+                self.ground.statustext("warning", f"real-time priority refused: {s.reason}")
+        return self.scheduling
+
     def stats(self) -> dict:
         used = [i for i in range(N_CONTROLS) if math.isfinite(self._ch_min[i])]
         return {
             "clock": self.config.clock,
+            "scheduling": None if self.scheduling is None else self.scheduling.as_dict(),
             "control_steps": self.counters.get("control_steps", 0),
             "actuator_messages": self.counters.get("actuator_messages", 0),
             "actuator_messages_armed": self.counters.get("actuator_messages_armed", 0),
@@ -611,6 +632,7 @@ def main(args: argparse.Namespace) -> int:
             print(f"dfav-fc run: start-up failed: {type(exc).__name__}: {exc}",
                   file=sys.stderr, flush=True)
             return 1
+        scheduling = daemon.enter_realtime()   # after the learner's threads started
         problem = daemon.loop.controller.problem
         notice = problem.uncompiled_notice()
         if notice:
@@ -619,7 +641,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"dfav-fc run: ready in {time.monotonic() - t0:.1f} s; {daemon.summary()}; "
               f"MPC {'compiled' if problem.compiled else 'UNCOMPILED'}, QP "
               f"{problem.qp_solver} ({problem.qp_solver_reason}); "
-              f"{_learner_summary(daemon, args, learner)}", flush=True)
+              f"{_learner_summary(daemon, args, learner)}; control thread: "
+              f"{scheduling.describe()}", flush=True)
         code = daemon.run()
         print(f"dfav-fc stats: {json.dumps(daemon.stats(), sort_keys=True, default=str)}",
               flush=True)

@@ -151,6 +151,9 @@ SETTINGS: tuple[Setting, ...] = (
     S("home_alt", "float", "home altitude AMSL", "home.alt_amsl_m", "m", -500.0, 1e4),
     S("vehicle_timeout", "float", "wall time without vehicle data -> 'link silent'",
       "daemon.vehicle_timeout_s", "s", 0.05, 60.0),
+    S("rt_priority", "int", "SCHED_FIFO priority of the control thread (0: ordinary "
+      "scheduling; needs CAP_SYS_NICE, refused = a warning)", "daemon.rt_priority",
+      lo=0, hi=99),
     S("log_level", "str", "log level", default="info",
       choices=("debug", "info", "warning", "error")),
     # --- bus, learner, models

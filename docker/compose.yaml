@@ -32,14 +32,21 @@ services:
   fc:
     <<: *dfav
     depends_on: [sim, zenoh]
-    command: ["dfav-fc", "run", "--clock", "realtime", "--controller", "${DFAV_CONTROLLER:-proposed}",
+    command: ["dfav-fc", "run", "--clock", "realtime", "--controller", "${DFAV_CONTROLLER:-learned-dob}",
               "--vehicle-bind", "0.0.0.0:14561", "--vehicle", "sim:14560",
               "--ground-bind", "0.0.0.0:14580", "--vehicle-id", "${DFAV_VEHICLE_ID:-dfav1}",
               "--zenoh-mode", "client", "--zenoh-connect", "tls/zenoh:7447",
               "--zenoh-set", "transport/link/tls/root_ca_certificate=\"/certs/ca.pem\"",
               "--zenoh-set", "transport/link/tls/connect_certificate=\"/certs/${DFAV_VEHICLE_ID:-dfav1}.pem\"",
               "--zenoh-set", "transport/link/tls/connect_private_key=\"/certs/${DFAV_VEHICLE_ID:-dfav1}.key\"",
-              "--zenoh-set", "transport/link/tls/enable_mtls=true"]
+              "--zenoh-set", "transport/link/tls/enable_mtls=true",
+              "--rt-priority", "${DFAV_RT_PRIORITY:-20}"]
+    # The control thread under SCHED_FIFO (dfav_fc/adapters/sched.py): the image runs as
+    # a non-root user, whom RLIMIT_RTPRIO allows up to this priority. Where the kernel
+    # gives containers no real-time runtime (cgroup v1 with RT group scheduling) the
+    # daemon says "real-time priority refused" and runs on ordinary scheduling.
+    ulimits:
+      rtprio: 20
     volumes:
       - "./certs:/certs:ro"
     ports:

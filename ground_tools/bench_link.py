@@ -14,7 +14,11 @@ HIGHRES_IMU arriving from the vehicle and the HIL_ACTUATOR_CONTROLS answering it
 
 A pymavlink ground client arms, takes off to 2.5 m and hovers while it measures.
 
-    dfav-fc bench link [--json] [--duration S] [--controller KIND]
+    dfav-fc bench link [--json] [--duration S] [--controller KIND] [--rt-priority P]
+
+The daemon's control thread runs under SCHED_FIFO (``--rt-priority``, 20 as the Docker
+deployment runs it; ``daemon_scheduling`` says whether it got it): a loaded machine's
+other processes (the learner's worker, the simulator) then do not preempt the step.
 
 The pieces (``ground_tools.launcher.Stack`` and ``LockstepTap``, ``ground_tools.client.
 GroundClient``) are also what the integration tests use, so the bench measures the same path
@@ -42,12 +46,15 @@ from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
 from ground_tools.launcher import Stack  # noqa: E402
 
 LEARNING_KINDS = tuple(k.name for k in KINDS.values() if k.learner)
+RT_PRIORITY = 20        # the daemon's control thread, as docker/compose.yaml runs it
 
 
 def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
-              learner_worker: str = "process", qp_solver: str = "auto") -> dict[str, Any]:
+              learner_worker: str = "process", qp_solver: str = "auto",
+              rt_priority: int = RT_PRIORITY) -> dict[str, Any]:
     stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning",
-                               "--learner-worker", learner_worker, "--qp-solver", qp_solver))
+                               "--learner-worker", learner_worker, "--qp-solver", qp_solver,
+                               "--rt-priority", str(rt_priority)))
     t0 = time.monotonic()
     stack.start()
     startup_s = time.monotonic() - t0
@@ -113,6 +120,8 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "learner_worker": learner_worker,
         "controller": controller,
         "qp_solver": daemon.get("qp_solver"),      # 'auto' as the daemon resolved it
+        # What the control thread ran under (SCHED_FIFO as asked, or why not).
+        "daemon_scheduling": daemon.get("scheduling"),
         "mpc_compiled": compiled,
         "controller_modes": daemon.get("controller_modes"),
         "vehicle_lockstep_steps": vehicle.get("lockstep_steps"),
@@ -134,12 +143,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "process, as the daemon's default)")
     p.add_argument("--qp-solver", default="auto", choices=list(QP_SOLVERS),
                    help="the daemon's QP solver (default auto, as the daemon's)")
+    p.add_argument("--rt-priority", type=int, default=RT_PRIORITY, metavar="P",
+                   help=f"the daemon's --rt-priority (default {RT_PRIORITY}, as "
+                        "docker/compose.yaml runs it; 0: ordinary scheduling)")
 
 
 def main(args: argparse.Namespace) -> int:
     try:
         res = run_bench(args.duration, args.controller, args.learner_worker,
-                        args.qp_solver)
+                        args.qp_solver, args.rt_priority)
     except (RuntimeError, OSError) as exc:
         print(f"dfav-fc bench link: {exc}", file=sys.stderr)
         return 1

@@ -619,3 +619,9 @@ def test_bench_link_json_has_the_documented_keys():
     assert res["qp_solver"] == resolve_qp_solver("auto")[0]   # as its start-up line says
     assert res["steps_measured"] > 0 and res["actuator_violations_at_tap"] == 0
     assert res["vehicle_actuators_rejected"] == 0
+    s = res["daemon_scheduling"]       # the control thread, as docker/compose.yaml runs it
+    assert s["requested"] == 20
+    if os.geteuid() == 0:
+        assert s["policy"] == "fifo" and s["priority"] == 20, s
+    else:                              # granted by RLIMIT_RTPRIO, or refused with a reason
+        assert s["policy"] == "fifo" or (s["policy"] == "other" and s["reason"]), s
