@@ -83,6 +83,16 @@ def measure() -> dict[str, Any]:
     return out
 
 
+def _scheduling(s: dict | None) -> str:
+    """How the daemon's control thread ran (bench link's ``daemon_scheduling``)."""
+    if not s:
+        return ""
+    if s.get("policy") == "fifo":
+        return f" (control thread SCHED_FIFO {s.get('priority')})"
+    return " (ordinary scheduling" + (f"; SCHED_FIFO refused: {s['reason']}" if
+                                      s.get("reason") else "") + ")"
+
+
 # (what, figure from the results, command): the README's table, row by row.
 ROWS: tuple[tuple[str, Any, str], ...] = (
     ("MPC per control action, N = 20 (SQP-RTI, default QP solver)",
@@ -112,6 +122,10 @@ ROWS: tuple[tuple[str, Any, str], ...] = (
     ("sensor-in to actuator-out over loopback UDP",
      lambda b: f"median {b['link']['latency_median_ms']:.1f} ms, "
                f"p99 {b['link']['latency_p99_ms']:.1f} ms", "dfav-fc bench link"),
+    ("the daemon's control step, learner running (compute)",
+     lambda b: f"median {b['link']['daemon_step_compute_ms_median']:.1f} ms, "
+               f"p99 {b['link']['daemon_step_p99_ms']:.1f} ms"
+               + _scheduling(b['link'].get('daemon_scheduling')), "dfav-fc bench link"),
     ("lockstep speed (vehicle time per wall time, armed hover)",
      lambda b: f"{b['link']['lockstep_realtime_factor']:.1f}x real time", "dfav-fc bench link"),
 )
