@@ -39,6 +39,7 @@ from typing import Any
 os.environ["MAVLINK20"] = "1"
 
 
+from dfav_fc.adapters.sched import DEPLOYMENT_PRIORITY  # noqa: E402
 from dfav_fc.core.kinds import KINDS  # noqa: E402
 from dfav_fc.core.kinds import NAMES as KIND_NAMES  # noqa: E402
 from dfav_fc.core.mpc import QP_SOLVERS  # noqa: E402
@@ -46,7 +47,7 @@ from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
 from ground_tools.launcher import Stack  # noqa: E402
 
 LEARNING_KINDS = tuple(k.name for k in KINDS.values() if k.learner)
-RT_PRIORITY = 20        # the daemon's control thread, as docker/compose.yaml runs it
+RT_PRIORITY = DEPLOYMENT_PRIORITY   # the daemon's control thread, as compose runs it
 
 
 def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dfav_fc import schema
+from dfav_fc.adapters.sched import DEPLOYMENT_PRIORITY
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig
 from dfav_fc.core.kinds import NAMES as KIND_NAMES
 from ground_tools import launcher
@@ -61,6 +62,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "daemon's default), in a thread of the daemon, or a 'dfav-fc "
                         "learner' process per vehicle (lockstep flies the same each way)")
     p.add_argument("--vehicles", type=int, default=1, help="vehicle/daemon pairs")
+    p.add_argument("--rt-priority", type=int, default=DEPLOYMENT_PRIORITY, metavar="P",
+                   help="each daemon's --rt-priority: its control thread under SCHED_FIFO "
+                        f"(default {DEPLOYMENT_PRIORITY}, as docker/compose.yaml; 0: "
+                        "ordinary; refused without the privilege, which the summary says)")
     p.add_argument("--zenoh-port", type=int, default=0,
                    help="loopback port of the Zenoh hub the first daemon hosts (default: a "
                         "free one); other tools can join the fleet's bus there")
@@ -132,6 +137,7 @@ class Demo:
                 "--learner", "builtin" if self.learner == "thread" else self.learner,
                 *(["--learner-worker", "thread"] if self.learner == "thread" else []),
                 "--flight-log", str(self.out / f"flight-{vid}.npz"),
+                "--rt-priority", str(getattr(a, "rt_priority", 0)),
                 *(zen if i == 0 else role)))
             if self.learner == "external":
                 self.group.spawn(f"learner-{vid}",
@@ -324,6 +330,14 @@ class Demo:
                 return {k: z[k] for k in z.files}
         return load("flight"), load("truth")
 
+    def _control_thread(self, run: VehicleRun) -> str | None:
+        """The daemon's control thread as it started (SCHED_FIFO, or why not)."""
+        try:
+            return _control_thread_of((self.out / f"fc-{run.vid}.log").read_text(
+                errors="replace"))
+        except OSError:
+            return None
+
     def summary(self) -> dict:
         """From the daemon's flight log and the vehicle's true states (complete, in vehicle
         time: the same on every run), plus the learner's events seen on the bus."""
@@ -362,11 +376,20 @@ class Demo:
                     "model_rollbacks": _last_int(flight.get("model_rollbacks")),
                     "compute_median_ms": float(np.median(comp)) if comp.size else None,
                     "compute_p99_ms": float(np.percentile(comp, 99)) if comp.size else None,
+                    "control_thread": self._control_thread(run),
                     "modes": {str(m): int(np.count_nonzero(modes == m))
                               for m in sorted(set(modes.tolist()))},
                     "landing": landing,
                 })
         return out
+
+
+def _control_thread_of(log_text: str) -> str | None:
+    """What a daemon's start-up line says its control thread runs under."""
+    for line in log_text.splitlines():
+        if line.startswith("dfav-fc run: ready") and "control thread: " in line:
+            return line.split("control thread: ", 1)[1].strip()
+    return None
 
 
 def _last_int(a) -> int | None:
@@ -393,6 +416,8 @@ def _print(s: dict) -> None:
         if v["compute_median_ms"] is not None:
             print(f"    time per control action: median {v['compute_median_ms']:.2f} ms, "
                   f"p99 {v['compute_p99_ms']:.2f} ms; modes {v['modes']}")
+        if v.get("control_thread"):
+            print(f"    control thread: {v['control_thread']}")
     live = "shown live in the Rerun viewer" if s.get("viewer") else "none (--no-viewer)"
     print(f"  recording: {s['recording'] or live}")
 

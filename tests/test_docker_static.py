@@ -157,3 +157,18 @@ def test_the_image_compiles_the_mpc_for_a_portable_target():
             os.environ.pop("DFAV_MARCH", None)
         else:
             os.environ["DFAV_MARCH"] = old
+
+
+def test_the_daemon_runs_real_time_within_its_containers_rtprio_limit():
+    """``fc`` asks for the deployment's SCHED_FIFO priority, and its non-root user may take
+    it: the compose file's ``ulimits: rtprio`` is at least that (dfav_fc/adapters/sched.py)."""
+    from dfav_fc.adapters.sched import DEPLOYMENT_PRIORITY
+
+    fc = COMPOSE["services"]["fc"]
+    argv = [expand(a) for a in fc["command"]]
+    prio = int(argv[argv.index("--rt-priority") + 1])
+    assert prio == DEPLOYMENT_PRIORITY
+    limit = fc["ulimits"]["rtprio"]
+    limit = limit["hard"] if isinstance(limit, dict) else limit
+    assert int(limit) >= prio
+    assert "USER" in DOCKERFILE      # why the limit, not a capability, grants it

@@ -254,6 +254,14 @@ def test_three_vehicles_fly_concurrently_on_separate_topics(tmp_path):
         assert v["models_published"] == 0 and v["model_versions_flown"] == [0], (vid, v)
         assert v["foreign_messages"] == 0, vid        # its topics carried only its own id
         assert v["compute_median_ms"] is not None, vid
+        # Each daemon's control thread under SCHED_FIFO (the demo's --rt-priority 20, as
+        # the deployment's): root is granted it; anyone else granted or told why not.
+        ct = v["control_thread"]
+        if os.geteuid() == 0:
+            assert ct == "SCHED_FIFO priority 20", (vid, ct)
+        else:
+            assert ct == "SCHED_FIFO priority 20" or ct.startswith(
+                "ordinary scheduling (SCHED_FIFO 20 refused: "), (vid, ct)
 
     # The wildcard subscription: every vehicle's state, each on its own key (the bus drops
     # and counts a payload whose vehicle id differs from its key: none did).

@@ -152,3 +152,13 @@ def test_a_daemon_refused_real_time_says_so_and_runs_on():
     assert out["policy"] == out["other"] and out["same"]      # asked once, runs on as it was
     assert out["texts"] == 1                                 # the ground is told, once
     assert "control thread: ordinary scheduling (SCHED_FIFO 10 refused" in res.stderr
+
+
+def test_the_demo_reads_the_control_thread_from_the_daemons_start_up_line():
+    from ground_tools.demo import _control_thread_of
+
+    log = ("dfav-fc WARNING: something\n"
+           "dfav-fc run: ready in 1.2 s; vehicle link ...; learner builtin; control thread: "
+           "SCHED_FIFO priority 20\n")
+    assert _control_thread_of(log) == "SCHED_FIFO priority 20"
+    assert _control_thread_of("dfav-fc run: start-up failed: OSError\n") is None

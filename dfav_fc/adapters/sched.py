@@ -21,6 +21,9 @@ import os
 from dataclasses import dataclass
 
 MAX_PRIORITY = 99           # SCHED_FIFO's range on Linux is 1..99
+# What docker/compose.yaml runs the daemon at, and what the demo and ``bench link`` ask for
+# (the daemon's own default is 0: a real-time thread is the deployment's choice).
+DEPLOYMENT_PRIORITY = 20
 
 
 @dataclass(frozen=True)
