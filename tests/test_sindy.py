@@ -14,6 +14,7 @@ sparse regression can tell them apart at this noise: with T = 15.7 +- 3 N RMS 0/
 the exact support, with +- 4.5 N 6/8, with +- 6 N (used here) 8/8.
 """
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -313,3 +314,23 @@ def test_bench_reports_finite_positive_figures(capsys):
     for key in ("modify_ms", "update_ms", "grid_search_s", "ours_fit_ms", "pysindy_fit_ms",
                 "baseline_tiers_s", "update_composed_ms"):
         assert np.isfinite(res[key]) and res[key] > 0
+
+
+def test_the_learners_instability_check_gives_the_jacobians_eigenvalue_bit_for_bit(baseline):
+    """``default_instability`` evaluates the augmented Jacobian on numpy buffers (its nonzeros
+    scattered into the dense matrix): the same number as through CasADi's DM, to the bit,
+    for two models (its coefficient cache) and states around hover."""
+    from dfav_fc.learner import default_instability
+
+    fn = default_instability(LIB, P)
+    dyn = augmented_dynamics(LIB)
+    tr = trim_hover(P)
+    rng = np.random.default_rng(7)
+    doubled = dataclasses.replace(baseline, coef=2.0 * baseline.coef)
+    for model in (baseline, doubled, baseline):
+        for _ in range(5):
+            x = tr.x + rng.normal(0.0, [0.1] * 3 + [0.5] * 3 + [0.1] * 3 + [0.3] * 3)
+            u = tr.u + rng.normal(0.0, [1.0, 0.02, 0.02, 0.02])
+            want = largest_real_eigenvalue_1_s(np.asarray(dyn.jac(
+                x, u, P.to_vector(), flatten_coefficients(model.coef))))
+            assert fn(x, u, model) == want
