@@ -92,3 +92,16 @@ def test_actuator_lag_is_the_plants_first_order_lag():
     assert got[0] < u1[0]
     assert np.allclose(lag.update(t_us + 500_000, u0), allocate(u0, P, lim).u_achieved)
     assert np.allclose(lag.update(t_us, u1), allocate(u1, P, lim).u_achieved)
+
+
+def test_the_correction_on_buffers_is_the_casadi_evaluation_bit_for_bit(check):
+    """``correction_at`` evaluates on numpy buffers (nonzeros scattered into the dense
+    matrix): the same matrix as through CasADi's DM, at every probe point, for random
+    models with thrust, vane and state terms."""
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        c = flatten_coefficients(rng.normal(0.0, 0.05, (len(NAMES), 6)))
+        for k, (xp, up) in enumerate(check._points):
+            want = np.asarray(check._b_corr(xp, up, c))
+            got = check.correction_at(k, c)
+            assert got.shape == want.shape and np.array_equal(got, want), k
