@@ -107,6 +107,24 @@ class MavproxySession:
                 self.proc.wait()
 
 
+_FIFO: list[str] = []
+
+
+def fifo_refusal() -> str:
+    """"" when this machine lets a process take SCHED_FIFO (root with CAP_SYS_NICE, or an
+    RLIMIT_RTPRIO that allows it), else why not: asked once, of a fresh interpreter, so
+    the test process itself never becomes a real-time one. (Root in a container often
+    lacks CAP_SYS_NICE, so the user id says nothing.)"""
+    if not _FIFO:
+        import subprocess
+        import sys
+        res = subprocess.run(
+            [sys.executable, "-c", "from dfav_fc.adapters.sched import request_fifo; "
+             "print(request_fifo(1).reason)"], capture_output=True, text=True, timeout=60)
+        _FIFO.append(res.stdout.strip() if res.returncode == 0 else res.stderr[-300:])
+    return _FIFO[0]
+
+
 def in_ci() -> bool:
     """True when the environment says CI (``CI`` set, as GitHub Actions and most CI do)."""
     import os

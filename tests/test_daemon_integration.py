@@ -21,6 +21,7 @@ import time
 import pytest
 
 os.environ["MAVLINK20"] = "1"
+from helpers import fifo_refusal  # noqa: E402
 from pymavlink.dialects.v20 import common as m2  # noqa: E402
 from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
@@ -621,7 +622,7 @@ def test_bench_link_json_has_the_documented_keys():
     assert res["vehicle_actuators_rejected"] == 0
     s = res["daemon_scheduling"]       # the control thread, as docker/compose.yaml runs it
     assert s["requested"] == 20
-    if os.geteuid() == 0:
+    if not fifo_refusal():             # this machine grants SCHED_FIFO: the daemon took it
         assert s["policy"] == "fifo" and s["priority"] == 20, s
-    else:                              # granted by RLIMIT_RTPRIO, or refused with a reason
-        assert s["policy"] == "fifo" or (s["policy"] == "other" and s["reason"]), s
+    else:                              # refused, and the daemon says why
+        assert s["policy"] == "other" and "CAP_SYS_NICE" in s["reason"], s

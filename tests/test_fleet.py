@@ -17,7 +17,7 @@ import threading
 
 import numpy as np
 import pytest
-from helpers import free_port, wait_until
+from helpers import fifo_refusal, free_port, wait_until
 
 from dfav_fc.adapters.zenoh_bus import Bus, BusConfig, parse_adopt_from
 from dfav_fc.bus_link import BusLink
@@ -255,13 +255,12 @@ def test_three_vehicles_fly_concurrently_on_separate_topics(tmp_path):
         assert v["foreign_messages"] == 0, vid        # its topics carried only its own id
         assert v["compute_median_ms"] is not None, vid
         # Each daemon's control thread under SCHED_FIFO (the demo's --rt-priority 20, as
-        # the deployment's): root is granted it; anyone else granted or told why not.
+        # the deployment's): taken where this machine grants it, else refused and said.
         ct = v["control_thread"]
-        if os.geteuid() == 0:
+        if not fifo_refusal():
             assert ct == "SCHED_FIFO priority 20", (vid, ct)
         else:
-            assert ct == "SCHED_FIFO priority 20" or ct.startswith(
-                "ordinary scheduling (SCHED_FIFO 20 refused: "), (vid, ct)
+            assert ct.startswith("ordinary scheduling (SCHED_FIFO 20 refused: "), (vid, ct)
 
     # The wildcard subscription: every vehicle's state, each on its own key (the bus drops
     # and counts a payload whose vehicle id differs from its key: none did).

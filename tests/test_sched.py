@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import fifo_refusal
 
 from dfav_fc.adapters import sched
 
@@ -53,11 +54,17 @@ def _probe(priority: int, rtprio: int = -1, unprivileged: bool = False) -> dict:
     return json.loads(res.stdout)
 
 
-needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="needs root (CAP_SYS_NICE, setuid)")
+needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="needs root (setuid, setrlimit)")
 
 
-@needs_root
+def _require_fifo() -> None:
+    why = fifo_refusal()
+    if why:
+        pytest.skip(f"this machine grants no SCHED_FIFO: {why}")
+
+
 def test_a_granted_request_changes_only_the_calling_thread_never_what_it_starts():
+    _require_fifo()
     out = _probe(20)
     assert out["got"] == {"policy": "fifo", "priority": 20, "requested": 20, "reason": ""}
     assert out["describe"] == "SCHED_FIFO priority 20"
@@ -103,10 +110,10 @@ def _policy(tid: int) -> int:
     return os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK
 
 
-@needs_root
 def test_the_daemon_runs_only_its_control_thread_real_time():
     """``dfav-fc run --rt-priority 10`` with its learner's worker process: the loop's thread
     under SCHED_FIFO, the learner's receiver thread and its worker process ordinary."""
+    _require_fifo()
     from ground_tools.launcher import Stack
 
     stack = Stack(daemon_args=("--rt-priority", "10", "--log-level", "warning")).start()
