@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from dfav_fc.core.codegen import BufferedFunction
+from dfav_fc.core.codegen import DenseBuffered
 from dfav_fc.core.discrepancy import (
     AngularAccelConfig,
     BufferConfig,
@@ -144,22 +144,16 @@ def default_instability(library: Library, params: VehicleParams) -> InstabilityF
     dyn = augmented_dynamics(library)
     pvec = params.to_vector()
     cache: dict[int, np.ndarray] = {}
-    # On numpy buffers: through CasADi's DM conversions this call took ~0.25 ms, more than
-    # half of the learner's time per sample (it runs at every sample a model is checked).
-    # The same function and evaluation, so the same numbers; its structural nonzeros are
-    # scattered into the dense Jacobian (zeros elsewhere, as the DM conversion gave).
-    jac = BufferedFunction(dyn.jac, sparse_ok=True)
-    rows, cols = dyn.jac.sparsity_out(0).get_triplet()
-    dense = np.zeros(dyn.jac.sparsity_out(0).shape)
+    # On numpy buffers (DenseBuffered): through CasADi's DM conversions this call was the
+    # learner's largest cost per sample (it runs at every sample a model is checked).
+    jac = DenseBuffered(dyn.jac)
 
     def fn(x: np.ndarray, u: np.ndarray, model: SparseModel) -> float:
         key = id(model)
         if key not in cache:
             cache.clear()
             cache[key] = flatten_coefficients(model.coef)
-        nz = jac(x, u, pvec, cache[key])[0]
-        dense[rows, cols] = nz.ravel(order="F")
-        return largest_real_eigenvalue_1_s(dense)
+        return largest_real_eigenvalue_1_s(jac(x, u, pvec, cache[key]))
 
     return fn
 

@@ -47,12 +47,11 @@ from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
 from ground_tools.launcher import Stack  # noqa: E402
 
 LEARNING_KINDS = tuple(k.name for k in KINDS.values() if k.learner)
-RT_PRIORITY = DEPLOYMENT_PRIORITY   # the daemon's control thread, as compose runs it
 
 
 def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
               learner_worker: str = "process", qp_solver: str = "auto",
-              rt_priority: int = RT_PRIORITY) -> dict[str, Any]:
+              rt_priority: int = DEPLOYMENT_PRIORITY) -> dict[str, Any]:
     stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning",
                                "--learner-worker", learner_worker, "--qp-solver", qp_solver,
                                "--rt-priority", str(rt_priority)))
@@ -144,8 +143,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "process, as the daemon's default)")
     p.add_argument("--qp-solver", default="auto", choices=list(QP_SOLVERS),
                    help="the daemon's QP solver (default auto, as the daemon's)")
-    p.add_argument("--rt-priority", type=int, default=RT_PRIORITY, metavar="P",
-                   help=f"the daemon's --rt-priority (default {RT_PRIORITY}, as "
+    p.add_argument("--rt-priority", type=int, default=DEPLOYMENT_PRIORITY, metavar="P",
+                   help=f"the daemon's --rt-priority (default {DEPLOYMENT_PRIORITY}, as "
                         "docker/compose.yaml runs it; 0: ordinary scheduling)")
 
 

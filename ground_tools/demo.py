@@ -137,7 +137,7 @@ class Demo:
                 "--learner", "builtin" if self.learner == "thread" else self.learner,
                 *(["--learner-worker", "thread"] if self.learner == "thread" else []),
                 "--flight-log", str(self.out / f"flight-{vid}.npz"),
-                "--rt-priority", str(getattr(a, "rt_priority", 0)),
+                "--rt-priority", str(getattr(a, "rt_priority", DEPLOYMENT_PRIORITY)),
                 *(zen if i == 0 else role)))
             if self.learner == "external":
                 self.group.spawn(f"learner-{vid}",

@@ -7,9 +7,11 @@ import subprocess
 import sys
 import textwrap
 
+import casadi as ca
+import numpy as np
 import pytest
 
-from dfav_fc.core.codegen import find_compiler
+from dfav_fc.core.codegen import DenseBuffered, find_compiler
 
 # Each process builds the same small function and compiles it into the shared cache. The
 # function is big enough (a chain of 200 sines) that gcc takes a noticeable time, so the
@@ -48,3 +50,19 @@ def test_processes_starting_together_on_a_cold_cache_compile_once(tmp_path):
     objects = list(tmp_path.glob("dfav_lock_probe_*.so"))
     assert len(objects) == 1
     assert not [p for p in tmp_path.iterdir() if p.is_dir()]   # no temporary left behind
+
+
+def test_dense_buffered_gives_the_dm_conversions_matrix_and_wants_one_output():
+    """A sparse Jacobian on buffers, scattered dense: the matrix ``np.asarray`` of the
+    DM gives, zeros included, call after call (the buffer is reused)."""
+    x = ca.SX.sym("x", 4)
+    jac = ca.Function("j", [x], [ca.jacobian(ca.vertcat(x[0] * x[1], ca.sin(x[2]), x[3] ** 2),
+                                              x)])
+    assert jac.sparsity_out(0).nnz() < jac.sparsity_out(0).numel()
+    dense = DenseBuffered(jac)
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        v = rng.normal(size=4)
+        assert np.array_equal(dense(v), np.asarray(jac(v)))
+    with pytest.raises(ValueError, match="expected 1"):
+        DenseBuffered(ca.Function("two", [x], [x, 2 * x]))

@@ -223,3 +223,24 @@ class BufferedFunction:
             dst[:] = a.ravel(order="F") if a.ndim > 1 else a
         self._eval()
         return self._views
+
+
+class DenseBuffered:
+    """A one-output function with a sparse result (a Jacobian), on numpy buffers, returned
+    dense: its structural nonzeros scattered into a preallocated matrix, zeros elsewhere,
+    which is what ``np.asarray`` of the CasADi DM gives, without the DM conversions
+    (~0.25 ms a call for the learner's 12 x 12 Jacobian). The returned matrix is reused by
+    the next call: copy what must outlive it."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        if fn.n_out() != 1:
+            raise ValueError(f"{fn.name()} has {fn.n_out()} outputs, expected 1")
+        self._buffered = BufferedFunction(fn, sparse_ok=True)
+        sp = fn.sparsity_out(0)
+        self._rows, self._cols = sp.get_triplet()
+        self._dense = np.zeros(sp.shape)
+
+    def __call__(self, *args: np.ndarray) -> np.ndarray:
+        nz = self._buffered(*args)[0]
+        self._dense[self._rows, self._cols] = nz.ravel(order="F")
+        return self._dense

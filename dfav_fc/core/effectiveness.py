@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from dfav_fc.core.codegen import BufferedFunction
+from dfav_fc.core.codegen import DenseBuffered
 from dfav_fc.core.library import OUTPUT_NAMES, Library, discrepancy_xdot
 from dfav_fc.core.model import INPUT_NAMES, NU, NX, model_functions
 from dfav_fc.core.mpc import DYN_ROWS
@@ -79,21 +79,15 @@ class EffectivenessCheck:
         b_phys = ca.Function("effectiveness_phys", [x, u], [ca.jacobian(phys, u)[rows, :]])
         self._points = probe_points(params, limits)
         self._phys = [np.asarray(b_phys(xp, up)) for xp, up in self._points]
-        # Evaluated on numpy buffers: through CasADi's DM conversions each of the ten
-        # probes took ~0.24 ms, a sixth of a learner's recovery. The same evaluation; its
-        # structural nonzeros are scattered into a dense matrix (zeros elsewhere).
-        self._b_corr_buf = BufferedFunction(self._b_corr, sparse_ok=True)
-        sp = self._b_corr.sparsity_out(0)
-        self._nz_rows, self._nz_cols = sp.get_triplet()
-        self._b_corr_dense = np.zeros(sp.shape)
+        # On numpy buffers: through CasADi's DM conversions each of the ten probes took
+        # ~0.24 ms, a sixth of a learner's recovery.
+        self._b_corr_dense = DenseBuffered(self._b_corr)
 
     def correction_at(self, k: int, coef_flat: np.ndarray) -> np.ndarray:
         """The learned correction's input Jacobian (dynamic rows) at probe point ``k``;
         valid until the next call."""
         xp, up = self._points[k]
-        nz = self._b_corr_buf(xp, up, coef_flat)[0]
-        self._b_corr_dense[self._nz_rows, self._nz_cols] = nz.ravel(order="F")
-        return self._b_corr_dense
+        return self._b_corr_dense(xp, up, coef_flat)
 
     def violation(self, coef_flat: np.ndarray) -> str | None:
         b = self.band
