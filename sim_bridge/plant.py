@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dfav_fc.core.actuators import inputs_from_actuators
+from dfav_fc.core.actuators import ForwardMap
 from dfav_fc.core.codegen import BufferedFunction
 from dfav_fc.core.model import NX, model_functions
 from dfav_fc.core.params import ActuatorLimits, VehicleParams
@@ -71,6 +71,9 @@ def _finite_vector(name: str, v: np.ndarray, n: int) -> np.ndarray:
     return a
 
 
+_ZERO_STATE = np.zeros(NX)
+
+
 class Plant:
     """The virtual vehicle's physics. Deterministic for a given config (and seed)."""
 
@@ -80,6 +83,8 @@ class Plant:
         # step cost ~10x its evaluation (the plant was most of a lockstep flight's time).
         self._rk4 = BufferedFunction(model_functions().rk4)
         self._forces = BufferedFunction(model_functions().forces)
+        self._forward = ForwardMap(config.params)
+        self._valid: tuple[ActuatorCommand, float, np.ndarray] | None = None
         self._p_healthy = config.params.to_vector()
         if config.fault is not None:
             eff = "wing_right_eff" if config.fault.wing == "right" else "wing_left_eff"
@@ -110,6 +115,9 @@ class Plant:
         return self._p_fault if self.faulted else self._p_healthy
 
     def validate(self, cmd: ActuatorCommand) -> tuple[float, np.ndarray]:
+        # A command is immutable and held for many steps (5 a control period): checked once.
+        if self._valid is not None and self._valid[0] is cmd:
+            return self._valid[1], self._valid[2]
         lim = self.config.limits
         w = float(cmd.omega_r_rad_s)
         d = _finite_vector("vane deflections", np.asarray(cmd.delta_rad, dtype=float), 4)
@@ -121,11 +129,13 @@ class Plant:
         if (np.abs(d) > lim.delta_max_rad + 1e-12).any():
             raise PlantInputError(
                 f"vane deflection {d} outside +-{lim.delta_max_rad} rad")
+        d.setflags(write=False)
+        self._valid = (cmd, w, d)
         return w, d
 
     def inputs(self) -> np.ndarray:
         """Model input produced by the current actuator positions (true parameters)."""
-        return inputs_from_actuators(self.omega_r_rad_s, self.delta_rad, self.config.params)
+        return self._forward(np.empty(4), self.omega_r_rad_s, self.delta_rad)
 
     def step(self, cmd: ActuatorCommand, duration_s: float) -> np.ndarray:
         """Hold ``cmd`` for ``duration_s`` (a multiple of dt_s), return the new state."""
@@ -139,18 +149,27 @@ class Plant:
         lim = self.config.limits
         a_fan = 1.0 - math.exp(-dt / lim.tau_fan_s) if lim.tau_fan_s > 0 else 1.0
         a_vane = 1.0 - math.exp(-dt / lim.tau_vane_s) if lim.tau_vane_s > 0 else 1.0
-        for _ in range(n_sub):
-            self.omega_r_rad_s += a_fan * (w_cmd - self.omega_r_rad_s)
-            self.delta_rad = self.delta_rad + a_vane * (d_cmd - self.delta_rad)
-            u = self.inputs()
-            self._wind_now = self.wind.at(self.t_s)
-            x_next = self._rk4(self.x, u, self._wind_now, self.params_vector,
-                               dt)[0].ravel().copy()
-            if not np.isfinite(x_next).all():
-                raise FloatingPointError(f"plant state became non-finite at t={self.t_s:.3f} s")
-            self.x = self._ground_contact(x_next)
-            self._steps += 1
-            self.t_s = self._steps * dt
+        # The RK4's own input buffers, written in place (the same evaluation as calling it).
+        x_in, u_in, wind_in, p_in, dt_in = self._rk4.args
+        dt_in[0] = dt
+        with np.errstate(invalid="ignore"):
+            for _ in range(n_sub):
+                self.omega_r_rad_s += a_fan * (w_cmd - self.omega_r_rad_s)
+                self.delta_rad = self.delta_rad + a_vane * (d_cmd - self.delta_rad)
+                self._forward(u_in, self.omega_r_rad_s, self.delta_rad)
+                self._wind_now = self.wind.at(self.t_s)
+                wind_in[:] = self._wind_now
+                p_in[:] = self.params_vector
+                x_in[:] = self.x
+                x_next = self._rk4.evaluate()[0].ravel().copy()
+                # x . 0 is NaN exactly when some x_i is NaN or Inf: np.isfinite(x).all() in
+                # a fifth of its time (this runs 25 times a control period); the errstate
+                # keeps that NaN from warning
+                if not math.isfinite(x_next @ _ZERO_STATE):
+                    raise FloatingPointError(f"plant state became non-finite at t={self.t_s:.3f} s")
+                self.x = self._ground_contact(x_next)
+                self._steps += 1
+                self.t_s = self._steps * dt
         return self.x.copy()
 
     def _ground_contact(self, x: np.ndarray) -> np.ndarray:

@@ -174,7 +174,12 @@ class SensorModel:
     """Turns true plant quantities into sensor messages. Deterministic per seed."""
 
     def __init__(self, config: SensorConfig | None = None) -> None:
-        self.config = config or SensorConfig()
+        self.config = cfg = config or SensorConfig()
+        # The config's tuples as arrays, once (converted at every sample they were a
+        # tenth of the simulator's sensor time).
+        self._accel_bias = np.asarray(cfg.accel_bias_m_s2, dtype=float)
+        self._gyro_bias = np.asarray(cfg.gyro_bias_rad_s, dtype=float)
+        self._mag_earth = np.asarray(cfg.mag_earth_ned_gauss, dtype=float)
         self.reset()
 
     def reset(self) -> None:
@@ -194,10 +199,10 @@ class SensorModel:
         cfg = self.config
         x = _state(x)
         sf = np.asarray(specific_force_frd_m_s2, dtype=float).reshape(3)
-        acc = sf + np.asarray(cfg.accel_bias_m_s2) + self._noise(cfg.accel_noise_m_s2)
-        gyro = x[9:12] + np.asarray(cfg.gyro_bias_rad_s) + self._noise(cfg.gyro_noise_rad_s)
+        acc = sf + self._accel_bias + self._noise(cfg.accel_noise_m_s2)
+        gyro = x[9:12] + self._gyro_bias + self._noise(cfg.gyro_noise_rad_s)
         r_nb = rotation_from_euler_zyx(x[6], x[7], x[8])
-        mag = r_nb.T @ np.asarray(cfg.mag_earth_ned_gauss) + self._noise(cfg.mag_noise_gauss)
+        mag = r_nb.T @ self._mag_earth + self._noise(cfg.mag_noise_gauss)
         alt = self.altitude_amsl_m(x)
         p_hpa = isa_pressure_hpa(alt) + float(self._noise(cfg.baro_noise_hpa, 1)[0])
         return ImuSample(
@@ -223,6 +228,6 @@ class SensorModel:
         q = quat_from_euler_zyx(eul[0], eul[1], eul[2])
         if q[0] < 0:   # one hemisphere, so consumers see no sign flips
             q = -q
-        rates = x[9:12] + np.asarray(cfg.gyro_bias_rad_s) + self._noise(cfg.gyro_noise_rad_s)
+        rates = x[9:12] + self._gyro_bias + self._noise(cfg.gyro_noise_rad_s)
         return AttitudeSample(int(time_usec) // 1000, float(q[0]), float(q[1]), float(q[2]),
                               float(q[3]), float(rates[0]), float(rates[1]), float(rates[2]))

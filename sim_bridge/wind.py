@@ -269,10 +269,11 @@ class DrydenTurbulence:
         n = operator.index(n)
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
-        if n <= 16:  # the per-step simulator case: the matrix step is ~20x cheaper than _run
+        if 0 < n <= 16:  # the per-step simulator case: the matrix step is ~20x cheaper
             for _ in range(n):
-                self.step()
-        else:
+                gust = self.step()
+            return gust
+        if n:
             self._run(n, None)
         return self.gust_m_s
 
@@ -347,6 +348,7 @@ class Wind:
                            if config.dryden is not None else None)
         self._steady = np.asarray(config.steady_frd_m_s, dtype=float)
         self._amplitude = np.asarray(config.sinusoid_amplitude_m_s, dtype=float)
+        self._sinusoid_rad_s = np.asarray(SINUSOID_RAD_S)
         self._t_last = -math.inf
         self._k = 0
         self._gust = (self.turbulence.gust_m_s if self.turbulence is not None
@@ -374,5 +376,5 @@ class Wind:
                 self._k = k
             total += self._gust
         if self.config.sinusoid:
-            total += self._amplitude * np.sin(t * np.asarray(SINUSOID_RAD_S))
+            total += self._amplitude * np.sin(t * self._sinusoid_rad_s)
         return total

@@ -1,5 +1,7 @@
 """True plant: open-loop trim hold, determinism, sub-stepping, faults, input validation."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -119,3 +121,50 @@ def test_ground_holds_a_vehicle_without_thrust():
 def test_accelerometer_reads_specific_force_at_hover():
     plant, _ = hover_plant(PlantConfig())
     assert plant.specific_force_frd_m_s2() == pytest.approx([0, 0, -P.g_m_s2], abs=1e-9)
+
+
+def test_substeps_are_the_models_rk4_bit_for_bit():
+    """The in-place sub-step loop evaluates the same function on the same numbers as a
+    plain call of the model's RK4 with the lagged actuators and the wind of each step."""
+    from dfav_fc.core.actuators import inputs_from_actuators
+    from dfav_fc.core.model import model_functions
+    from sim_bridge.wind import Wind
+
+    cfg = plant_config(3, seed=4, fault_time_s=0.02)     # wind, and the fault mid-step
+    plant, cmd = hover_plant(cfg)
+    cmd = ActuatorCommand(cmd.omega_r_rad_s * 1.02, tuple(d + 0.01 for d in cmd.delta_rad))
+    x, w, d = plant.x.copy(), plant.omega_r_rad_s, plant.delta_rad.copy()
+    wind = Wind(cfg.wind, cfg.seed)
+    rk4, dt, lim = model_functions().rk4, cfg.dt_s, cfg.limits
+    a_fan, a_vane = 1 - math.exp(-dt / lim.tau_fan_s), 1 - math.exp(-dt / lim.tau_vane_s)
+    p_fault = cfg.params.replace(**{f"wing_{cfg.fault.wing}_eff": 0.0}).to_vector()
+    for k in range(25):
+        w += a_fan * (cmd.omega_r_rad_s - w)
+        d = d + a_vane * (np.asarray(cmd.delta_rad) - d)
+        p = p_fault if k * dt >= cfg.fault.time_s else cfg.params.to_vector()
+        x = np.asarray(rk4(x, inputs_from_actuators(w, d, cfg.params), wind.at(k * dt), p,
+                           dt)).ravel()
+    assert np.array_equal(plant.step(cmd, 0.05), x)
+
+
+def test_a_non_finite_state_raises_quietly_and_keeps_the_last_good_one(recwarn):
+    plant, cmd = hover_plant(PlantConfig())
+    plant.step(cmd, 0.01)
+    good = plant.x.copy()
+    plant._p_healthy = np.full_like(plant._p_healthy, np.nan)   # physics gone bad
+    with pytest.raises(FloatingPointError, match="non-finite at t=0.010"):
+        plant.step(cmd, 0.01)
+    assert np.array_equal(plant.x, good)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_a_command_is_checked_once_and_a_new_one_again():
+    plant, cmd = hover_plant(PlantConfig())
+    w1, d1 = plant.validate(cmd)
+    w2, d2 = plant.validate(cmd)
+    assert w1 == w2 and d2 is d1 and not d1.flags.writeable
+    bad = ActuatorCommand(cmd.omega_r_rad_s, (0.0, float("nan"), 0.0, 0.0))
+    with pytest.raises(PlantInputError, match="NaN"):
+        plant.validate(bad)
+    with pytest.raises(PlantInputError, match="NaN"):
+        plant.step(bad, 0.05)

@@ -59,10 +59,24 @@ def inputs_from_actuators(omega_r_rad_s: float, delta_rad: np.ndarray,
     if delta.shape != (4,) or not np.isfinite(delta).all() or not math.isfinite(
             omega_r_rad_s):
         raise ValueError(f"actuators must be finite, omega_r={omega_r_rad_s}, delta={delta}")
-    u = np.empty(4)
-    u[0] = params.a_wt_n_s2 * float(omega_r_rad_s) ** 2
-    u[1:] = _vane_matrix_of(params.l1_m, params.l2_m) @ delta
-    return u
+    return ForwardMap(params)(np.empty(4), omega_r_rad_s, delta)
+
+
+class ForwardMap:
+    """:func:`inputs_from_actuators` without its checks, written into a given buffer.
+
+    For a loop whose actuator positions are already known finite (the plant's sub-steps,
+    25 per control period): the same arithmetic, so the same bits, at ~1/4 the cost."""
+
+    def __init__(self, params: VehicleParams) -> None:
+        self._a_wt = params.a_wt_n_s2
+        self._m = _vane_matrix_of(params.l1_m, params.l2_m)
+
+    def __call__(self, out: np.ndarray, omega_r_rad_s: float, delta: np.ndarray
+                 ) -> np.ndarray:
+        out[0] = self._a_wt * float(omega_r_rad_s) ** 2
+        np.matmul(self._m, delta, out=out[1:])
+        return out
 
 
 def allocate(u: np.ndarray, params: VehicleParams, limits: ActuatorLimits) -> Allocation:

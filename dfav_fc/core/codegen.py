@@ -224,6 +224,18 @@ class BufferedFunction:
         self._eval()
         return self._views
 
+    @property
+    def args(self) -> list[np.ndarray]:
+        """The input buffers themselves (flat, column-major). A hot loop writes them in
+        place and calls :meth:`evaluate`, which skips ``__call__``'s checks and copies
+        (the plant's sub-step: the same evaluation, ~4 us less of a ~20 us call)."""
+        return self._ins
+
+    def evaluate(self) -> list[np.ndarray]:
+        """Evaluate on the input buffers as they stand (see :attr:`args`)."""
+        self._eval()
+        return self._views
+
 
 class DenseBuffered:
     """A one-output function with a sparse result (a Jacobian), on numpy buffers, returned

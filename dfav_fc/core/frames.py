@@ -34,15 +34,21 @@ def cross3(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
     return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
 
 
+def _broadcast(*a: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``np.broadcast_arrays``, skipped for three scalars (one attitude, the simulator's
+    every sample: 6 us of a 12 us call); the values are the same either way."""
+    if all(np.ndim(v) == 0 for v in a):
+        return a
+    return tuple(np.broadcast_arrays(*a))
+
+
 def rotation_from_euler_zyx(
     phi_rad: npt.ArrayLike, theta_rad: npt.ArrayLike, psi_rad: npt.ArrayLike
 ) -> FloatArray:
     """Body(FRD)->NED rotation ``Rz(psi) Ry(theta) Rx(phi)``; broadcasts over the angles."""
-    phi, theta, psi = np.broadcast_arrays(
-        np.asarray(phi_rad, dtype=float),
-        np.asarray(theta_rad, dtype=float),
-        np.asarray(psi_rad, dtype=float),
-    )
+    phi, theta, psi = _broadcast(np.asarray(phi_rad, dtype=float),
+                                 np.asarray(theta_rad, dtype=float),
+                                 np.asarray(psi_rad, dtype=float))
     c_phi, s_phi = np.cos(phi), np.sin(phi)
     c_th, s_th = np.cos(theta), np.sin(theta)
     c_psi, s_psi = np.cos(psi), np.sin(psi)
@@ -97,11 +103,9 @@ def quat_from_euler_zyx(
     phi_rad: npt.ArrayLike, theta_rad: npt.ArrayLike, psi_rad: npt.ArrayLike
 ) -> FloatArray:
     """Unit quaternion ``[..., (w, x, y, z)]`` (Hamilton, body->NED) of ZYX Euler angles."""
-    phi, theta, psi = np.broadcast_arrays(
-        np.asarray(phi_rad, dtype=float) / 2.0,
-        np.asarray(theta_rad, dtype=float) / 2.0,
-        np.asarray(psi_rad, dtype=float) / 2.0,
-    )
+    phi, theta, psi = _broadcast(np.asarray(phi_rad, dtype=float) / 2.0,
+                                 np.asarray(theta_rad, dtype=float) / 2.0,
+                                 np.asarray(psi_rad, dtype=float) / 2.0)
     c_phi, s_phi = np.cos(phi), np.sin(phi)
     c_th, s_th = np.cos(theta), np.sin(theta)
     c_psi, s_psi = np.cos(psi), np.sin(psi)
