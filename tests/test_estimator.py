@@ -210,3 +210,24 @@ def test_gates_that_keep_refusing_feed_the_state_loss_failsafe_then_reanchor():
     e = est.estimate(3_990_000)
     assert e.valid and np.allclose(e.x[0:3], shifted)
     assert c.mode == Mode.HOLD and c.armed                         # recovered in the air
+
+
+def test_each_attitude_message_gives_its_own_euler_angles_once_converted():
+    """The Euler angles are converted once per attitude message and shared by the
+    estimates until the next one: every estimate has the newest message's angles, to the
+    bit of a fresh conversion, also across a reset."""
+    from dfav_fc.core.frames import euler_zyx_from_quat
+
+    est = Estimator()
+    est.on_local_position_ned(1_000_000, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0))
+    for k, ang in enumerate([(0.1, -0.2, 0.3), (0.1, -0.2, 0.3), (-0.4, 0.05, 2.9)]):
+        t = 1_000_000 + 20_000 * k
+        q = quat_from_euler_zyx(*ang)
+        est.on_attitude_quaternion(t, tuple(q), (0.0, 0.0, 0.0))
+        want = euler_zyx_from_quat(q / np.linalg.norm(q))
+        for dt in (0, 5_000, 10_000):
+            np.testing.assert_array_equal(est.estimate(t + dt).x[6:9], want)
+    est.reset()
+    est.on_local_position_ned(0, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0))
+    est.on_attitude_quaternion(0, tuple(quat_from_euler_zyx(0.2, 0.0, 0.0)), (0.0, 0.0, 0.0))
+    assert est.estimate(0).x[6] == pytest.approx(0.2)

@@ -59,7 +59,15 @@ def inputs_from_actuators(omega_r_rad_s: float, delta_rad: np.ndarray,
     if delta.shape != (4,) or not np.isfinite(delta).all() or not math.isfinite(
             omega_r_rad_s):
         raise ValueError(f"actuators must be finite, omega_r={omega_r_rad_s}, delta={delta}")
-    return ForwardMap(params)(np.empty(4), omega_r_rad_s, delta)
+    return _forward(np.empty(4), params.a_wt_n_s2, _vane_matrix_of(params.l1_m, params.l2_m),
+                    omega_r_rad_s, delta)
+
+
+def _forward(out: np.ndarray, a_wt: float, vanes: np.ndarray, omega_r_rad_s: float,
+             delta: np.ndarray) -> np.ndarray:
+    out[0] = a_wt * float(omega_r_rad_s) ** 2
+    np.matmul(vanes, delta, out=out[1:])
+    return out
 
 
 class ForwardMap:
@@ -74,9 +82,7 @@ class ForwardMap:
 
     def __call__(self, out: np.ndarray, omega_r_rad_s: float, delta: np.ndarray
                  ) -> np.ndarray:
-        out[0] = self._a_wt * float(omega_r_rad_s) ** 2
-        np.matmul(self._m, delta, out=out[1:])
-        return out
+        return _forward(out, self._a_wt, self._m, omega_r_rad_s, delta)
 
 
 def allocate(u: np.ndarray, params: VehicleParams, limits: ActuatorLimits) -> Allocation:

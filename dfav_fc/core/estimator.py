@@ -164,6 +164,7 @@ class Estimator:
         self._stamps = {k: _Stamps(jump) for k in ("imu", "position", "attitude")}
         self._pos: tuple[int, np.ndarray, np.ndarray] | None = None   # (t, pos, vel)
         self._att: tuple[int, np.ndarray, np.ndarray] | None = None   # (t, quat, rates)
+        self._att_euler: tuple[object, np.ndarray] = (None, np.zeros(3))  # (_att, its Euler)
         self._imu_t: int | None = None
         self._gyro = np.zeros(3)
         self._q_filter: np.ndarray | None = None   # complementary filter, body->NED
@@ -393,7 +394,10 @@ class Estimator:
         if self._att is not None and \
                 abs(t_us - self._att[0]) * 1e-6 <= cfg.max_attitude_age_s:
             source = "quaternion"
-            x[6:9] = euler_zyx_from_quat(self._att[1])
+            if self._att_euler[0] is not self._att:   # once per attitude message: the
+                # IMU's samples and the control step between two of them share it
+                self._att_euler = (self._att, euler_zyx_from_quat(self._att[1]))
+            x[6:9] = self._att_euler[1]
             x[9:12] = self._gyro if imu_fresh else self._att[2]
         elif self._q_filter is not None and imu_fresh:
             source = "filter"
