@@ -48,7 +48,7 @@ demo: $(STAMP)
 demo-quick: $(STAMP)
 	$(BIN)/dfav-gcs demo --quick
 
-# The three benches in one run: every figure into docs/results/bench.json, and the README's
+# The four benches in one run: every figure into docs/results/bench.json, and the README's
 # figures table regenerated from it (ground_tools/bench_results.py).
 bench: $(STAMP)
 	$(BIN)/python -m ground_tools.bench_results

@@ -21,6 +21,7 @@ BENCHES = {
     "mpc": ("ground_tools.bench_mpc", "MPC: default solver vs the IPOPT reference"),
     "learner": ("ground_tools.bench_learner", "learner: our STLSQ vs PySINDy, update times"),
     "link": ("ground_tools.bench_link", "MAVLink loopback latency and lockstep speed"),
+    "sim": ("ground_tools.bench_sim", "the simulator's CPU per lockstep control period"),
 }
 
 

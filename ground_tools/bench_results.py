@@ -1,6 +1,6 @@
 """``make bench``: the figures of the README's table, measured in one run, into one file.
 
-Runs the three benches of ``dfav-fc bench`` (``mpc``, ``learner``, ``link``) with their
+Runs the four benches of ``dfav-fc bench`` (``mpc``, ``learner``, ``link``, ``sim``) with their
 defaults, writes every figure they return to ``docs/results/bench.json`` (with the machine,
 the load and the date), and regenerates the README's figures table from that file, between
 the markers ``<!-- bench table ... -->`` and ``<!-- end of bench table -->``. The file is the
@@ -64,7 +64,7 @@ def machine() -> dict[str, Any]:
 
 def measure() -> dict[str, Any]:
     """Every bench with its defaults; their results as they return them."""
-    from ground_tools import bench_learner, bench_link, bench_mpc
+    from ground_tools import bench_learner, bench_link, bench_mpc, bench_sim
 
     out: dict[str, Any] = {"machine": machine()}
     p = argparse.ArgumentParser()
@@ -77,6 +77,10 @@ def measure() -> dict[str, Any]:
     print("== dfav-fc bench link", flush=True)
     out["link"] = bench_link.run_bench()
     for k, v in out["link"].items():
+        print(f"  {k:32s} {v}")
+    print("== dfav-fc bench sim", flush=True)
+    out["sim"] = bench_sim.run()
+    for k, v in out["sim"].items():
         print(f"  {k:32s} {v}")
     out["machine"]["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)
     out["machine"]["python_loop_10m_s_at_end"] = python_loop_s()
@@ -128,6 +132,10 @@ ROWS: tuple[tuple[str, Any, str], ...] = (
                + _scheduling(b['link'].get('daemon_scheduling')), "dfav-fc bench link"),
     ("lockstep speed (vehicle time per wall time, armed hover)",
      lambda b: f"{b['link']['lockstep_realtime_factor']:.1f}x real time", "dfav-fc bench link"),
+    ("the simulator's CPU per 50 ms control period (physics, sensors, packing)",
+     lambda b: f"median {b['sim']['period_ms_median']:.2f} ms (physics "
+               f"{b['sim']['physics_ms_median']:.2f}), {b['sim']['lockstep_bound_x']:.0f}x "
+               "real time on its own" if "sim" in b else "not measured", "dfav-fc bench sim"),
 )
 
 
