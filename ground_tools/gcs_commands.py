@@ -15,6 +15,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
@@ -23,6 +24,7 @@ from dfav_fc.ground import MAV_CMD_DFAV_FLY_TRAJECTORY, TRAJECTORY_FORMS, TRAJEC
 from ground_tools.client import GroundClient  # noqa: E402
 
 EXIT_OK, EXIT_UNREACHABLE, EXIT_REFUSED, EXIT_TIMEOUT = 0, 3, 4, 5
+KEEPALIVE_S = 0.02   # offboard setpoint stream: 50 Hz of wall time (see cmd_goto)
 PX4_OFFBOARD = 6 << 16
 PX4_HOLD = (4 << 16) | (3 << 24)
 RESULTS = {v: k[len("MAV_RESULT_"):] for k, v in vars(mav).items()
@@ -91,14 +93,22 @@ class Link:
         """Take in whatever arrives for ``seconds`` (e.g. the chunks of a reason)."""
         self.wait_for("", seconds)
 
-    def wait_for(self, kind: str, timeout: float, cond=lambda m: True):
+    def wait_for(self, kind: str, timeout: float, cond=lambda m: True,
+                 keepalive: Callable[[], None] | None = None):
+        """The next ``kind`` message meeting ``cond`` (None after ``timeout``). While it
+        waits, ``keepalive`` (e.g. the offboard setpoint) is sent every KEEPALIVE_S."""
         end = time.monotonic() + timeout
-        next_hb = 0.0
+        next_hb = next_keep = 0.0
+        step = 0.2 if keepalive is None else KEEPALIVE_S
         while time.monotonic() < end:
-            if time.monotonic() >= next_hb:
+            now = time.monotonic()
+            if now >= next_hb:
                 self.heartbeat()
-                next_hb = time.monotonic() + 1.0
-            m = self.recv(min(0.2, max(0.01, end - time.monotonic())))
+                next_hb = now + 1.0
+            if keepalive is not None and now >= next_keep:
+                keepalive()
+                next_keep = now + KEEPALIVE_S
+            m = self.recv(min(step, max(0.01, end - time.monotonic())))
             if m is not None and m.get_type() == kind and cond(m):
                 return m
         return None
@@ -114,8 +124,10 @@ class Link:
                                              f"from system {self.args.target_system} within "
                                              f"{timeout_s:g} s)")
 
-    def command(self, cmd: int, *params: float, frame: int | None = None) -> None:
-        """COMMAND_LONG (or COMMAND_INT with a frame), then wait for its COMMAND_ACK."""
+    def command(self, cmd: int, *params: float, frame: int | None = None,
+                keepalive: Callable[[], None] | None = None) -> None:
+        """COMMAND_LONG (or COMMAND_INT with a frame), then wait for its COMMAND_ACK
+        (sending ``keepalive`` meanwhile, see :meth:`wait_for`)."""
         p = list(params) + [math.nan] * (7 - len(params))
         n_texts = len(self.texts)
         for attempt in range(3):
@@ -124,7 +136,8 @@ class Link:
             else:
                 self.mav.command_int_send(self.args.target_system, 1, frame, cmd, 0, 0,
                                                *p[:4], int(p[4]), int(p[5]), p[6])
-            ack = self.wait_for("COMMAND_ACK", self.args.timeout / 3, lambda m: m.command == cmd)
+            ack = self.wait_for("COMMAND_ACK", self.args.timeout / 3, lambda m: m.command == cmd,
+                                keepalive)
             if ack is not None:
                 break
         else:
@@ -207,7 +220,7 @@ def cmd_takeoff(link: Link, args: argparse.Namespace) -> dict:
 
 
 def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
-    """Offboard position setpoints at 10 Hz until within --tolerance, then HOLD there."""
+    """Offboard position setpoints at 50 Hz until within --tolerance, then HOLD there."""
     target = (args.north, args.east, args.down)
     # Ignore velocity (bits 3-5), acceleration (6-8) and yaw rate (11): a position (+ yaw)
     # setpoint. Bit 9 would mean "force", which the daemon rightly refuses.
@@ -221,15 +234,18 @@ def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
             0, args.target_system, 1, mav.MAV_FRAME_LOCAL_NED, mask, *target, 0, 0, 0,
             0, 0, 0, yaw, 0)
 
-    for _ in range(5):  # offboard needs a live stream before the switch
-        send()
-        time.sleep(0.1)
-    link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    # The stream runs every KEEPALIVE_S of wall time for the whole command, through the
+    # mode switch's wait for its ACK too. The daemon's offboard timeout counts control time,
+    # and in lockstep that runs several times faster than the wall: at 10x, a setpoint every
+    # 0.1 s of wall time is one per second of flight, the timeout (docs/interfaces.md,
+    # Failsafes). Offboard needs a live stream before the switch.
+    link.wait_for("", 5 * KEEPALIVE_S, keepalive=send)
+    link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0,
+                 keepalive=send)
     end = time.monotonic() + args.wait
     dist = math.inf
     while time.monotonic() < end:
-        send()
-        pos = link.wait_for("LOCAL_POSITION_NED", 0.1)
+        pos = link.wait_for("LOCAL_POSITION_NED", 0.1, keepalive=send)
         if pos is not None:
             dist = math.dist((pos.x, pos.y, pos.z), target)
             _progress(f"goto {target}: {dist:6.2f} m to go", args.json)

@@ -70,3 +70,66 @@ def test_status_listening_for_a_daemon_that_pushes(tmp_path):
         assert out.returncode == 0, out.stderr + stack.logs()
     st = json.loads(out.stdout)
     assert st["armed"] is False and len(st["pos_ned_m"]) == 3
+
+
+def test_goto_keeps_its_setpoint_stream_alive_through_the_mode_switch():
+    """A real UDP peer standing in for the daemon's ground link holds the OFFBOARD switch's
+    ACK back for 0.5 s of wall time. In lockstep that can be seconds of control time, the
+    offboard timeout's clock, so the stream must not pause while goto waits: setpoints keep
+    coming during the wait, and goto completes once the position is at the target."""
+    import os
+    import threading
+    import time
+
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink.dialects.v20 import common as mav
+
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.settimeout(0.01)
+    port = vehicle.getsockname()[1]
+    m = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    parser = mav.MAVLink(None)
+    seen: dict = {"during_wait": 0, "acked_offboard": False, "modes": []}
+    stop = threading.Event()
+
+    def daemon() -> None:
+        peer, pending, next_tx = None, None, 0.0
+        while not stop.is_set():
+            now = time.monotonic()
+            if peer is not None and now >= next_tx:
+                next_tx = now + 0.05
+                vehicle.sendto(m.heartbeat_encode(2, 0, 129, 0, 4).pack(m), peer)
+                vehicle.sendto(m.local_position_ned_encode(0, 1.0, 2.0, -3.0, 0, 0, 0)
+                               .pack(m), peer)
+            if pending is not None and now >= pending[0]:
+                vehicle.sendto(m.command_ack_encode(pending[1], 0).pack(m), peer)
+                seen["acked_offboard"] = seen["acked_offboard"] or pending[2] == 6
+                pending = None
+            try:
+                data, peer = vehicle.recvfrom(4096)
+            except OSError:
+                continue
+            for msg in parser.parse_buffer(data) or []:
+                kind = msg.get_type()
+                if kind == "SET_POSITION_TARGET_LOCAL_NED" and pending is not None:
+                    seen["during_wait"] += 1
+                elif kind == "COMMAND_LONG" and msg.command == mav.MAV_CMD_DO_SET_MODE:
+                    seen["modes"].append(int(msg.param2))
+                    delay = 0.5 if int(msg.param2) == 6 else 0.0   # OFFBOARD: held back
+                    pending = (time.monotonic() + delay, msg.command, int(msg.param2))
+
+    t = threading.Thread(target=daemon, daemon=True)
+    t.start()
+    try:
+        out = subprocess.run([sys.executable, "-m", "ground_tools.cli", "goto", "1", "2", "-3",
+                              "--wait", "10", "--timeout", "5", "--connect",
+                              f"udpout:127.0.0.1:{port}"], capture_output=True, text=True,
+                             timeout=60)
+    finally:
+        stop.set()
+        t.join(2)
+        vehicle.close()
+    assert out.returncode == 0, out.stderr
+    assert seen["acked_offboard"] and seen["modes"][:1] == [6] and seen["modes"][-1] == 4
+    assert seen["during_wait"] >= 5, seen   # ~25 at 50 Hz; the old 10 Hz loop sent none
