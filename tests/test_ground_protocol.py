@@ -123,6 +123,35 @@ def test_every_kind_of_bad_datagram_is_counted_never_raised():
     assert r["bad_prefix"] >= 1
 
 
+def test_one_frame_datagrams_decode_as_the_robust_parser_does():
+    """The vehicle's samples (one unsigned MAVLink 2 frame a datagram) skip the byte-wise
+    framing: the same messages, field for field and byte for byte, as the robust parser
+    gives; payloads MAVLink 2 trimmed of trailing zeros too. Two frames in one datagram
+    go the robust way and both come out."""
+    link = MavlinkLink(LinkConfig("t", ("127.0.0.1", 0)))
+    mav = m2.MAVLink(None, 1, 1)
+    msgs = [mav.highres_imu_encode(123_456, 0.1, -0.2, -9.8, 0.01, 0.02, -0.03, 0.2, 0.0,
+                                   0.4, 1000.0, 0.0, 100.0, 15.0, 0x1BFF),
+            mav.highres_imu_encode(5, 0.0, 0.0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0),
+            mav.local_position_ned_encode(7, 1.0, 2.0, -3.0, 0.5, 0.0, 0.0),
+            mav.attitude_quaternion_encode(9, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3),
+            mav.hil_actuator_controls_encode(11, [0.5] + [0.0] * 15, 128, 0)]
+    ref = m2.MAVLink(None)
+    ref.robust_parsing = True
+    for msg in msgs:
+        data = bytes(msg.pack(mav))
+        assert link._one_frame(data) is not None
+        (fast,) = link.handle_datagram(data, ("x", 1))
+        (slow,) = ref.parse_buffer(data)
+        assert fast.to_dict() == slow.to_dict() and fast.get_msgbuf() == slow.get_msgbuf()
+    assert len(bytes(msgs[1].pack(mav))) < len(bytes(msgs[0].pack(mav)))   # trimmed
+    two = bytes(msgs[2].pack(mav)) + bytes(msgs[3].pack(mav))
+    assert link._one_frame(two) is None
+    assert [m.get_type() for m in link.handle_datagram(two, ("x", 1))] == [
+        "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"]
+    assert link.stats()["rejected"] == {}
+
+
 def test_signed_link_rejects_and_counts():
     link = MavlinkLink(LinkConfig("t", ("127.0.0.1", 0), signing_key=KEY))
     mav = signed_packer(KEY)

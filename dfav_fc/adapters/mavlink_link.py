@@ -314,17 +314,19 @@ class MavlinkLink:
         """Parse one datagram into accepted messages; everything else is counted."""
         self.counters["rx_datagrams"] += 1
         p = self._parser
-        p.buf, p.buf_index = bytearray(), 0
-        p.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        p.have_prefix_error = False
-        msgs: list = []
-        try:
-            msgs = p.parse_buffer(data) or []
-        except Exception as exc:  # robust parsing should not raise; never crash on input
-            self._reject(f"exception_{type(exc).__name__}", addr)
-        if p.buf_len() > 0:
-            self._reject("truncated", addr)
-        p.buf, p.buf_index = bytearray(), 0
+        msgs = self._one_frame(data)
+        if msgs is None:
+            p.buf, p.buf_index = bytearray(), 0
+            p.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            p.have_prefix_error = False
+            msgs = []
+            try:
+                msgs = p.parse_buffer(data) or []
+            except Exception as exc:  # robust parsing should not raise; never crash on input
+                self._reject(f"exception_{type(exc).__name__}", addr)
+            if p.buf_len() > 0:
+                self._reject("truncated", addr)
+            p.buf, p.buf_index = bytearray(), 0
         out = []
         for m in msgs:
             name = m.get_type()
@@ -344,6 +346,18 @@ class MavlinkLink:
             self.rx_by_type[name] += 1
             out.append(m)
         return out
+
+    def _one_frame(self, data: bytes) -> list[mavlink2.MAVLink_message] | None:
+        """The datagram of every vehicle sample, one unsigned MAVLink 2 frame and nothing
+        else, decoded by pymavlink's own ``decode`` without the byte-wise framing of
+        ``parse_buffer`` (a third of its ~35 us). None for anything else, or any error:
+        then the robust parser takes the datagram and counts what is wrong with it."""
+        if len(data) < 12 or data[0] != 0xFD or data[2] != 0 or len(data) != data[1] + 12:
+            return None
+        try:
+            return [self._parser.decode(bytearray(data))]
+        except Exception:  # noqa: BLE001 - the robust path sees the same bytes
+            return None
 
     def _reject(self, reason: str, addr: tuple[str, int], name: str = "") -> None:
         self.counters[f"rejected_{reason}"] += 1
