@@ -386,3 +386,31 @@ def test_prediction_window_keeps_the_newest_in_order_across_wraparound():
         if len(kept) >= 2:
             assert w.period_s() == pytest.approx(
                 (kept[-1][0] - kept[0][0]) * 1e-6 / (len(kept) - 1))
+
+
+def _mse_one_at_a_time(theta, y, coef_flat, a):
+    """The watchdog's error measure as it was written for one model (the reference)."""
+    from scipy.signal import lfilter
+
+    r = y if coef_flat is None else y - theta @ np.asarray(coef_flat).reshape(6, -1).T
+    if a <= 0.0:
+        return np.mean(r ** 2, axis=0)
+    est, _ = lfilter([a], [1.0, -(1.0 - a)], r[1:], axis=0, zi=((1.0 - a) * r[:1]))
+    est = np.vstack([r[:1], est])
+    return np.mean((r[1:] - est[:-1]) ** 2, axis=0)
+
+
+def test_models_judged_together_get_the_bits_each_gets_alone():
+    from dfav_fc.core.governance import mse_per_output, mse_per_output_of
+
+    rng = np.random.default_rng(5)
+    for n in (2, 3, 25, 200, 1000):
+        theta = rng.normal(size=(n, 72)) * rng.uniform(0.01, 100, 72)
+        y = rng.normal(size=(n, 6)) * [0.1, 0.1, 0.3, 2.0, 2.0, 1.0]
+        coefs = [rng.normal(size=432) * 0.01, None, rng.normal(size=432) * 1e-4]
+        for a in (0.0, 0.05, 0.6):
+            together = mse_per_output_of(theta, y, coefs, a)
+            for c, got in zip(coefs, together, strict=True):
+                want = _mse_one_at_a_time(theta, y, c, a)
+                np.testing.assert_array_equal(got, want)
+                np.testing.assert_array_equal(mse_per_output(theta, y, c, a), want)

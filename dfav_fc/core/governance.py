@@ -135,7 +135,10 @@ class PredictionWindow:
         return True
 
     def since(self, t_us: int, n_max: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(rows, targets) of the samples newer than ``t_us`` (the newest ``n_max``)."""
+        """(rows, targets) of the samples newer than ``t_us`` (the newest ``n_max``).
+
+        Views into the ring, not copies (the gate reads 200 x n_features of them every
+        control period): valid until the next :meth:`add`, and not to be written."""
         if not self._n:
             return np.zeros((0, 0)), np.zeros((0, N_OUT))
         sl = self._newest()
@@ -144,7 +147,9 @@ class PredictionWindow:
             start = max(start, sl.stop - int(n_max))
         if start >= sl.stop:
             return np.zeros((0, 0)), np.zeros((0, N_OUT))
-        return self._rows[start:sl.stop].copy(), self._y[start:sl.stop].copy()
+        rows, y = self._rows[start:sl.stop], self._y[start:sl.stop]
+        rows.flags.writeable = y.flags.writeable = False   # a view: the caller reads only
+        return rows, y
 
     def period_s(self) -> float:
         """Mean spacing of the samples held (s); nan with fewer than two."""
@@ -167,23 +172,40 @@ def mse_per_output(theta: np.ndarray, y: np.ndarray, coef_flat: np.ndarray | Non
     first order (``dfav_fc.core.dob``: d_hat' = L (d - d_hat)), so that estimate is the
     exponential average of the residuals, ``alpha = 1 - exp(-L dt)`` per sample. Judged
     so, a model counts only for what the observer cannot follow on its own."""
+    return mse_per_output_of(theta, y, [coef_flat], observer_alpha)[0]
+
+
+def mse_per_output_of(theta: np.ndarray, y: np.ndarray,
+                      coefs: list[np.ndarray | None], observer_alpha: float = 0.0
+                      ) -> list[np.ndarray]:
+    """:func:`mse_per_output` of several models on the same window, in one pass: their
+    residuals side by side through one filter and one mean. Each column is filtered and
+    summed on its own, in the same order, so each model gets the bits it gets alone (the
+    gate judges two or three models every control period)."""
     if y.shape[0] == 0:
-        return np.full(N_OUT, np.nan)
-    if coef_flat is None:
-        r = np.asarray(y, dtype=float)
-    else:
-        coef = np.asarray(coef_flat, dtype=float).reshape(N_OUT, -1).T   # (n_features, 6)
-        r = y - theta @ coef
+        return [np.full(N_OUT, np.nan) for _ in coefs]
+    y = np.asarray(y, dtype=float)
+    r = np.empty((y.shape[0], N_OUT * len(coefs)))
+    for i, coef_flat in enumerate(coefs):
+        if coef_flat is None:
+            r[:, i * N_OUT:(i + 1) * N_OUT] = y
+        else:
+            coef = np.asarray(coef_flat, dtype=float).reshape(N_OUT, -1).T  # (n_features, 6)
+            r[:, i * N_OUT:(i + 1) * N_OUT] = y - theta @ coef
     if observer_alpha <= 0.0:
-        return np.mean(r ** 2, axis=0)
-    if r.shape[0] < 2:
-        return np.full(N_OUT, np.nan)
-    a = float(observer_alpha)
-    # est_k = (1 - a) est_{k-1} + a r_k, started at the first residual (the observer has
-    # been running before the window).
-    est, _ = lfilter([a], [1.0, -(1.0 - a)], r[1:], axis=0, zi=((1.0 - a) * r[:1]))
-    est = np.vstack([r[:1], est])
-    return np.mean((r[1:] - est[:-1]) ** 2, axis=0)
+        mse = np.mean(r ** 2, axis=0)
+    elif r.shape[0] < 2:
+        mse = np.full(r.shape[1], np.nan)
+    else:
+        a = float(observer_alpha)
+        # est_k = (1 - a) est_{k-1} + a r_k, started at the first residual (the observer
+        # has been running before the window); the prediction of r_k is est_{k-1}.
+        est, _ = lfilter([a], [1.0, -(1.0 - a)], r[1:], axis=0, zi=((1.0 - a) * r[:1]))
+        err = np.empty_like(r[1:])
+        err[0] = r[1] - r[0]
+        err[1:] = r[2:] - est[:-1]
+        mse = np.mean(err ** 2, axis=0)
+    return [mse[i * N_OUT:(i + 1) * N_OUT] for i in range(len(coefs))]
 
 
 def observer_alpha(gain_1_s: float | None, period_s: float) -> float:

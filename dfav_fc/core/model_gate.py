@@ -43,7 +43,7 @@ from dfav_fc.core.effectiveness import EffectivenessCheck
 from dfav_fc.core.governance import (
     GovernanceConfig,
     PredictionWindow,
-    mse_per_output,
+    mse_per_output_of,
     observer_alpha,
     score,
     worst_ratio,
@@ -267,9 +267,8 @@ class ModelGate:
         if y.shape[0] < gov.holdout_samples:
             return False
         a = self._alpha()
-        mse_new = mse_per_output(theta, y, self._pending[1], a)
-        mse_fly = mse_per_output(theta, y, self.controller.coef, a)
-        mse_phys = mse_per_output(theta, y, None, a)
+        mse_new, mse_fly, mse_phys = mse_per_output_of(
+            theta, y, [self._pending[1], self.controller.coef, None], a)
         score_new, score_fly = score(mse_new, gov.output_scale), score(mse_fly, gov.output_scale)
         urgent = score_fly > gov.urgent_ratio * score_new
         worst = worst_ratio(mse_new, mse_phys, gov.output_scale)
@@ -307,7 +306,7 @@ class ModelGate:
         if y.shape[0] < gov.holdout_samples:
             return False
         a = self._alpha()
-        mse_model, mse_phys = mse_per_output(theta, y, coef, a), mse_per_output(theta, y, None, a)
+        mse_model, mse_phys = mse_per_output_of(theta, y, [coef, None], a)
         ratio = score(mse_model, gov.output_scale) / max(score(mse_phys, gov.output_scale),
                                                         1e-12)
         worst = worst_ratio(mse_model, mse_phys, gov.output_scale)
