@@ -28,7 +28,6 @@ the tests check.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import statistics
@@ -43,6 +42,7 @@ from dfav_fc.adapters.sched import DEPLOYMENT_PRIORITY  # noqa: E402
 from dfav_fc.core.kinds import KINDS  # noqa: E402
 from dfav_fc.core.kinds import NAMES as KIND_NAMES  # noqa: E402
 from dfav_fc.core.mpc import QP_SOLVERS  # noqa: E402
+from ground_tools.bench_results import print_figures  # noqa: E402
 from ground_tools.client import GroundClient, arm_and_take_off  # noqa: E402
 from ground_tools.launcher import Stack  # noqa: E402
 
@@ -155,11 +155,7 @@ def main(args: argparse.Namespace) -> int:
     except (RuntimeError, OSError) as exc:
         print(f"dfav-fc bench link: {exc}", file=sys.stderr)
         return 1
-    if args.json:
-        print(json.dumps(res, indent=2))
-    else:
-        for k, v in res.items():
-            print(f"{k:32s} {v}")
+    print_figures(res, args.json)
     return 0
 
 

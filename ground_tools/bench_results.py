@@ -87,6 +87,15 @@ def measure() -> dict[str, Any]:
     return out
 
 
+def print_figures(res: dict[str, Any], as_json: bool) -> None:
+    """A bench's result on stdout: JSON with ``--json``, else one ``key value`` a line."""
+    if as_json:
+        print(json.dumps(res, indent=2))
+    else:
+        for k, v in res.items():
+            print(f"{k:32s} {v}")
+
+
 def _scheduling(s: dict | None) -> str:
     """How the daemon's control thread ran (bench link's ``daemon_scheduling``)."""
     if not s:

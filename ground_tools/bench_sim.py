@@ -18,7 +18,6 @@ buffers replace).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 import time
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from dfav_fc.core.model import model_functions
+from ground_tools.bench_results import print_figures
 from sim_bridge.plant import ActuatorCommand
 from sim_bridge.scenario import plant_config
 from sim_bridge.vehicle import VehicleConfig, VirtualVehicle
@@ -121,10 +121,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    res = run(args.case, args.periods)
-    if args.json:
-        print(json.dumps(res, indent=2))
-    else:
-        for k, val in res.items():
-            print(f"{k:32s} {val}")
+    print_figures(run(args.case, args.periods), args.json)
     return 0
