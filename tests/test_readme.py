@@ -276,7 +276,7 @@ TABLE = {
     "`dfav-gcs sweep --param q_pos=20,40,80 --param q_vel=2,4,8 --train-seeds 0-4 "
     "--test-seeds 100-104`":
         "parsed here; a 2 x 2 sweep end to end in tests/test_ray_cluster.py",
-    "`dfav-fc bench mpc|learner|link [--json]`":
+    "`dfav-fc bench mpc|learner|link|sim [--json]`":
         "parsed here; minutes of measuring (make bench), its figures checked below",
 }
 
