@@ -18,7 +18,10 @@ A pymavlink ground client arms, takes off to 2.5 m and hovers while it measures.
 
 The daemon's control thread runs under SCHED_FIFO (``--rt-priority``, 20 as the Docker
 deployment runs it; ``daemon_scheduling`` says whether it got it): a loaded machine's
-other processes (the learner's worker, the simulator) then do not preempt the step.
+other processes (the learner's worker, the simulator) then do not preempt the step. The
+tap's thread asks for the same priority (``tap_scheduling``): it is in every period's
+chain twice, and as an ordinary thread it took 10-25 % off the lockstep factor it
+measures (docs/controller.md).
 
 The pieces (``ground_tools.launcher.Stack`` and ``LockstepTap``, ``ground_tools.client.
 GroundClient``) are also what the integration tests use, so the bench measures the same path
@@ -54,7 +57,8 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
               rt_priority: int = DEPLOYMENT_PRIORITY) -> dict[str, Any]:
     stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning",
                                "--learner-worker", learner_worker, "--qp-solver", qp_solver,
-                               "--rt-priority", str(rt_priority)))
+                               "--rt-priority", str(rt_priority)),
+                  tap_rt_priority=rt_priority)
     t0 = time.monotonic()
     stack.start()
     startup_s = time.monotonic() - t0
@@ -122,6 +126,7 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "qp_solver": daemon.get("qp_solver"),      # 'auto' as the daemon resolved it
         # What the control thread ran under (SCHED_FIFO as asked, or why not).
         "daemon_scheduling": daemon.get("scheduling"),
+        "tap_scheduling": stack.tap.scheduling if stack.tap is not None else None,
         "mpc_compiled": compiled,
         "controller_modes": daemon.get("controller_modes"),
         "vehicle_lockstep_steps": vehicle.get("lockstep_steps"),

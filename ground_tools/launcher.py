@@ -28,6 +28,8 @@ os.environ["MAVLINK20"] = "1"
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from dfav_fc.adapters.sched import request_fifo  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 MSG_ID_HIGHRES_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
 MSG_ID_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
@@ -81,9 +83,14 @@ class LockstepTap:
     offboard timeout runs) can never outrun a client that a busy machine slows down.
     """
 
-    def __init__(self, daemon_addr: tuple[str, int], period_us: int = 50_000) -> None:
+    def __init__(self, daemon_addr: tuple[str, int], period_us: int = 50_000,
+                 rt_priority: int = 0) -> None:
         self.daemon_addr = daemon_addr
         self.period_us = period_us
+        # The relay is in every lockstep period's chain (trigger in, answer out): under
+        # SCHED_FIFO its wake-ups do not wait behind the learner's worker (bench link).
+        self.rt_priority = int(rt_priority)
+        self.scheduling: dict | None = None
         self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vehicle_side.bind(("127.0.0.1", 0))
         self.daemon_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -144,6 +151,7 @@ class LockstepTap:
             self.daemon_side.sendto(data, self.daemon_addr)
 
     def _run(self) -> None:
+        self.scheduling = request_fifo(self.rt_priority).as_dict()
         socks = [self.vehicle_side, self.daemon_side]
         while not self._stop.is_set():
             self._release_held()
@@ -321,10 +329,10 @@ class Stack:
 
     def __init__(self, daemon_args: tuple[str, ...] = (), sim_args: tuple[str, ...] = (),
                  cwd: Path = REPO, period_us: int = 50_000, ready_timeout_s: float = 180.0,
-                 with_tap: bool = True) -> None:
+                 with_tap: bool = True, tap_rt_priority: int = 0) -> None:
         self.ground_port, self.daemon_vehicle_port, self.sim_port = free_udp_ports(3)
-        self.tap = LockstepTap(("127.0.0.1", self.daemon_vehicle_port), period_us) \
-            if with_tap else None
+        self.tap = LockstepTap(("127.0.0.1", self.daemon_vehicle_port), period_us,
+                               tap_rt_priority) if with_tap else None
         vehicle_addr = self.tap.daemon_facing if self.tap else ("127.0.0.1", self.sim_port)
         sim_peer = self.tap.vehicle_facing if self.tap else ("127.0.0.1",
                                                             self.daemon_vehicle_port)

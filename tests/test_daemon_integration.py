@@ -620,9 +620,10 @@ def test_bench_link_json_has_the_documented_keys():
     assert res["qp_solver"] == resolve_qp_solver("auto")[0]   # as its start-up line says
     assert res["steps_measured"] > 0 and res["actuator_violations_at_tap"] == 0
     assert res["vehicle_actuators_rejected"] == 0
-    s = res["daemon_scheduling"]       # the control thread, as docker/compose.yaml runs it
-    assert s["requested"] == 20
-    if not fifo_refusal():             # this machine grants SCHED_FIFO: the daemon took it
-        assert s["policy"] == "fifo" and s["priority"] == 20, s
-    else:                              # refused, and the daemon says why
-        assert s["policy"] == "other" and "CAP_SYS_NICE" in s["reason"], s
+    # the control thread, as docker/compose.yaml runs it, and the tap's relay thread
+    for s in (res["daemon_scheduling"], res["tap_scheduling"]):
+        assert s["requested"] == 20
+        if not fifo_refusal():         # this machine grants SCHED_FIFO: both took it
+            assert s["policy"] == "fifo" and s["priority"] == 20, s
+        else:                          # refused, and each says why
+            assert s["policy"] == "other" and "CAP_SYS_NICE" in s["reason"], s
