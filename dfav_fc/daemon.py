@@ -146,6 +146,8 @@ class Daemon:
             controller_config=cfg.controller_config, controller_fault=cfg.controller_fault))
         self.estimator = self.stack.estimator
         self.commander = self.stack.commander
+        if self.lockstep:   # offboard loss also needs a stale stream in wall time (modes.py)
+            self.commander.wall_clock = time.monotonic
         self.limits, self.trim = self.stack.limits, self.stack.trim
         self.vehicle_link = MavlinkLink(LinkConfig("vehicle", cfg.vehicle_bind, cfg.sysid, 1))
         self.ground_link = MavlinkLink(LinkConfig("ground", cfg.ground_bind, cfg.sysid, 1,

@@ -242,9 +242,18 @@ def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
     link.wait_for("", 5 * KEEPALIVE_S, keepalive=send)
     link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0,
                  keepalive=send)
+    n_texts = len(link.texts)
     end = time.monotonic() + args.wait
     dist = math.inf
     while time.monotonic() < end:
+        # The daemon left OFFBOARD (its setpoint-loss failsafe) or lost the flight: say so
+        # now, with its words, instead of waiting out --wait for a vehicle that holds.
+        left = [t for t in link.texts[n_texts:] if "offboard setpoints lost" in t.lower()]
+        lost = left[0] if left else flight_lost(link, n_texts)
+        if lost:
+            if not args.json:
+                print(file=sys.stderr)
+            raise GcsError(EXIT_REFUSED, f"goto {target}: {lost}")
         pos = link.wait_for("LOCAL_POSITION_NED", 0.1, keepalive=send)
         if pos is not None:
             dist = math.dist((pos.x, pos.y, pos.z), target)

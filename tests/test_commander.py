@@ -203,6 +203,36 @@ def test_offboard_needs_a_live_stream_and_loss_holds_then_lands():
     assert c.mode == Mode.LAND
 
 
+def test_lockstep_offboard_loss_needs_a_stream_stale_on_the_wall_clock_too():
+    """In lockstep (the daemon gives the commander its wall clock) control time may run
+    10x the wall's: a ground station starved for 0.3 s of wall time is 3 s of flight
+    without setpoints, and the stream still counts as live; one that stops is lost once
+    it is stale on both clocks. The switch into OFFBOARD follows the same rule."""
+    cfg = CommanderConfig(offboard_timeout_s=1.0, offboard_loss_land_s=5.0)
+    c, t = airborne()
+    c.replace_config(cfg)
+    wall = [100.0]
+    c.wall_clock = lambda: wall[0]
+    sp = OffboardSetpoint(pos_ned_m=(1.0, 2.0, -4.0))
+    assert c.offboard_setpoint(t, sp).accepted
+    wall[0] += 0.3
+    assert c.set_mode(t + 3.0, Mode.OFFBOARD).accepted    # 3 s of flight, 0.3 s of wall
+    feed(c, t + 3.0, state((0, 0, -5)))
+    assert c.mode == Mode.OFFBOARD
+    c.offboard_setpoint(t + 3.0, sp)
+    wall[0] += 0.9
+    feed(c, t + 12.0, state((0, 0, -5)))                  # 9 s of flight, 0.9 s of wall
+    assert c.mode == Mode.OFFBOARD
+    wall[0] += 0.2                                        # 1.1 s of wall: stale on both
+    feed(c, t + 14.0, state((0, 0, -5)))
+    assert c.mode == Mode.HOLD and "offboard setpoints lost" in c.drain_events()[-1].text
+    # without the wall clock (every in-process flight) control time alone decides
+    c2, t2 = airborne()
+    c2.replace_config(cfg)
+    assert c2.offboard_setpoint(t2, sp).accepted
+    assert c2.set_mode(t2 + 1.01, Mode.OFFBOARD).result == DENIED
+
+
 def test_operator_mode_change_cancels_the_offboard_loss_landing():
     c, t = airborne()
     c.offboard_setpoint(t, OffboardSetpoint(pos_ned_m=(0.0, 0.0, -5.0)))

@@ -27,6 +27,7 @@ Modes (PX4 name in brackets, as the ground link reports them):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -402,6 +403,10 @@ class Commander:
         self._hold_target: np.ndarray | None = None
         self._setpoint: OffboardSetpoint | None = None
         self._setpoint_s: float | None = None
+        # Lockstep only (the daemon sets it): the ground station's wall clock, see
+        # setpoint_live. None, as in every in-process flight: control time alone.
+        self.wall_clock: Callable[[], float] | None = None
+        self._setpoint_wall_s: float | None = None
         self._offboard_lost_s: float | None = None
         self._ground_lost_s: float | None = None     # control time the ground link was lost
         self._ground_land_pending = False
@@ -447,8 +452,18 @@ class Commander:
         return self._state.yaw_rad if self._state is not None else 0.0
 
     def setpoint_live(self, now_s: float) -> bool:
-        return (self._setpoint_s is not None
-                and 0 <= now_s - self._setpoint_s <= self.config.offboard_timeout_s)
+        """A setpoint within ``offboard_timeout_s``. In lockstep control time runs several
+        times faster than the ground station's wall clock: at 10x, a station starved for a
+        tenth of a second on a loaded machine is a second of flight without setpoints. So
+        there (``wall_clock`` set) the stream is lost only when it is stale on the wall
+        clock too; a station that stops is still lost after the timeout of wall time."""
+        if self._setpoint_s is None:
+            return False
+        timeout = self.config.offboard_timeout_s
+        if 0 <= now_s - self._setpoint_s <= timeout:
+            return True
+        return (self.wall_clock is not None and self._setpoint_wall_s is not None
+                and 0 <= self.wall_clock() - self._setpoint_wall_s <= timeout)
 
     @property
     def landed(self) -> bool:
@@ -609,6 +624,7 @@ class Commander:
             return Decision(DENIED, f"setpoint refused: {why}")
         same = self._setpoint == sp
         self._setpoint, self._setpoint_s = sp, now_s
+        self._setpoint_wall_s = self.wall_clock() if self.wall_clock is not None else None
         self._count("setpoints_accepted")
         # A repeated position setpoint changes nothing; a velocity one re-anchors where the
         # reference is now, so the integration never jumps.
