@@ -240,9 +240,9 @@ def cmd_goto(link: Link, args: argparse.Namespace) -> dict:
     # 0.1 s of wall time is one per second of flight, the timeout (docs/interfaces.md,
     # Failsafes). Offboard needs a live stream before the switch.
     link.wait_for("", 5 * KEEPALIVE_S, keepalive=send)
+    n_texts = len(link.texts)           # what the daemon says from the switch on
     link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0,
                  keepalive=send)
-    n_texts = len(link.texts)
     end = time.monotonic() + args.wait
     dist = math.inf
     while time.monotonic() < end:

@@ -72,11 +72,13 @@ def test_status_listening_for_a_daemon_that_pushes(tmp_path):
     assert st["armed"] is False and len(st["pos_ned_m"]) == 3
 
 
-def test_goto_keeps_its_setpoint_stream_alive_through_the_mode_switch():
+@pytest.mark.parametrize("lose", [False, True], ids=["arrives", "failsafe"])
+def test_goto_keeps_its_setpoint_stream_alive_through_the_mode_switch(lose):
     """A real UDP peer standing in for the daemon's ground link holds the OFFBOARD switch's
     ACK back for 0.5 s of wall time. In lockstep that can be seconds of control time, the
     offboard timeout's clock, so the stream must not pause while goto waits: setpoints keep
-    coming during the wait, and goto completes once the position is at the target."""
+    coming during the wait, and goto completes once the position is at the target. When
+    the daemon says it left OFFBOARD (its failsafe), goto stops at once with its text."""
     import os
     import threading
     import time
@@ -100,11 +102,14 @@ def test_goto_keeps_its_setpoint_stream_alive_through_the_mode_switch():
             if peer is not None and now >= next_tx:
                 next_tx = now + 0.05
                 vehicle.sendto(m.heartbeat_encode(2, 0, 129, 0, 4).pack(m), peer)
-                vehicle.sendto(m.local_position_ned_encode(0, 1.0, 2.0, -3.0, 0, 0, 0)
-                               .pack(m), peer)
+                vehicle.sendto(m.local_position_ned_encode(0, 1.0, 2.0 - 5 * lose, -3.0,
+                                                           0, 0, 0).pack(m), peer)
             if pending is not None and now >= pending[0]:
                 vehicle.sendto(m.command_ack_encode(pending[1], 0).pack(m), peer)
                 seen["acked_offboard"] = seen["acked_offboard"] or pending[2] == 6
+                if lose and pending[2] == 6:
+                    vehicle.sendto(m.statustext_encode(
+                        4, b"offboard setpoints lost for 1.02 s: holding").pack(m), peer)
                 pending = None
             try:
                 data, peer = vehicle.recvfrom(4096)
@@ -130,6 +135,9 @@ def test_goto_keeps_its_setpoint_stream_alive_through_the_mode_switch():
         stop.set()
         t.join(2)
         vehicle.close()
+    assert seen["during_wait"] >= 5, seen   # ~25 at 50 Hz; the old 10 Hz loop sent none
+    if lose:
+        assert out.returncode == 4 and "offboard setpoints lost" in out.stderr, out.stderr
+        return
     assert out.returncode == 0, out.stderr
     assert seen["acked_offboard"] and seen["modes"][:1] == [6] and seen["modes"][-1] == 4
-    assert seen["during_wait"] >= 5, seen   # ~25 at 50 Hz; the old 10 Hz loop sent none
