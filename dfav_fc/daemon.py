@@ -95,6 +95,7 @@ class DaemonConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     home: Home = field(default_factory=Home)
     ground_hold: bool = True            # lockstep: vehicle time holds on the ground
+    offboard_wall_grace: bool = True    # lockstep: offboard loss also needs wall-time staleness
     apply_models: bool = True           # False: learned models in shadow mode
     flight_log: str | None = None       # write the stack's flight log here (.npz) at exit
     # The controller as configured (kind and horizon above win; see dfav_fc/settings.py).
@@ -146,8 +147,8 @@ class Daemon:
             controller_config=cfg.controller_config, controller_fault=cfg.controller_fault))
         self.estimator = self.stack.estimator
         self.commander = self.stack.commander
-        if self.lockstep:   # offboard loss also needs a stale stream in wall time (modes.py)
-            self.commander.wall_clock = time.monotonic
+        if self.lockstep and cfg.offboard_wall_grace:   # offboard loss: stale in wall time
+            self.commander.wall_clock = time.monotonic    # too (Commander.setpoint_live)
         self.limits, self.trim = self.stack.limits, self.stack.trim
         self.vehicle_link = MavlinkLink(LinkConfig("vehicle", cfg.vehicle_bind, cfg.sysid, 1))
         self.ground_link = MavlinkLink(LinkConfig("ground", cfg.ground_bind, cfg.sysid, 1,

@@ -107,6 +107,9 @@ SETTINGS: tuple[Setting, ...] = (
     S("ground_hold", "bool", "lockstep: vehicle time holds while the vehicle is on the "
       "ground (events of a flight started from the ground meet it at one vehicle time)",
       "daemon.ground_hold"),
+    S("offboard_wall_grace", "bool", "lockstep: offboard loss needs the setpoint stream "
+      "stale in wall time too (a ground station starved on a busy machine is not a lost "
+      "one); off: vehicle time alone, to the control period", "daemon.offboard_wall_grace"),
     # --- commander (failsafes, modes)
     S("offboard_timeout", "float", "offboard setpoint loss -> hold",
       "commander.offboard_timeout_s", "s", 0.2, 10.0, param="COM_OF_LOSS_T", in_flight=True),

@@ -200,8 +200,10 @@ def _age_in(text: str) -> float:
 
 
 def test_offboard_loss_and_state_loss_failsafes_fire_within_their_timeouts():
+    # --no-offboard-wall-grace: the offboard loss on vehicle time alone, to the period
     stack = Stack(daemon_args=("--offboard-timeout", "1.0", "--offboard-land-after", "2.0",
-                               "--state-loss-timeout", "0.5", "--failsafe-trim-time", "1.0"))
+                               "--state-loss-timeout", "0.5", "--failsafe-trim-time", "1.0",
+                               "--no-offboard-wall-grace"))
     stack.start()
     gcs = GroundClient(stack.ground_addr)
     try:
