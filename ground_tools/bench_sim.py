@@ -65,7 +65,8 @@ def run(case: int = 2, periods: int = 400, seed: int = 0) -> dict[str, Any]:
         raise ValueError("need at least 10 periods")
     cfg = VehicleConfig(clock="lockstep", start="hover", peer=None, learn_peer=True)
     v = VirtualVehicle(cfg, plant_config(case, seed=seed))
-    trim = v._cmd
+    trim = ActuatorCommand(float(v.plant.omega_r_rad_s), tuple(float(d) for d in
+                                                           v.plant.delta_rad))
     plant_s: list[float] = []
     step = v.plant.step
 
@@ -80,26 +81,22 @@ def run(case: int = 2, periods: int = 400, seed: int = 0) -> dict[str, Any]:
     total, physics = [], []
     warm = 20
     for k in range(periods + warm):
-        v._cmd = _command(trim, k)
-        v.plant.validate(v._cmd)       # as the vehicle does on receipt
-        end = v._tick + v._period_ticks
+        cmd = _command(trim, k)
         plant_s.clear()
         t0 = time.perf_counter()
-        while v._tick < end:
-            v._advance_to(v._next_event_tick(end))
-            v._send_due()
+        v.fly_period(cmd)
         t1 = time.perf_counter()
         if k >= warm:
             total.append(t1 - t0)
             physics.append(sum(plant_s))
     del v.plant.step
-    sub_us, ref_us = _substeps(v.plant, v._cmd, 2000)
+    sub_us, ref_us = _substeps(v.plant, cmd, 2000)
     period_ms = statistics.median(total) * 1e3
     return {
         "case": case,
         "periods": periods,
         "control_period_s": cfg.control_period_s,
-        "substeps_per_period": v._period_ticks,
+        "substeps_per_period": round(cfg.control_period_s / v.plant.config.dt_s),
         "period_ms_median": round(period_ms, 4),
         "period_ms_p99": round(_p99(total) * 1e3, 4),
         "physics_ms_median": round(statistics.median(physics) * 1e3, 4),

@@ -703,6 +703,20 @@ class VirtualVehicle:
                 self._send(msg)
         self._count("held_steps")
 
+    def fly_period(self, cmd: ActuatorCommand | None = None) -> bool:
+        """One lockstep control period: the plant with the current command (or ``cmd``,
+        checked as on receipt) to the period's end, every stream sample sent as it falls
+        due. False if the plant failed. What ``dfav-fc bench sim`` times."""
+        if cmd is not None:
+            self.plant.validate(cmd)
+            self._cmd = cmd
+        end = self._tick + self._period_ticks
+        while self._tick < end:
+            if not self._advance_to(self._next_event_tick(end)):
+                return False
+            self._send_due()
+        return True
+
     def _run_lockstep(self) -> bool:
         max_tick = self._max_tick()
         self._send_due()            # samples at t = 0, the IMU last: the first trigger
@@ -718,11 +732,8 @@ class VirtualVehicle:
                 continue
             if self.truth is not None:
                 self.truth.append((self.sim_time_us, self.plant.x.copy()))
-            end = self._tick + self._period_ticks
-            while self._tick < end:
-                if not self._advance_to(self._next_event_tick(end)):
-                    return False
-                self._send_due()
+            if not self.fly_period():
+                return False
             self._count("steps")
 
     def _run_realtime(self) -> bool:
