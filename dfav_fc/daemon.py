@@ -131,6 +131,16 @@ class DaemonConfig:
         return int(round(1e6 / self.rate_hz))
 
 
+def stack_config(cfg: DaemonConfig) -> StackConfig:
+    """The flight stack a daemon of this configuration runs (the tests fly it in process)."""
+    return StackConfig(
+        period_us=cfg.period_us, controller=cfg.controller, horizon=cfg.horizon,
+        lockstep=cfg.clock == "lockstep", ground_hold=cfg.ground_hold,
+        idle_fan_fraction=cfg.idle_fan_fraction, commander=cfg.commander,
+        estimator=cfg.estimator, apply_models=cfg.apply_models,
+        controller_config=cfg.controller_config, controller_fault=cfg.controller_fault)
+
+
 class Daemon:
     """The daemon; :meth:`open`, :meth:`build_controller`, then :meth:`run` until :meth:`stop`."""
 
@@ -139,12 +149,7 @@ class Daemon:
         self.lockstep = cfg.clock == "lockstep"
         self.wall = WallClock()
         self.vehicle_clock = VehicleClock()
-        self.stack = FlightStack(StackConfig(
-            period_us=cfg.period_us, controller=cfg.controller, horizon=cfg.horizon,
-            lockstep=self.lockstep, ground_hold=cfg.ground_hold,
-            idle_fan_fraction=cfg.idle_fan_fraction, commander=cfg.commander,
-            estimator=cfg.estimator, apply_models=cfg.apply_models,
-            controller_config=cfg.controller_config, controller_fault=cfg.controller_fault))
+        self.stack = FlightStack(stack_config(cfg))
         self.estimator = self.stack.estimator
         self.commander = self.stack.commander
         if self.lockstep and cfg.offboard_wall_grace:   # offboard loss: stale in wall time

@@ -91,10 +91,19 @@ class LearnerConfig:
     # what a blown-up fit predicts.
     probe_limit: tuple[float, ...] = (6.0, 6.0, 6.0, 30.0, 30.0, 30.0)
     probe_states: int = 12
-    # Library terms the learner may not use (substring match on feature names). Vane inputs
-    # by default: closed-loop data barely excite them, and a wrongly learned control
+    # Library terms the learner may not use (substring match on feature names).
+    # Vane inputs: closed-loop data barely excite them, and a wrongly learned control
     # effectiveness (a sign flip) is the one model error feedback cannot survive.
-    excluded_terms: tuple[str, ...] = ("u11", "u12", "u13")
+    # Attitude (sin/cos of roll and pitch): no term of the residual depends on it. The
+    # accelerometer does not sense gravity and gravity exerts no moment about the centre
+    # of mass, so attitude enters the specific force and the moments only through the
+    # body-frame velocities, which are library terms of their own. In closed loop the
+    # feedback makes the vane deflection a function of attitude, and fits then put the
+    # vane-effectiveness error on it: "springs" such as q_dot = -80 sin(theta), or
+    # p_dot = 1180 (cos(theta) - cos(phi)), which fly the vehicle into a limit cycle
+    # (docs/learner.md, "Attitude terms").
+    excluded_terms: tuple[str, ...] = ("u11", "u12", "u13", "sin(phi)", "cos(phi)",
+                                       "sin(theta)", "cos(theta)")
     envelope_scaling: bool = True     # floor column scales by their flight-envelope spread
     # Model order, simplest first: the baseline is fitted on each cumulative tier (the last
     # tier is the whole library) and, per output, a richer fit replaces a simpler one only

@@ -11,7 +11,8 @@ os.environ.setdefault("DFAV_CACHE_DIR", str(Path(__file__).resolve().parents[1] 
 # with a file per worker at a time (make test), one of them left for the end keeps a
 # worker busy alone while the other has finished.
 LONG_FILES = ("test_readme.py", "test_daemon_integration.py", "test_stack_determinism.py",
-              "test_bench_mpc.py", "test_process_faults.py", "test_mavproxy_session.py")
+              "test_bench_mpc.py", "test_process_faults.py", "test_mavproxy_session.py",
+              "test_late_goto_flight.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -167,10 +167,16 @@ def test_judged_updates_refuse_a_gust_fit_and_keep_the_dwell(loop):
     ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
 
 
-def _hover(governance) -> tuple[float, dict]:
+# The library as it was before attitude terms were excluded (docs/learner.md, "Attitude
+# terms"): the learner then fits the pitch spring, a known bad model for the watchdog.
+WITH_ATTITUDE = {"excluded_terms": ("u11", "u12", "u13")}
+
+
+def _hover(governance, **learner) -> tuple[float, dict]:
     """20 s hover at 2.5 m, Case 1 seed 0 vehicle, learned-dob; the learner sees the
     samples from 7.33 s on, fits a 150-sample baseline and never recovers (the kill
-    test's ``LEARN_ONCE``). Returns (max distance from the hold point m, gate counters)."""
+    test's ``LEARN_ONCE``). ``learner``: LearnerConfig fields over STACK_LEARNER's.
+    Returns (max distance from the hold point m, gate counters)."""
     from dfav_fc.core.modes import CommanderConfig
     from dfav_fc.learner import STACK_LEARNER, LearnerThread
     from dfav_fc.stack import FlightStack, StackConfig
@@ -187,9 +193,9 @@ def _hover(governance) -> tuple[float, dict]:
                                     commander=CommanderConfig(params=params),
                                     governance=governance))
     stack.build_controller()
-    learner = LateLearner(params, dataclasses.replace(
-        STACK_LEARNER, baseline_samples=150, recovery_samples=20000,
-        recovery_max_samples=20000), library=stack.loop.controller.problem.discrepancy.library)
+    cfg = dataclasses.replace(STACK_LEARNER, baseline_samples=150, recovery_samples=20000,
+                              recovery_max_samples=20000, **learner)
+    learner = LateLearner(params, cfg, library=stack.loop.controller.problem.discrepancy.library)
     stack.attach_learner(learner)
     learner.start()
     x0 = np.zeros(12)
@@ -219,10 +225,19 @@ def _hover(governance) -> tuple[float, dict]:
 def test_hover_fitted_model_that_flew_the_vehicle_off_is_rolled_back():
     # Without governance the hover-fitted model flies the vehicle metres off (3.6 m since
     # the learner's samples carry the actuators' lags; beyond the 5 m stop before).
-    off, counters = _hover(None)
+    off, counters = _hover(None, **WITH_ATTITUDE)
     assert off > 2.0 and counters["applied"] == 1 and counters["rollbacks"] == 0, counters
-    worst, counters = _hover(GovernanceConfig())
+    worst, counters = _hover(GovernanceConfig(), **WITH_ATTITUDE)
     assert counters["prediction_rollbacks"] == 1, counters
+    assert worst < 0.2, (worst, counters)
+
+
+@pytest.mark.slow
+def test_without_attitude_terms_the_hover_fitted_model_holds_without_a_watchdog():
+    # The same hover and data with the default library: no spring to fit, so the model
+    # flies and holds, with nothing to roll back.
+    worst, counters = _hover(None)
+    assert counters["applied"] == 1 and counters["rollbacks"] == 0, counters
     assert worst < 0.2, (worst, counters)
 
 

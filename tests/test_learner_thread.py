@@ -50,9 +50,14 @@ def _sines(rng, fmax=1.0, k=5):
     return lambda t: float(np.sum(a * np.sin(2 * np.pi * f * t + ph)))
 
 
-def measurement_stream(n: int, seed: int = 0, dt_s: float = 0.01) -> list[Measurement]:
+def measurement_stream(n: int, seed: int = 0, dt_s: float = 0.01,
+                       planted: tuple[np.ndarray, np.ndarray] | None = None
+                       ) -> list[Measurement]:
     """Smooth flight; body rates integrated (RK4) from physics + planted discrepancy under a
-    rate-damping vane law; accelerometer, gyro and state with sensor noise."""
+    rate-damping vane law; accelerometer, gyro and state with sensor noise. ``planted``:
+    the discrepancy's coefficients before and after sample N_CHANGE (default C_BEFORE,
+    C_AFTER)."""
+    c_before, c_after = planted if planted is not None else (C_BEFORE, C_AFTER)
     truth = _truth_function()
     rng = np.random.default_rng(seed)
     vel = [_sines(rng) for _ in range(3)]
@@ -71,7 +76,7 @@ def measurement_stream(n: int, seed: int = 0, dt_s: float = 0.01) -> list[Measur
     out = []
     for k in range(n):
         t = k * dt_s
-        c = C_BEFORE if k < N_CHANGE else C_AFTER
+        c = c_before if k < N_CHANGE else c_after
         vanes = -0.02 * w + np.array([0.02 * e(t) for e in excite])
         x, u = xu(t, w, vanes)
         sf = np.asarray(truth(x, u, c)[0]).ravel()
@@ -134,6 +139,34 @@ def test_thread_fits_detects_recovers_and_publishes(stream, tmp_path):
     resumed = LearnerThread(P, cfg, registry=ModelRegistry(tmp_path))
     assert resumed.status()["current_version"] == records[-1].version
     np.testing.assert_array_equal(resumed.current.model.coef, records[-1].model.coef)
+
+
+ATTITUDE = ("sin(phi)", "cos(phi)", "sin(theta)", "cos(theta)")
+
+
+def _baseline(stream_: list[Measurement], **cfg) -> np.ndarray:
+    learner = LearnerThread(P, LearnerConfig(queue_size=len(stream_), baseline_samples=1500,
+                                             envelope_scaling=False, **cfg))
+    for m in stream_[:1600]:
+        learner.process(m)
+    assert learner.current is not None
+    return learner.current.model.coef
+
+
+def test_the_default_library_has_no_attitude_terms():
+    """Gravity acts at the centre of mass and the accelerometer does not sense it, so no
+    residual of Eq. 12 depends on attitude; in closed loop a fit would put the vanes'
+    effectiveness error there (docs/learner.md, "Attitude terms"). Planted here as a pitch
+    "spring", it is learned with the terms allowed and never by default."""
+    c = _coef({0: {"V_af*vb_x": -0.06}, 4: {"sin(theta)": -8.0, "1": 0.4}})
+    data = measurement_stream(1600, seed=3, planted=(c, c))
+    rows = [LIB.names.index(n) for n in ATTITUDE]
+    allowed = _baseline(data, excluded_terms=("u11", "u12", "u13"))
+    assert allowed[LIB.names.index("sin(theta)"), 4] == pytest.approx(-8.0, rel=0.15)
+    default = _baseline(data)
+    assert set(ATTITUDE) <= set(LearnerConfig().excluded_terms)
+    assert not np.any(default[rows, :]), default[rows, :]
+    assert default[LIB.names.index("1"), 4] != 0.0      # it still learns what it may
 
 
 def test_offer_never_blocks_when_the_queue_is_full(stream):
