@@ -15,6 +15,15 @@ HIGHRES_IMU arriving from the vehicle and the HIL_ACTUATOR_CONTROLS answering it
 A pymavlink ground client arms, takes off to 2.5 m and hovers while it measures.
 
     dfav-fc bench link [--json] [--duration S] [--controller KIND] [--rt-priority P]
+                       [--clock lockstep|realtime]
+
+``--clock realtime`` runs both processes on the wall clock (no tap: there is no trigger to
+answer), for the realtime goal of the daemon's step (``daemon_step_p99_ms`` with the learner
+running). The latency and lockstep figures are then absent; ``hover_error_max_m`` (the
+daemon's own LOCAL_POSITION_NED against the hover point, while measuring) says whether
+the vehicle held. Both processes must run the same clock: a lockstep daemon flying a
+realtime vehicle waits for its learner while the vehicle flies on (measured 2026-12-22:
+hovers of a nominal vehicle tilted 20-178 deg; docs/controller.md).
 
 The daemon's control thread runs under SCHED_FIFO (``--rt-priority``, 20 as the Docker
 deployment runs it; ``daemon_scheduling`` says whether it got it): a loaded machine's
@@ -52,12 +61,20 @@ from ground_tools.launcher import Stack  # noqa: E402
 LEARNING_KINDS = tuple(k.name for k in KINDS.values() if k.learner)
 
 
+HOVER_NED_M = (0.0, 0.0, -2.5)      # arm_and_take_off's default hover point
+
+
 def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
               learner_worker: str = "process", qp_solver: str = "auto",
-              rt_priority: int = DEPLOYMENT_PRIORITY) -> dict[str, Any]:
+              rt_priority: int = DEPLOYMENT_PRIORITY, clock: str = "lockstep"
+              ) -> dict[str, Any]:
+    if clock not in ("lockstep", "realtime"):
+        raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
+    realtime = clock == "realtime"
     stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning",
                                "--learner-worker", learner_worker, "--qp-solver", qp_solver,
-                               "--rt-priority", str(rt_priority)),
+                               "--rt-priority", str(rt_priority), "--clock", clock),
+                  sim_args=("--clock", clock), with_tap=not realtime,
                   tap_rt_priority=rt_priority)
     t0 = time.monotonic()
     stack.start()
@@ -72,34 +89,47 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
     try:
         gcs.heartbeat()
         arm_and_take_off(gcs)
-        assert stack.tap is not None
-        n0 = len(stack.tap.latencies_ms())
+        n0 = len(stack.tap.latencies_ms()) if stack.tap is not None else 0
         t_end = time.monotonic() + duration_s
         last_s, gap_s = time.monotonic(), 0.0     # since the last LOCAL_POSITION_NED
+        err_max = 0.0
         while time.monotonic() < t_end:
             msgs = gcs.poll(0.02)
             now = time.monotonic()
             gap_s = max(gap_s, now - last_s)
-            if any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
-                last_s = now
-        lat = stack.tap.latencies_ms()[n0:]
-        factor = stack.tap.realtime_factor()
-        hop_us = statistics.median(stack.tap.hop_ns) * 1e-3 if stack.tap.hop_ns else math.nan
-        violations = len(stack.tap.actuator_violations)
+            for m in msgs:
+                if m.get_type() == "LOCAL_POSITION_NED":
+                    last_s = now
+                    err_max = max(err_max, math.dist((m.x, m.y, m.z), HOVER_NED_M))
+        if stack.tap is not None:
+            lat = stack.tap.latencies_ms()[n0:]
+            factor = stack.tap.realtime_factor()
+            hop_us = (statistics.median(stack.tap.hop_ns) * 1e-3 if stack.tap.hop_ns
+                      else math.nan)
+            violations = len(stack.tap.actuator_violations)
     finally:
         gcs.close()
         daemon, vehicle = stack.stop()
-    if not lat:
-        raise RuntimeError("no armed lockstep steps were measured")
-    lat_sorted = sorted(lat)
-    p99 = lat_sorted[min(len(lat_sorted) - 1, int(math.ceil(0.99 * len(lat_sorted))) - 1)]
+    if realtime:
+        link: dict[str, Any] = {"clock": clock}
+        violations = None
+    else:
+        if not lat:
+            raise RuntimeError("no armed lockstep steps were measured")
+        lat_sorted = sorted(lat)
+        p99 = lat_sorted[min(len(lat_sorted) - 1, int(math.ceil(0.99 * len(lat_sorted))) - 1)]
+        link = {
+            "clock": clock,
+            "latency_median_ms": round(statistics.median(lat), 3),
+            "latency_p99_ms": round(p99, 3),
+            "latency_max_ms": round(max(lat), 3),
+            "lockstep_realtime_factor": round(factor, 2),
+            "steps_measured": len(lat),
+            "relay_hop_us_median": round(hop_us, 1),
+        }
     return {
-        "latency_median_ms": round(statistics.median(lat), 3),
-        "latency_p99_ms": round(p99, 3),
-        "latency_max_ms": round(max(lat), 3),
-        "lockstep_realtime_factor": round(factor, 2),
-        "steps_measured": len(lat),
-        "relay_hop_us_median": round(hop_us, 1),
+        **link,
+        "hover_error_max_m": round(err_max, 3),
         "daemon_step_compute_ms_median": daemon.get("step_compute_ms_median"),
         "daemon_step_compute_ms_p99": daemon.get("step_compute_ms_p99"),
         # The same p99 under the name the speed goals use; the learner runs (built-in,
@@ -130,6 +160,7 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "mpc_compiled": compiled,
         "controller_modes": daemon.get("controller_modes"),
         "vehicle_lockstep_steps": vehicle.get("lockstep_steps"),
+        "vehicle_realtime_overruns": vehicle.get("realtime_overruns"),
         "vehicle_actuators_rejected": vehicle.get("actuators_rejected"),
         "vehicle_stalls": vehicle.get("stalls"),
         "actuator_violations_at_tap": violations,
@@ -151,12 +182,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rt-priority", type=int, default=DEPLOYMENT_PRIORITY, metavar="P",
                    help=f"the daemon's --rt-priority (default {DEPLOYMENT_PRIORITY}, as "
                         "docker/compose.yaml runs it; 0: ordinary scheduling)")
+    p.add_argument("--clock", default="lockstep", choices=["lockstep", "realtime"],
+                   help="both processes' clock (default lockstep; realtime: the step's "
+                        "figures on the wall clock, no latency or lockstep figures)")
 
 
 def main(args: argparse.Namespace) -> int:
     try:
         res = run_bench(args.duration, args.controller, args.learner_worker,
-                        args.qp_solver, args.rt_priority)
+                        args.qp_solver, args.rt_priority, args.clock)
     except (RuntimeError, OSError) as exc:
         print(f"dfav-fc bench link: {exc}", file=sys.stderr)
         return 1

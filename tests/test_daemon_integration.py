@@ -600,6 +600,22 @@ def test_a_lockstep_wait_for_the_learner_keeps_the_ground_link_alive():
 
 
 # ---------------------------------------------------------------------- bench
+def test_bench_link_realtime_runs_both_processes_on_the_wall_clock():
+    """``--clock realtime``: the vehicle never steps in lockstep, the daemon never waits for
+    its learner, and there are no lockstep figures to report (nothing is timed against a
+    threshold: only what ran, and that the vehicle held its hover)."""
+    out = subprocess.run([sys.executable, "-m", "dfav_fc.cli", "bench", "link", "--json",
+                          "--duration", "3", "--clock", "realtime"], cwd=REPO,
+                         capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert res["clock"] == "realtime" and res["learner_running"] is True
+    assert res["vehicle_lockstep_steps"] == 0 and res["daemon_learner_wait_s_total"] == 0.0
+    assert "latency_p99_ms" not in res and "lockstep_realtime_factor" not in res
+    assert res["daemon_step_p99_ms"] > 0 and res["vehicle_actuators_rejected"] == 0
+    assert res["hover_error_max_m"] < 0.5, res
+
+
 def test_bench_link_json_has_the_documented_keys():
     out = subprocess.run([sys.executable, "-m", "dfav_fc.cli", "bench", "link", "--json",
                           "--duration", "2"], cwd=REPO, capture_output=True, text=True,
