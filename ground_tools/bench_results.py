@@ -78,6 +78,10 @@ def measure() -> dict[str, Any]:
     out["link"] = bench_link.run_bench()
     for k, v in out["link"].items():
         print(f"  {k:32s} {v}")
+    print("== dfav-fc bench link --clock realtime", flush=True)
+    out["link_realtime"] = bench_link.run_bench(clock="realtime")
+    for k, v in out["link_realtime"].items():
+        print(f"  {k:32s} {v}")
     print("== dfav-fc bench sim", flush=True)
     out["sim"] = bench_sim.run()
     for k, v in out["sim"].items():
@@ -139,6 +143,11 @@ ROWS: tuple[tuple[str, Any, str], ...] = (
      lambda b: f"median {b['link']['daemon_step_compute_ms_median']:.1f} ms, "
                f"p99 {b['link']['daemon_step_p99_ms']:.1f} ms"
                + _scheduling(b['link'].get('daemon_scheduling')), "dfav-fc bench link"),
+    ("the same step in realtime (both processes on the wall clock)",
+     lambda b: f"median {b['link_realtime']['daemon_step_compute_ms_median']:.1f} ms, "
+               f"p99 {b['link_realtime']['daemon_step_p99_ms']:.1f} ms, hover within "
+               f"{100 * b['link_realtime']['hover_error_max_m']:.0f} cm"
+               if "link_realtime" in b else "not measured", "dfav-fc bench link --clock realtime"),
     ("lockstep speed (vehicle time per wall time, armed hover)",
      lambda b: f"{b['link']['lockstep_realtime_factor']:.1f}x real time", "dfav-fc bench link"),
     ("the simulator's CPU per 50 ms control period (physics, sensors, packing)",
