@@ -65,6 +65,9 @@ is split there); messages go out on the same sim-time grids.
 Before the first command the initial actuator state (hover trim, or off on the ground) is held.
 No command for ``watchdog_timeout_s`` after the first: logged once and counted as a stall, the
 last command stays (or, with ``exit_when_idle``, the run ends).
+A command flagged HIL_FLAG_LOCKSTEP (a controller running lockstep, which may pause for its
+learner while this vehicle flies on) is flown, warned about once and counted
+(``lockstep_controller_commands``).
 """
 
 from __future__ import annotations
@@ -398,6 +401,8 @@ class VirtualVehicle:
                 "stale": n.get("stale", 0),
                 "duplicate": n.get("duplicate", 0),
                 "no_lockstep_flag": n.get("no_lockstep_flag", 0),
+                # realtime: answers flagged lockstep (a controller on another clock)
+                "lockstep_controller_commands": n.get("lockstep_controller", 0),
                 "parse_errors": sum(self._parse_reasons.values()),
                 "parse_errors_by_reason": dict(self._parse_reasons),
                 "send_errors": n.get("send_errors", 0),
@@ -569,6 +574,8 @@ class VirtualVehicle:
                 self._count("no_lockstep_flag")
             self._hold = bool(int(m.flags) & HIL_FLAG_HOLD)
         else:
+            if int(m.flags) & HIL_FLAG_LOCKSTEP:
+                self._lockstep_controller()
             self._catch_up()
         # Any answer (even a rejected one) means the controller is alive and took the step.
         self._answered = True
@@ -595,6 +602,20 @@ class VirtualVehicle:
             return
         self._cmd, self._armed = cmd, True
         self._count("accepted")
+
+    def _lockstep_controller(self) -> None:
+        """A lockstep controller (HIL_FLAG_LOCKSTEP) flying this realtime vehicle: said once.
+        Such a controller may pause (a lockstep daemon waits for its learner's fit, ~0.2 s)
+        and this vehicle flies on meanwhile with the last command: measured, hovers of the
+        nominal vehicle tilted 20-178 deg (docs/controller.md, "The step in realtime")."""
+        with self._lock:
+            first = self._n["lockstep_controller"] == 0
+            self._n["lockstep_controller"] += 1
+        if first:
+            log.warning("the controller runs in lockstep (HIL_FLAG_LOCKSTEP) but this vehicle "
+                        "runs on the wall clock: it will not wait for commands; run both on "
+                        "one clock (dfav-fc run --clock realtime, or dfav-sim run --clock "
+                        "lockstep)")
 
     def _catch_up(self) -> None:
         """Realtime: integrate to the command's arrival with the command before it, so a

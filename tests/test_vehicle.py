@@ -551,6 +551,22 @@ def test_realtime_runs_and_sends_heartbeats(controller):
     assert abs(pos.z + 50.0) < 0.05
 
 
+def test_a_lockstep_controller_of_a_realtime_vehicle_is_said_and_counted(controller, caplog):
+    # A controller on another clock: a realtime vehicle does not wait for a lockstep one
+    # (docs/controller.md, "The step in realtime"). It still flies its commands.
+    with caplog.at_level(logging.WARNING, logger="sim_bridge.vehicle"), \
+            running_vehicle(controller, clock="realtime", max_sim_time_s=60.0) as v:
+        assert wait_until(lambda: any(m.get_type() == "HIGHRES_IMU"
+                                      for m in controller.recv(0.1)), 30.0)
+        for flags in (HIL_FLAG_LOCKSTEP, HIL_FLAG_LOCKSTEP, 0):
+            controller.send_actuators(v.address, 0, HOVER, flags=flags)
+        assert wait_until(lambda: v.stats()["actuators_accepted"] == 3, 30.0)
+        st = v.stats()
+    assert st["lockstep_controller_commands"] == 2
+    said = [r.getMessage() for r in caplog.records if "runs in lockstep" in r.getMessage()]
+    assert len(said) == 1 and "--clock realtime" in said[0], said
+
+
 # ----------------------------------------------------------- configuration
 def test_toml_and_command_line_override(tmp_path):
     f = tmp_path / "scenario.toml"
