@@ -146,10 +146,10 @@ class Daemon:
 
     def __init__(self, config: DaemonConfig) -> None:
         self.config = cfg = config
-        self.lockstep = cfg.clock == "lockstep"
         self.wall = WallClock()
         self.vehicle_clock = VehicleClock()
         self.stack = FlightStack(stack_config(cfg))
+        self.lockstep = self.stack.config.lockstep
         self.estimator = self.stack.estimator
         self.commander = self.stack.commander
         if self.lockstep and cfg.offboard_wall_grace:   # offboard loss: stale in wall time

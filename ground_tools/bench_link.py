@@ -61,21 +61,36 @@ from ground_tools.launcher import Stack  # noqa: E402
 LEARNING_KINDS = tuple(k.name for k in KINDS.values() if k.learner)
 
 
-HOVER_NED_M = (0.0, 0.0, -2.5)      # arm_and_take_off's default hover point
+HOVER_ALT_M = 2.5       # the take-off's altitude; the hover point is straight above the start
+
+
+def _tap_figures(tap, n0: int) -> dict[str, Any]:
+    """The lockstep figures only the tap sees: the armed steps' round trips (after the
+    first ``n0``), the lockstep factor, the relay's own hop, actuator violations."""
+    lat = tap.latencies_ms()[n0:]
+    if not lat:
+        raise RuntimeError("no armed lockstep steps were measured")
+    lat_sorted = sorted(lat)
+    p99 = lat_sorted[min(len(lat_sorted) - 1, int(math.ceil(0.99 * len(lat_sorted))) - 1)]
+    hop_us = statistics.median(tap.hop_ns) * 1e-3 if tap.hop_ns else math.nan
+    return {"latency_median_ms": round(statistics.median(lat), 3),
+            "latency_p99_ms": round(p99, 3),
+            "latency_max_ms": round(max(lat), 3),
+            "lockstep_realtime_factor": round(tap.realtime_factor(), 2),
+            "steps_measured": len(lat),
+            "relay_hop_us_median": round(hop_us, 1),
+            "actuator_violations_at_tap": len(tap.actuator_violations)}
 
 
 def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
               learner_worker: str = "process", qp_solver: str = "auto",
               rt_priority: int = DEPLOYMENT_PRIORITY, clock: str = "lockstep"
               ) -> dict[str, Any]:
-    if clock not in ("lockstep", "realtime"):
-        raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
     realtime = clock == "realtime"
     stack = Stack(daemon_args=("--controller", controller, "--log-level", "warning",
                                "--learner-worker", learner_worker, "--qp-solver", qp_solver,
-                               "--rt-priority", str(rt_priority), "--clock", clock),
-                  sim_args=("--clock", clock), with_tap=not realtime,
-                  tap_rt_priority=rt_priority)
+                               "--rt-priority", str(rt_priority)),
+                  with_tap=not realtime, tap_rt_priority=rt_priority, clock=clock)
     t0 = time.monotonic()
     stack.start()
     startup_s = time.monotonic() - t0
@@ -88,7 +103,7 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
     gcs = GroundClient(stack.ground_addr)
     try:
         gcs.heartbeat()
-        arm_and_take_off(gcs)
+        arm_and_take_off(gcs, HOVER_ALT_M)
         n0 = len(stack.tap.latencies_ms()) if stack.tap is not None else 0
         t_end = time.monotonic() + duration_s
         last_s, gap_s = time.monotonic(), 0.0     # since the last LOCAL_POSITION_NED
@@ -100,34 +115,15 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
             for m in msgs:
                 if m.get_type() == "LOCAL_POSITION_NED":
                     last_s = now
-                    err_max = max(err_max, math.dist((m.x, m.y, m.z), HOVER_NED_M))
-        if stack.tap is not None:
-            lat = stack.tap.latencies_ms()[n0:]
-            factor = stack.tap.realtime_factor()
-            hop_us = (statistics.median(stack.tap.hop_ns) * 1e-3 if stack.tap.hop_ns
-                      else math.nan)
-            violations = len(stack.tap.actuator_violations)
+                    err_max = max(err_max, math.dist((m.x, m.y, m.z),
+                                                     (0.0, 0.0, -HOVER_ALT_M)))
+        # realtime: no tap, so no lockstep figures (the module docstring)
+        link = {} if stack.tap is None else _tap_figures(stack.tap, n0)
     finally:
         gcs.close()
         daemon, vehicle = stack.stop()
-    if realtime:
-        link: dict[str, Any] = {"clock": clock}
-        violations = None
-    else:
-        if not lat:
-            raise RuntimeError("no armed lockstep steps were measured")
-        lat_sorted = sorted(lat)
-        p99 = lat_sorted[min(len(lat_sorted) - 1, int(math.ceil(0.99 * len(lat_sorted))) - 1)]
-        link = {
-            "clock": clock,
-            "latency_median_ms": round(statistics.median(lat), 3),
-            "latency_p99_ms": round(p99, 3),
-            "latency_max_ms": round(max(lat), 3),
-            "lockstep_realtime_factor": round(factor, 2),
-            "steps_measured": len(lat),
-            "relay_hop_us_median": round(hop_us, 1),
-        }
     return {
+        "clock": clock,
         **link,
         "hover_error_max_m": round(err_max, 3),
         "daemon_step_compute_ms_median": daemon.get("step_compute_ms_median"),
@@ -163,7 +159,6 @@ def run_bench(duration_s: float = 10.0, controller: str = "learned-dob",
         "vehicle_realtime_overruns": vehicle.get("realtime_overruns"),
         "vehicle_actuators_rejected": vehicle.get("actuators_rejected"),
         "vehicle_stalls": vehicle.get("stalls"),
-        "actuator_violations_at_tap": violations,
         "startup_s": round(startup_s, 2),
         "measured_wall_s": duration_s,
     }

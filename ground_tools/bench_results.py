@@ -74,18 +74,14 @@ def measure() -> dict[str, Any]:
     bench_mpc._print_table(out["mpc"])
     print("== dfav-fc bench learner", flush=True)
     out["learner"] = bench_learner.run(json_out=False)
-    print("== dfav-fc bench link", flush=True)
-    out["link"] = bench_link.run_bench()
-    for k, v in out["link"].items():
-        print(f"  {k:32s} {v}")
-    print("== dfav-fc bench link --clock realtime", flush=True)
-    out["link_realtime"] = bench_link.run_bench(clock="realtime")
-    for k, v in out["link_realtime"].items():
-        print(f"  {k:32s} {v}")
-    print("== dfav-fc bench sim", flush=True)
-    out["sim"] = bench_sim.run()
-    for k, v in out["sim"].items():
-        print(f"  {k:32s} {v}")
+    for key, title, run in (("link", "link", bench_link.run_bench),
+                            ("link_realtime", "link --clock realtime",
+                             lambda: bench_link.run_bench(clock="realtime")),
+                            ("sim", "sim", bench_sim.run)):
+        print(f"== dfav-fc bench {title}", flush=True)
+        out[key] = run()
+        for k, v in out[key].items():
+            print(f"  {k:32s} {v}")
     out["machine"]["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)
     out["machine"]["python_loop_10m_s_at_end"] = python_loop_s()
     return out

@@ -329,7 +329,12 @@ class Stack:
 
     def __init__(self, daemon_args: tuple[str, ...] = (), sim_args: tuple[str, ...] = (),
                  cwd: Path = REPO, period_us: int = 50_000, ready_timeout_s: float = 180.0,
-                 with_tap: bool = True, tap_rt_priority: int = 0) -> None:
+                 with_tap: bool = True, tap_rt_priority: int = 0,
+                 clock: str = "lockstep") -> None:
+        """``clock``: both processes' (a lockstep daemon flying a realtime vehicle waits for
+        its learner while the vehicle flies on: docs/controller.md)."""
+        if clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
         self.ground_port, self.daemon_vehicle_port, self.sim_port = free_udp_ports(3)
         self.tap = LockstepTap(("127.0.0.1", self.daemon_vehicle_port), period_us,
                                tap_rt_priority) if with_tap else None
@@ -342,12 +347,12 @@ class Stack:
                                                           "--vehicle-id")
                         for a in daemon_args)
         self.daemon_cmd = daemon_command(("127.0.0.1", self.daemon_vehicle_port), vehicle_addr,
-                                         self.ground_addr, *daemon_args,
+                                         self.ground_addr, "--clock", clock, *daemon_args,
                                          *([] if wants_bus else ["--no-bus"]))
         # The nominal vehicle (case 0) unless ``sim_args`` ask for another (the last flag
         # wins): what the integration tests and the link bench were written against.
         self.sim_cmd = sim_command(("127.0.0.1", self.sim_port), sim_peer, "--case", "0",
-                                   "--log-level", "warning", *sim_args)
+                                   "--log-level", "warning", *sim_args, clock=clock)
         self.cwd = cwd
         self.log_dir = Path(tempfile.mkdtemp(prefix="dfav-stack-"))
         self.ready_timeout_s = ready_timeout_s

@@ -57,11 +57,10 @@ def _pct(sorted_vals: list[float], q: float) -> float:
 
 def run_soak(duration_s: float = 600.0, fault_time_s: float = 30.0, alt_m: float = 2.5,
              progress: Any = None) -> dict[str, Any]:
-    stack = Stack(daemon_args=("--clock", "realtime", "--log-level", "warning", "--no-bus"),
+    stack = Stack(daemon_args=("--log-level", "warning", "--no-bus"),
                   sim_args=("--case", "3", "--fault-time", str(fault_time_s)),
-                  period_us=1)     # the tap records every IMU stamp (see module doc)
-    i = stack.sim_cmd.index("--clock")
-    stack.sim_cmd[i + 1] = "realtime"
+                  period_us=1,     # the tap records every IMU stamp (see module doc)
+                  clock="realtime")
     tap = stack.tap
     assert tap is not None
     forwarded = {"n": 0, "on": True}

@@ -514,11 +514,8 @@ def test_fuzz_both_ports_during_a_lockstep_flight_never_reaches_the_actuators():
 
 # ---------------------------------------------------------------------- realtime
 def test_realtime_clock_takeoff_and_hold():
-    stack = Stack(daemon_args=("--clock", "realtime"),
-                  sim_args=("--clock", "realtime"), with_tap=False)
-    stack.sim_cmd = [a for a in stack.sim_cmd]
-    i = stack.sim_cmd.index("--clock")
-    stack.sim_cmd[i + 1] = "realtime"
+    stack = Stack(with_tap=False, clock="realtime")
+    assert stack.daemon_cmd.count("--clock") == stack.sim_cmd.count("--clock") == 1
     stack.start()
     gcs = GroundClient(stack.ground_addr)
     try:

@@ -51,7 +51,9 @@ def fly_walkthrough(**learner) -> dict:
     rec = {"tilt_deg": 0.0, "thrust_bound_steps": 0, "attitude_terms": 0}
 
     def on_step(t: float, cmd, x: np.ndarray) -> None:
-        near = lambda a: abs(t - a) < 1e-6      # noqa: E731
+        def near(a: float) -> bool:
+            return abs(t - a) < 1e-6
+
         if near(1.0):
             assert c.arm(t).accepted and c.takeoff(t, 5.0).accepted
         if T_LATE_S - 0.1 - 1e-6 <= t < T_LATE_S + LATE_S or t >= T_GOTO_S - 0.1 - 1e-6:

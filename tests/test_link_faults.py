@@ -291,9 +291,7 @@ def test_lockstep_over_a_lossy_vehicle_link_resends_and_never_answers_a_step_twi
 @pytest.mark.skipif(not os.environ.get("DFAV_LONG_RELAY"),
                     reason="long realtime run: make relay (DFAV_LONG_RELAY=1)")
 def test_realtime_hold_within_0_3m_with_2pc_vehicle_link_loss():
-    stack = Stack(daemon_args=("--clock", "realtime", "--log-level", "warning"),
-                  sim_args=(), with_tap=False)
-    _set_arg(stack.sim_cmd, "--clock", "realtime")
+    stack = Stack(daemon_args=("--log-level", "warning"), with_tap=False, clock="realtime")
     faults = LinkFaults(drop=0.02)
     relay = LossyRelay(("127.0.0.1", stack.daemon_vehicle_port), faults, faults, seed=11)
     _set_arg(stack.daemon_cmd, "--vehicle", _addr(relay.upstream_addr))

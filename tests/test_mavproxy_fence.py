@@ -45,11 +45,11 @@ def test_mavproxy_prints_no_fence_message_in_a_ground_idle(tmp_path):
     require_mavproxy()
     realtime = os.environ.get("DFAV_FENCE_IDLE_REALTIME") == "1"
     idle_s = float(os.environ.get("DFAV_FENCE_IDLE_S", "60"))
-    clock = ("--clock", "realtime") if realtime else ()
     # Lockstep holds vehicle time on the ground by default (dfav_fc/stack.py); the idle
     # needs it to pass, sensor noise and all.
     hold = () if realtime else ("--no-ground-hold",)
-    stack = Stack(daemon_args=clock + hold, sim_args=clock, with_tap=not realtime).start()
+    stack = Stack(daemon_args=hold, with_tap=not realtime,
+                  clock="realtime" if realtime else "lockstep").start()
     mp = MavproxySession(f"udpout:127.0.0.1:{stack.ground_port}", tmp_path, MODULES)
     side = GroundClient(stack.ground_addr)
     try:

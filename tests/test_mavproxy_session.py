@@ -44,8 +44,7 @@ def test_mavproxy_session_modes_params_takeoff_position_land(tmp_path):
     require_mavproxy()
     # realtime, as a new user runs it: modes last long enough for MAVProxy to announce them
     # (it names the current mode at most every 2 s)
-    stack = Stack(daemon_args=("--clock", "realtime"), sim_args=("--clock", "realtime"),
-                  with_tap=False).start()
+    stack = Stack(with_tap=False, clock="realtime").start()
     mp = MavproxySession(f"udpout:127.0.0.1:{stack.ground_port}", tmp_path, MODULES)
     try:
         assert mp.wait("online system 1", 60), mp.tail()
