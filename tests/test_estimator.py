@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from dfav_fc.core.estimator import Estimator
+from dfav_fc.core.estimator import Estimator, EstimatorConfig
 from dfav_fc.core.frames import quat_from_euler_zyx, rotation_from_euler_zyx
 from sim_bridge.sensors import SensorConfig, SensorModel
 
@@ -231,3 +231,62 @@ def test_each_attitude_message_gives_its_own_euler_angles_once_converted():
     est.on_local_position_ned(0, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0))
     est.on_attitude_quaternion(0, tuple(quat_from_euler_zyx(0.2, 0.0, 0.0)), (0.0, 0.0, 0.0))
     assert est.estimate(0).x[6] == pytest.approx(0.2)
+
+
+def _accelerating_flight(est: Estimator, accel_ned: np.ndarray, duration_s: float,
+                         pos_noise_m: float = 0.0, seed: int = 0):
+    """Level flight at constant NED acceleration: IMU at 100 Hz (its specific force),
+    attitude and position at 50 Hz; yields each control instant (20 Hz) with the truth."""
+    rng = np.random.default_rng(seed)
+    q = quat_from_euler_zyx(0.0, 0.0, 0.4)
+    r_nb = rotation_from_euler_zyx(0.0, 0.0, 0.4)
+    f_frd = r_nb.T @ (accel_ned - np.array([0.0, 0.0, 9.80665]))
+    v0 = np.array([1.0, -0.5, 0.2])
+    for k in range(int(duration_s * 100) + 1):
+        t = k * 0.01
+        t_us = k * 10_000
+        pos = v0 * t + 0.5 * accel_ned * t * t
+        vel = v0 + accel_ned * t
+        assert est.on_highres_imu(t_us, tuple(f_frd), (0.0, 0.0, 0.0))
+        if k % 2 == 0:
+            assert est.on_attitude_quaternion(t_us, tuple(q), (0.0, 0.0, 0.0))
+            noisy = pos + rng.normal(0.0, pos_noise_m, 3)
+            assert est.on_local_position_ned(t_us, tuple(noisy), tuple(vel))
+        if k % 5 == 4:          # a control instant 10 ms after the newest position, or 0
+            t_c = t + 0.01
+            yield est.estimate(t_us + 10_000), v0 * t_c + 0.5 * accel_ned * t_c**2, \
+                v0 + accel_ned * t_c
+
+
+def test_velocity_and_position_are_predicted_with_the_accelerometer():
+    """A position sample 10 ms old at a control instant (20 Hz on 50 Hz samples): the
+    velocity is predicted with the newest specific force in NED plus gravity, not held."""
+    a = np.array([2.0, -1.0, -0.5])
+    for est_cfg in (EstimatorConfig(), EstimatorConfig(position_filter_s=0.0)):
+        errs_v, errs_p = [], []
+        for e, pos, vel in _accelerating_flight(Estimator(est_cfg), a, 2.0):
+            assert e.valid
+            errs_v.append(np.abs(e.x[3:6] - vel).max())
+            errs_p.append(np.abs(e.x[0:3] - pos).max())
+        # Held, the velocity would be a * 10 ms = 2 cm/s off; predicted, exact.
+        assert max(errs_v) < 1e-9 and max(errs_p) < 1e-9
+
+
+def test_position_filter_halves_the_sample_noise_without_lag():
+    a = np.array([1.5, 0.5, -0.3])
+    raw, filt = [], []
+    for cfg, out in ((EstimatorConfig(position_filter_s=0.0), raw),
+                     (EstimatorConfig(), filt)):
+        for e, pos, _ in _accelerating_flight(Estimator(cfg), a, 20.0, pos_noise_m=0.01):
+            out.append(e.x[0:3] - pos)
+    raw, filt = np.asarray(raw)[20:], np.asarray(filt)[20:]
+    assert 0.008 < raw.std() < 0.012
+    assert filt.std() < 0.55 * raw.std()
+    assert np.abs(filt.mean(axis=0)).max() < 0.002        # no lag while accelerating
+
+
+def test_position_filter_setting_is_checked():
+    with pytest.raises(ValueError, match="position_filter_s"):
+        EstimatorConfig(position_filter_s=-0.1)
+    with pytest.raises(ValueError, match="position_filter_s"):
+        EstimatorConfig(position_filter_s=float("nan"))

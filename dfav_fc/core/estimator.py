@@ -8,7 +8,12 @@ the controller wants one consistent ``x = [pos NED (m), vel NED (m/s), (phi, the
 Sources, per quantity (every stamp is vehicle time in microseconds):
 
 * position and velocity: ``LOCAL_POSITION_NED``, predicted to the query time with its
-  velocity (the newest sample is up to one sample period old at a lockstep trigger);
+  velocity and the newest accelerometer sample (rotated to NED, gravity added): the newest
+  sample is up to one sample period old at a control instant (20 Hz control on 50 Hz
+  positions: 10 ms old every other step). Holding the velocity instead gave the
+  disturbance observer, whose estimate is its gain times the measured velocity plus an
+  integral, a 10 Hz sawtooth (0.07 m/s^2 rms step to step, against 0.001 predicted), and
+  cost the observer's controllers 9-16 % of their tracking error (docs/results.md);
 * attitude: ``ATTITUDE_QUATERNION`` while one is fresh; otherwise a complementary filter
   (Mahony form): gyro integration, tilt pulled toward the gravity direction the accelerometer
   implies (acceleration-compensated with the derivative of the reported velocity, and used
@@ -84,6 +89,7 @@ class EstimatorConfig:
     gate_accel_m_s2: float = 30.0         # gates grow with the time since the last sample
     gate_reanchor_s: float = 1.0          # consistent refused samples this long: re-anchor
     max_lead_s: float = 0.2               # position/attitude stamps ahead of the IMU: refused
+    position_filter_s: float = 0.05       # velocity-aided position filter; 0 = raw samples
 
     def __post_init__(self) -> None:
         for name in ("max_position_age_s", "max_attitude_age_s", "max_imu_age_s",
@@ -95,6 +101,9 @@ class EstimatorConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.position_filter_s) and 0 <= self.position_filter_s <= 1):
+            raise ValueError(f"EstimatorConfig.position_filter_s must be in [0, 1] s, got "
+                             f"{self.position_filter_s!r}")
         if self.timeline_reset_count < 2:
             raise ValueError("timeline_reset_count must be >= 2")
         if not np.isfinite(self.mag_earth_ned_gauss).all():
@@ -167,6 +176,7 @@ class Estimator:
         self._att_euler: tuple[object, np.ndarray] = (None, np.zeros(3))  # (_att, its Euler)
         self._imu_t: int | None = None
         self._gyro = np.zeros(3)
+        self._accel_frd = np.zeros(3)              # newest accepted specific force (FRD)
         self._q_filter: np.ndarray | None = None   # complementary filter, body->NED
         self._acc_ned = np.zeros(3)                # low-passed d/dt of the reported velocity
         self._acc_t: int | None = None
@@ -230,6 +240,7 @@ class Estimator:
         self._stamps["imu"].last = t_us
         self._imu_t = t_us
         self._gyro = gyro
+        self._accel_frd = acc
         if self._q_filter is None:
             self._q_filter = self._initial_attitude(acc, mag)
         elif prev_t is not None:
@@ -264,9 +275,24 @@ class Estimator:
             else:
                 self._acc_ned = np.zeros(3)
         self._acc_t = t_us
-        self._pos = (t_us, pos, vel)
+        self._pos = (t_us, self._filtered(t_us, pos, vel), vel)
         self.accepted["position"] += 1
         return True
+
+    def _filtered(self, t_us: int, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        """The position sample through a velocity-aided complementary filter: the last
+        estimate carried forward with the mean of the two velocities (exact for a constant
+        acceleration: no lag on a manoeuvre), pulled toward the sample with the time constant
+        ``position_filter_s``. The samples' white noise (1 cm in the simulator) reaches the
+        controller reduced to ~45 %; the velocities' noise, integrated, adds ~0.1 mm."""
+        tau = self.config.position_filter_s
+        if self._pos is None or tau <= 0:
+            return pos
+        dt = (t_us - self._pos[0]) * 1e-6
+        if not 0 < dt <= self.config.max_position_age_s:
+            return pos
+        pred = self._pos[1] + 0.5 * (self._pos[2] + vel) * dt
+        return pred + dt / (tau + dt) * (pos - pred)
 
     def _innovation(self, ref: tuple[int, np.ndarray, np.ndarray], t_us: int, pos: np.ndarray,
                     vel: np.ndarray) -> tuple[str, float]:
@@ -372,27 +398,42 @@ class Estimator:
         stamps = [s.last for s in self._stamps.values() if s.last is not None]
         return max(stamps) if stamps else None
 
+    def _accel_ned(self, quat_wxyz: np.ndarray | None, imu_fresh: bool) -> np.ndarray:
+        """The vehicle's acceleration in NED from the newest accelerometer sample and the
+        attitude (zero without a fresh IMU sample or an attitude: then the position is
+        predicted with the velocity alone)."""
+        if quat_wxyz is None or not imu_fresh:
+            return np.zeros(3)
+        a = rotation_from_quat(quat_wxyz) @ self._accel_frd
+        a[2] += G_M_S2
+        return a
+
     def estimate(self, t_us: int) -> StateEstimate:
-        """The state at vehicle time ``t_us`` (position predicted with the velocity)."""
+        """The state at vehicle time ``t_us`` (position and velocity predicted with the
+        newest acceleration, see the module doc)."""
         cfg = self.config
         t_us = int(t_us)
         x = np.zeros(NX)
         reasons = []
         pos_age = imu_age = math.inf
+        if self._imu_t is not None:
+            imu_age = (t_us - self._imu_t) * 1e-6
+        imu_fresh = self._imu_t is not None and -cfg.max_imu_age_s <= imu_age <= cfg.max_imu_age_s
+        att_fresh = self._att is not None and \
+            abs(t_us - self._att[0]) * 1e-6 <= cfg.max_attitude_age_s
         if self._pos is None:
             reasons.append("no position")
         else:
             pos_age = (t_us - self._pos[0]) * 1e-6
             if pos_age > cfg.max_position_age_s or pos_age < -cfg.max_position_age_s:
                 reasons.append(f"position {pos_age:.2f} s old")
-            x[0:3] = self._pos[1] + self._pos[2] * max(pos_age, 0.0)
-            x[3:6] = self._pos[2]
-        if self._imu_t is not None:
-            imu_age = (t_us - self._imu_t) * 1e-6
-        imu_fresh = self._imu_t is not None and -cfg.max_imu_age_s <= imu_age <= cfg.max_imu_age_s
+            age = max(pos_age, 0.0)
+            q = self._att[1] if att_fresh else self._q_filter
+            a = self._accel_ned(q, imu_fresh) if age > 0 else np.zeros(3)
+            x[0:3] = self._pos[1] + self._pos[2] * age + 0.5 * a * age * age
+            x[3:6] = self._pos[2] + a * age
         source = "none"
-        if self._att is not None and \
-                abs(t_us - self._att[0]) * 1e-6 <= cfg.max_attitude_age_s:
+        if att_fresh:
             source = "quaternion"
             if self._att_euler[0] is not self._att:   # once per attitude message: the
                 # IMU's samples and the control step between two of them share it
@@ -413,7 +454,7 @@ class Estimator:
     def attitude_time_us(self) -> int | None:
         """The vehicle time the attitude part of ``estimate`` describes: the newest
         quaternion's, else (the filter) the newest IMU sample's. Attitude and rates are
-        not predicted to a later query (position is, with the velocity), so a realtime
+        not predicted to a later query (position and velocity are), so a realtime
         controller that asks later gets them this old (``FlightStack._control_state``)."""
         if self._att is not None:
             return int(self._att[0])
