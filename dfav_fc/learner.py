@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 import queue
 import threading
 import time
@@ -144,8 +145,14 @@ class LearnerConfig:
 # collinear, and the fit split them into an anti-drag term (a_x = +2.7 vb_x - 4.6
 # sin(theta)) that flew the helix start off by up to 1.4 m (docs/results.md, daemon
 # flights). ``LearnerConfig()``'s own defaults are the paper's longer windows.
+# The divergence detector tolerates an error 5x the model's own growth (not 3x): at 3x,
+# gusts and the helix's first seconds started a recovery fit every 1.5-2 s, and a daemon
+# flight (case 3, seed 2) flew five models in its first 7 s, 1.12x MPC-CFC's error; at 5x
+# two, 0.93x, and the wing fault is still detected at once (docs/learner.md, "Divergence
+# tolerance").
 DETECTIONS_KEPT = 32          # divergence times kept for status(): more than a poll can miss
-STACK_LEARNER = LearnerConfig(baseline_samples=800, recovery_samples=150)
+STACK_LEARNER = LearnerConfig(baseline_samples=800, recovery_samples=150,
+                              divergence=DivergenceConfig(log_tolerance=math.log(5.0)))
 
 
 def default_instability(library: Library, params: VehicleParams) -> InstabilityFn:
