@@ -146,9 +146,11 @@ class LearnerConfig:
 # sin(theta)) that flew the helix start off by up to 1.4 m (docs/results.md, daemon
 # flights). ``LearnerConfig()``'s own defaults are the paper's longer windows.
 # The divergence detector tolerates an error 5x the model's own growth (not 3x): at 3x,
-# gusts and the helix's first seconds started a recovery fit every 1.5-2 s, and a daemon
-# flight (case 3, seed 2) flew five models in its first 7 s, 1.12x MPC-CFC's error; at 5x
-# two, 0.93x, and the wing fault is still detected at once (docs/learner.md, "Divergence
+# gusts and the helix's first seconds started a recovery fit within 1.6 s of every first
+# model, and a daemon flight (case 3, seed 2) flew five models in its first 7 s, 1.12x
+# MPC-CFC's error; at 5x two, 0.93x. The 10 m/s wing fault is still recovered within 2 s
+# (tests/test_learning_closed_loop.py); in the demo's windy helix the fault raises the
+# error less than the gusts do, and the observer takes it (docs/learner.md, "Divergence
 # tolerance").
 DETECTIONS_KEPT = 32          # divergence times kept for status(): more than a poll can miss
 STACK_LEARNER = LearnerConfig(baseline_samples=800, recovery_samples=150,

@@ -167,16 +167,21 @@ def test_judged_updates_refuse_a_gust_fit_and_keep_the_dwell(loop):
     ctrl.set_coefficients(np.zeros(ctrl.n_coef), 0)
 
 
-# The library as it was before attitude terms were excluded (docs/learner.md, "Attitude
-# terms"): the learner then fits the pitch spring, a known bad model for the watchdog.
-WITH_ATTITUDE = {"excluded_terms": ("u11", "u12", "u13")}
+# The model the learner fitted on 1.5 s of hover data before attitude terms were excluded
+# from its fits (docs/learner.md, "Attitude terms"; dfav_fc/core/governance.py): a pitch
+# "spring" q_dot = -154 sin(theta), a known bad model for the watchdog. Planted, not
+# learned: since the estimator predicts the velocity to the control instant, the learner's
+# own hover fits with the attitude terms allowed no longer fly the vehicle off (2 cm).
+SPRING = (("sin(theta)", 4, -154.0),)
 
 
-def _hover(governance, **learner) -> tuple[float, dict]:
+def _hover(governance, planted=None, **learner) -> tuple[float, dict]:
     """20 s hover at 2.5 m, Case 1 seed 0 vehicle, learned-dob; the learner sees the
     samples from 7.33 s on, fits a 150-sample baseline and never recovers (the kill
     test's ``LEARN_ONCE``). ``learner``: LearnerConfig fields over STACK_LEARNER's.
-    Returns (max distance from the hold point m, gate counters)."""
+    ``planted``: (feature, output, value) terms of a model offered to the gate at 7.5 s
+    instead (the learner then stays off). Returns (max distance from the hold point m,
+    gate counters)."""
     from dfav_fc.core.modes import CommanderConfig
     from dfav_fc.learner import STACK_LEARNER, LearnerThread
     from dfav_fc.stack import FlightStack, StackConfig
@@ -196,8 +201,12 @@ def _hover(governance, **learner) -> tuple[float, dict]:
     cfg = dataclasses.replace(STACK_LEARNER, baseline_samples=150, recovery_samples=20000,
                               recovery_max_samples=20000, **learner)
     learner = LateLearner(params, cfg, library=stack.loop.controller.problem.discrepancy.library)
-    stack.attach_learner(learner)
-    learner.start()
+    if planted is None:
+        stack.attach_learner(learner)
+        learner.start()
+    coef = np.zeros((N_F, 6))
+    for name, out, value in planted or ():
+        coef[NAMES.index(name), out] = value
     x0 = np.zeros(12)
     x0[2] = -2.5
     vehicle = harness.study_vehicle(plant_config(1, seed=0, fault_time_s=1e3), x0,
@@ -209,6 +218,8 @@ def _hover(governance, **learner) -> tuple[float, dict]:
         assert st.commander.goto(t_s, (0.0, 0.0, -2.5)).accepted
 
     def on_step(t_s, cmd, x):
+        if planted is not None and abs(t_s - 7.5) < 1e-6:
+            assert stack.gate.offer(1, NAMES, coef)
         worst[0] = max(worst[0], float(np.linalg.norm(x[0:3] - (0.0, 0.0, -2.5))))
         if worst[0] > 5.0:
             raise harness.StopFlight()
@@ -217,17 +228,17 @@ def _hover(governance, **learner) -> tuple[float, dict]:
         harness.fly(stack, vehicle, 20.0, on_step=on_step, before_first_step=start)
     finally:
         learner.stop()
-    assert learner.status()["counters"]["published"] == 1
+    assert learner.status()["counters"]["published"] == (0 if planted else 1)
     return worst[0], dict(stack.gate.counters)
 
 
 @pytest.mark.slow
 def test_hover_fitted_model_that_flew_the_vehicle_off_is_rolled_back():
-    # Without governance the hover-fitted model flies the vehicle metres off (3.6 m since
-    # the learner's samples carry the actuators' lags; beyond the 5 m stop before).
-    off, counters = _hover(None, **WITH_ATTITUDE)
+    # Without governance the hover-fitted spring flies the vehicle metres off (to the 5 m
+    # stop; measured 2026-12-22), with it the gate rolls it back on its prediction error.
+    off, counters = _hover(None, SPRING)
     assert off > 2.0 and counters["applied"] == 1 and counters["rollbacks"] == 0, counters
-    worst, counters = _hover(GovernanceConfig(), **WITH_ATTITUDE)
+    worst, counters = _hover(GovernanceConfig(), SPRING)
     assert counters["prediction_rollbacks"] == 1, counters
     assert worst < 0.2, (worst, counters)
 
