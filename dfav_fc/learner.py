@@ -305,6 +305,7 @@ class LearnerThread(SampleWatermark):
         self._recovery_needed = cfg.recovery_samples
         self._recovery_rejected = False
         self._next_baseline_at = cfg.baseline_samples
+        self._baseline_rejections = 0             # rejected baselines in a row (back-off)
         self._recent_xu: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=max(1, cfg.buffer.capacity))
         self._allowed = np.array([not any(t in n for t in cfg.excluded_terms)
@@ -437,11 +438,20 @@ class LearnerThread(SampleWatermark):
         self._recent_xu.append((ds.x, ds.u))
         self.last_sample = (ds.t_us, features, ds.target)
         if self.current is None:
-            if (self._buffer.total_accepted >= self._next_baseline_at
-                    and not self._fit_baseline(ds.t_us)):
-                # Back off: a rejected baseline is retried after a quarter more data.
-                self._next_baseline_at = (self._buffer.total_accepted
-                                          + max(1, self.config.baseline_samples // 4))
+            if self._buffer.total_accepted >= self._next_baseline_at:
+                if self._fit_baseline(ds.t_us):
+                    self._baseline_rejections = 0
+                else:
+                    # Back off: a rejected baseline is retried after a quarter more data,
+                    # doubling with every rejection in a row (up to four baselines' worth).
+                    # A vehicle the physics already describes has nothing to learn, and
+                    # each tiered fit (~0.3 s) holds a lockstep flight: retried every
+                    # quarter, six fits in a 20 s hover made the daemon wait 6.2 s of a
+                    # 10 s bench (lockstep 4.9x instead of 11x; docs/learner.md).
+                    self._baseline_rejections += 1
+                    quarters = min(2 ** (self._baseline_rejections - 1), 16)
+                    self._next_baseline_at = (self._buffer.total_accepted + quarters
+                                              * max(1, self.config.baseline_samples // 4))
             return
         model = self.current.model
         assert self._detector is not None

@@ -237,13 +237,21 @@ def test_thread_stops_cleanly_after_repeated_errors():
 
 
 def test_rejected_baseline_is_retried_with_backoff(stream):
+    """A baseline the gate refuses is retried after a quarter more data, the wait doubling
+    with every refusal in a row: a vehicle with nothing to learn costs a few fits, not one
+    every quarter window (each holds a lockstep flight)."""
     learner = LearnerThread(P, LearnerConfig(baseline_samples=200, max_abs_coef=1e-9))
-    for m in stream[:400]:
+    fits_at = []
+    for m in stream[:1000]:
+        before = learner.status()["counters"]["baseline_fits"]
         learner.process(m)                    # synchronous: the thread's body
+        if learner.status()["counters"]["baseline_fits"] > before:
+            fits_at.append(learner._buffer.total_accepted)
     st = learner.status()
     assert st["current_version"] is None and "bound" in st["last_gate_reason"]
-    # 398 buffered samples: fits at 200, 250, 300, 350 (not one per sample).
-    assert st["counters"]["baseline_fits"] == 4 and st["counters"]["gate_rejections"] == 4
+    # Fits at 200 samples, then 50, 100, 200, 400 more (a fixed quarter: 16 fits).
+    assert fits_at == [200, 250, 350, 550, 950], fits_at
+    assert st["counters"]["gate_rejections"] == 5
 
 
 def test_worker_process_publishes_exactly_what_the_thread_publishes(stream, tmp_path):
