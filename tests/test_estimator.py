@@ -290,3 +290,20 @@ def test_position_filter_setting_is_checked():
         EstimatorConfig(position_filter_s=-0.1)
     with pytest.raises(ValueError, match="position_filter_s"):
         EstimatorConfig(position_filter_s=float("nan"))
+
+
+def test_a_glitched_accelerometer_sample_moves_the_predicted_velocity_by_a_bounded_amount():
+    """One IMU sample at the plausibility bound (150 m/s^2) between two positions: the
+    prediction uses at most the estimator's acceleration bound (gate_accel_m_s2)."""
+    est = Estimator()
+    q = quat_from_euler_zyx(0.0, 0.0, 0.0)
+    hover = (0.0, 0.0, -9.80665)
+    for k in range(10):
+        t_us = k * 20_000
+        assert est.on_highres_imu(t_us, hover, (0.0, 0.0, 0.0))
+        assert est.on_attitude_quaternion(t_us, tuple(q), (0.0, 0.0, 0.0))
+        assert est.on_local_position_ned(t_us, (0.0, 0.0, -5.0), (0.0, 0.0, 0.0))
+    assert est.on_highres_imu(190_000, (150.0, 0.0, -9.80665), (0.0, 0.0, 0.0))
+    e = est.estimate(190_000)
+    bound = est.config.gate_accel_m_s2 * 0.01
+    assert e.valid and 0.0 < np.linalg.norm(e.x[3:6]) <= bound + 1e-12

@@ -401,12 +401,17 @@ class Estimator:
     def _accel_ned(self, quat_wxyz: np.ndarray | None, imu_fresh: bool) -> np.ndarray:
         """The vehicle's acceleration in NED from the newest accelerometer sample and the
         attitude (zero without a fresh IMU sample or an attitude: then the position is
-        predicted with the velocity alone)."""
+        predicted with the velocity alone). Its norm is clipped to ``gate_accel_m_s2``, the
+        estimator's bound on a real vehicle's acceleration: one glitched or forged IMU
+        sample (up to the 160 m/s^2 plausibility bound) moves the predicted velocity by at
+        most 30 m/s^2 x the sample's age (0.3 m/s at 10 ms), not 1.6 m/s."""
         if quat_wxyz is None or not imu_fresh:
             return np.zeros(3)
         a = rotation_from_quat(quat_wxyz) @ self._accel_frd
         a[2] += G_M_S2
-        return a
+        n = float(np.linalg.norm(a))
+        bound = self.config.gate_accel_m_s2
+        return a * (bound / n) if n > bound else a
 
     def estimate(self, t_us: int) -> StateEstimate:
         """The state at vehicle time ``t_us`` (position and velocity predicted with the
