@@ -17,18 +17,11 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import socket
 import sys
 import time
 from pathlib import Path
 
 TIMELINE = "vehicle_time"     # dfav_fc.adapters.rerun_view logs on vehicle time
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _viewer_executable() -> str:
@@ -68,10 +61,12 @@ def screenshot(rrd: Path, out: Path, size: str = "1600x900", settle_s: float = 8
     """Render ``rrd`` to ``out`` (PNG); returns what was shown (timeline range, size)."""
     import rerun as rr
 
+    from ground_tools.launcher import free_tcp_port
+
     if not rrd.is_file():
         raise FileNotFoundError(f"no recording at {rrd}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    viewer = rr.Viewer.spawn(headless=True, port=_free_port(), hide_welcome_screen=True,
+    viewer = rr.Viewer.spawn(headless=True, port=free_tcp_port(), hide_welcome_screen=True,
                              detach_process=False, executable_path=_viewer_executable(),
                              extra_args=["--window-size", size])
     try:

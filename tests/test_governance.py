@@ -198,12 +198,14 @@ def _hover(governance, planted=None, **learner) -> tuple[float, dict]:
                                     commander=CommanderConfig(params=params),
                                     governance=governance))
     stack.build_controller()
-    cfg = dataclasses.replace(STACK_LEARNER, baseline_samples=150, recovery_samples=20000,
-                              recovery_max_samples=20000, **learner)
-    learner = LateLearner(params, cfg, library=stack.loop.controller.problem.discrepancy.library)
+    learner_thread = None
     if planted is None:
-        stack.attach_learner(learner)
-        learner.start()
+        cfg = dataclasses.replace(STACK_LEARNER, baseline_samples=150, recovery_samples=20000,
+                                  recovery_max_samples=20000, **learner)
+        learner_thread = LateLearner(params, cfg,
+                                     library=stack.loop.controller.problem.discrepancy.library)
+        stack.attach_learner(learner_thread)
+        learner_thread.start()
     coef = np.zeros((N_F, 6))
     for name, out, value in planted or ():
         coef[NAMES.index(name), out] = value
@@ -227,8 +229,10 @@ def _hover(governance, planted=None, **learner) -> tuple[float, dict]:
     try:
         harness.fly(stack, vehicle, 20.0, on_step=on_step, before_first_step=start)
     finally:
-        learner.stop()
-    assert learner.status()["counters"]["published"] == (0 if planted else 1)
+        if learner_thread is not None:
+            learner_thread.stop()
+    if learner_thread is not None:
+        assert learner_thread.status()["counters"]["published"] == 1
     return worst[0], dict(stack.gate.counters)
 
 
